@@ -1,0 +1,490 @@
+// Batched rigid-body kernels for serial chains of revolute joints, vectorized over configurations.
+//
+// Layout: every joint axis is folded into its placement at model-build time (Python side), so each
+// joint turns about its own local z. Configurations are processed in blocks of kBlock lanes held in
+// structure-of-arrays form ([joint][lane]); every inner loop runs over lanes and is `omp simd`.
+//
+// The kernels trust their inputs: shapes, finiteness and contiguity are checked in Python
+// (torquewatch.kernels) before any call, because fast-math code does not see NaN.
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <stdexcept>
+#include <vector>
+
+namespace nb = nanobind;
+
+namespace {
+
+constexpr int kBlock = 8;
+constexpr int kMaxJoints = 16;
+#define TW_SIMD _Pragma("omp simd")
+
+struct Joint {
+  double R[9];        // placement rotation, row-major: parent' <- child' (before the joint's own Rz(q))
+  double p[3];        // placement translation in the parent' frame (m)
+  double m;           // link mass (kg)
+  double c[3];        // centre of mass in the joint frame (m)
+  double mc[3];       // m * c
+  double I[9];        // rotational inertia about the joint origin, joint frame, row-major (kg m^2)
+  double armature;    // rotor inertia on the joint axis (kg m^2)
+  double h_const[3];  // m c + M_child p_child: constant part of the subtree first moment
+};
+
+struct Chain {
+  int nq = 0;
+  Joint J[kMaxJoints];
+  double g[3];           // gravity in the base frame (m/s^2)
+  double subtree_mass[kMaxJoints + 1];
+};
+
+using In2 = nb::ndarray<const double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
+using In1 = nb::ndarray<const double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+using In3 = nb::ndarray<const double, nb::ndim<3>, nb::c_contig, nb::device::cpu>;
+using Out2 = nb::ndarray<double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
+using Out1 = nb::ndarray<double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+
+// ---------------------------------------------------------------------------------------------
+// Block helpers: gather (N, nq) rows into [nq][kBlock] lanes, padding the tail with zeros.
+inline void gather(const double* src, int n_rows, int row0, int nq, double (*dst)[kBlock]) {
+  const int valid = std::min(kBlock, n_rows - row0);
+  for (int j = 0; j < nq; ++j)
+    for (int l = 0; l < kBlock; ++l) dst[j][l] = l < valid ? src[(row0 + l) * nq + j] : 0.0;
+}
+
+inline void scatter(const double (*src)[kBlock], int n_rows, int row0, int nq, double* dst) {
+  const int valid = std::min(kBlock, n_rows - row0);
+  for (int l = 0; l < valid; ++l)
+    for (int j = 0; j < nq; ++j) dst[(row0 + l) * nq + j] = src[j][l];
+}
+
+// Branchless sin and cos (vectorizable; libm's scalar sincos is not): Cody-Waite reduction by pi/2
+// and fdlibm's minimax kernels on [-pi/4, pi/4]. Error ~1 ulp for |x| < 1e5 rad.
+inline void sincos_lane(double x, double& s_out, double& c_out) {
+  constexpr double kTwoOverPi = 0.636619772367581343076;
+  constexpr double kPio2Hi = 1.57079632673412561417e+00;  // first 33 bits of pi/2
+  constexpr double kPio2Lo = 6.07710050650619224932e-11;  // pi/2 - kPio2Hi
+  const double n = std::nearbyint(x * kTwoOverPi);
+  const double r = (x - n * kPio2Hi) - n * kPio2Lo;
+  const double z = r * r;
+  const double sr = r + r * z * (-1.66666666666666324348e-01 + z * (8.33333333332248946124e-03 +
+                    z * (-1.98412698298579493134e-04 + z * (2.75573137070700676789e-06 +
+                    z * (-2.50507602534068634195e-08 + z * 1.58969099521155010221e-10)))));
+  const double cr = 1.0 - 0.5 * z + z * z * (4.16666666666666019037e-02 + z * (-1.38888888888741095749e-03 +
+                    z * (2.48015872894767294178e-05 + z * (-2.75573143513906633035e-07 +
+                    z * (2.08757232129817482790e-09 + z * -1.13596475577881948265e-11)))));
+  const double quadrant = n - 4.0 * std::floor(n * 0.25);  // 0, 1, 2, 3
+  const bool swap = quadrant == 1.0 || quadrant == 3.0;
+  const double s = swap ? cr : sr;
+  const double c = swap ? sr : cr;
+  s_out = quadrant >= 2.0 ? -s : s;
+  c_out = (quadrant == 1.0 || quadrant == 2.0) ? -c : c;
+}
+
+// Natural log of a positive finite double, vectorizable: x = 2^k m with m in [sqrt(2)/2, sqrt(2)),
+// then fdlibm's log kernel (error < 1 ulp).
+inline double log_lane(double x) {
+  const uint64_t bits = __builtin_bit_cast(uint64_t, x);
+  double k = static_cast<double>(static_cast<int64_t>(bits >> 52) - 1023);
+  double m = __builtin_bit_cast(double, (bits & 0x000FFFFFFFFFFFFFull) | 0x3FF0000000000000ull);
+  const bool big = m > 1.41421356237309504880;
+  m = big ? 0.5 * m : m;
+  k = big ? k + 1.0 : k;
+  const double f = m - 1.0;
+  const double s = f / (2.0 + f);
+  const double z = s * s, w = z * z;
+  const double t1 = w * (3.999999999940941908e-01 + w * (2.222219843214978396e-01 + w * 1.531383769920937332e-01));
+  const double t2 = z * (6.666666666666735130e-01 + w * (2.857142874366239149e-01 +
+                    w * (1.818357216161805012e-01 + w * 1.479819860511658591e-01)));
+  const double hfsq = 0.5 * f * f;
+  return k * 6.93147180369123816490e-01 - ((hfsq - (s * (hfsq + t2 + t1) + k * 1.90821492927058770002e-10)) - f);
+}
+
+inline void sincos_block(int nq, const double (*q)[kBlock], double (*cs)[kBlock], double (*sn)[kBlock]) {
+  for (int j = 0; j < nq; ++j) {
+    TW_SIMD for (int l = 0; l < kBlock; ++l) sincos_lane(q[j][l], sn[j][l], cs[j][l]);
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Gravity torque g(q) for one block.
+//   forward:  gravity vector in each joint frame, g_j = Rz(q_j)^T R_j^T g_{j-1}
+//   backward: subtree first moment h_j = m_j c_j + M_{j+1} p_{j+1} + R_{j+1} Rz(q_{j+1}) h_{j+1}
+//   torque:   g(q)_j = dV/dq_j = -e_z . (h_j x g_j)
+void gravity_block(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[kBlock],
+                   double (*tau)[kBlock]) {
+  const int nq = ch.nq;
+  alignas(64) double gx[kMaxJoints][kBlock], gy[kMaxJoints][kBlock], gz[kMaxJoints][kBlock];
+  for (int j = 0; j < nq; ++j) {
+    const double* R = ch.J[j].R;
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      const double px = j == 0 ? ch.g[0] : gx[j - 1][l];
+      const double py = j == 0 ? ch.g[1] : gy[j - 1][l];
+      const double pz = j == 0 ? ch.g[2] : gz[j - 1][l];
+      const double vx = R[0] * px + R[3] * py + R[6] * pz;  // v = R^T p
+      const double vy = R[1] * px + R[4] * py + R[7] * pz;
+      const double vz = R[2] * px + R[5] * py + R[8] * pz;
+      gx[j][l] = cs[j][l] * vx + sn[j][l] * vy;  // Rz(q)^T v
+      gy[j][l] = -sn[j][l] * vx + cs[j][l] * vy;
+      gz[j][l] = vz;
+    }
+  }
+  alignas(64) double hx[kBlock], hy[kBlock], hz[kBlock];
+  for (int j = nq - 1; j >= 0; --j) {
+    const Joint& Jj = ch.J[j];
+    if (j == nq - 1) {
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        hx[l] = Jj.h_const[0];
+        hy[l] = Jj.h_const[1];
+        hz[l] = Jj.h_const[2];
+      }
+    } else {
+      const Joint& Jc = ch.J[j + 1];
+      const double* R = Jc.R;
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        const double c = cs[j + 1][l], s = sn[j + 1][l];
+        const double ux = c * hx[l] - s * hy[l];  // u = Rz(q_child) h_child
+        const double uy = s * hx[l] + c * hy[l];
+        const double uz = hz[l];
+        hx[l] = Jj.h_const[0] + R[0] * ux + R[1] * uy + R[2] * uz;
+        hy[l] = Jj.h_const[1] + R[3] * ux + R[4] * uy + R[5] * uz;
+        hz[l] = Jj.h_const[2] + R[6] * ux + R[7] * uy + R[8] * uz;
+      }
+    }
+    TW_SIMD for (int l = 0; l < kBlock; ++l) tau[j][l] = hy[l] * gx[j][l] - hx[l] * gy[j][l];
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Inverse dynamics (RNEA, classical Newton-Euler in joint frames) for one block:
+//   tau = M(q) qdd + C(q, qd) qd + g(q) (+ armature * qdd, as Pinocchio's rnea)
+void rnea_block(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[kBlock],
+                const double (*qd)[kBlock], const double (*qdd)[kBlock], double (*tau)[kBlock]) {
+  const int nq = ch.nq;
+  alignas(64) double fx[kMaxJoints][kBlock], fy[kMaxJoints][kBlock], fz[kMaxJoints][kBlock];
+  alignas(64) double nx[kMaxJoints][kBlock], ny[kMaxJoints][kBlock], nz[kMaxJoints][kBlock];
+  // parent state (in the parent frame): angular velocity w, angular acceleration al, classical
+  // linear acceleration a of the frame origin; the base accelerates at -g (gravity trick).
+  alignas(64) double wx[kBlock], wy[kBlock], wz[kBlock];
+  alignas(64) double alx[kBlock], aly[kBlock], alz[kBlock];
+  alignas(64) double ax[kBlock], ay[kBlock], az[kBlock];
+  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    wx[l] = wy[l] = wz[l] = 0.0;
+    alx[l] = aly[l] = alz[l] = 0.0;
+    ax[l] = -ch.g[0];
+    ay[l] = -ch.g[1];
+    az[l] = -ch.g[2];
+  }
+  for (int j = 0; j < nq; ++j) {
+    const Joint& Jj = ch.J[j];
+    const double* R = Jj.R;
+    const double px = Jj.p[0], py = Jj.p[1], pz = Jj.p[2];
+    const double m = Jj.m, cx = Jj.c[0], cy = Jj.c[1], cz = Jj.c[2];
+    const double* I = Jj.I;
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      const double c = cs[j][l], s = sn[j][l];
+      // t = a + al x p + w x (w x p)  (acceleration of the child origin, parent frame)
+      const double wpx = wy[l] * pz - wz[l] * py;
+      const double wpy = wz[l] * px - wx[l] * pz;
+      const double wpz = wx[l] * py - wy[l] * px;
+      const double tx = ax[l] + (aly[l] * pz - alz[l] * py) + (wy[l] * wpz - wz[l] * wpy);
+      const double ty = ay[l] + (alz[l] * px - alx[l] * pz) + (wz[l] * wpx - wx[l] * wpz);
+      const double tz = az[l] + (alx[l] * py - aly[l] * px) + (wx[l] * wpy - wy[l] * wpx);
+      // rotate w, al, t into the child frame: E = (R Rz(q))^T
+      const double rwx = R[0] * wx[l] + R[3] * wy[l] + R[6] * wz[l];
+      const double rwy = R[1] * wx[l] + R[4] * wy[l] + R[7] * wz[l];
+      const double rwz = R[2] * wx[l] + R[5] * wy[l] + R[8] * wz[l];
+      const double ralx = R[0] * alx[l] + R[3] * aly[l] + R[6] * alz[l];
+      const double raly = R[1] * alx[l] + R[4] * aly[l] + R[7] * alz[l];
+      const double ralz = R[2] * alx[l] + R[5] * aly[l] + R[8] * alz[l];
+      const double rtx = R[0] * tx + R[3] * ty + R[6] * tz;
+      const double rty = R[1] * tx + R[4] * ty + R[7] * tz;
+      const double rtz = R[2] * tx + R[5] * ty + R[8] * tz;
+      const double v = qd[j][l], acc = qdd[j][l];
+      const double Wx = c * rwx + s * rwy;
+      const double Wy = -s * rwx + c * rwy;
+      const double Wz = rwz + v;
+      const double Ax = c * ralx + s * raly + Wy * v;  // + w x (e_z qd)
+      const double Ay = -s * ralx + c * raly - Wx * v;
+      const double Az = ralz + acc;
+      const double Lx = c * rtx + s * rty;
+      const double Ly = -s * rtx + c * rty;
+      const double Lz = rtz;
+      // link force: f = m (a + al x c + w x (w x c))
+      const double wcx = Wy * cz - Wz * cy, wcy = Wz * cx - Wx * cz, wcz = Wx * cy - Wy * cx;
+      fx[j][l] = m * (Lx + (Ay * cz - Az * cy) + (Wy * wcz - Wz * wcy));
+      fy[j][l] = m * (Ly + (Az * cx - Ax * cz) + (Wz * wcx - Wx * wcz));
+      fz[j][l] = m * (Lz + (Ax * cy - Ay * cx) + (Wx * wcy - Wy * wcx));
+      // link moment about the origin: n = I al + w x (I w) + m c x a
+      const double Iwx = I[0] * Wx + I[1] * Wy + I[2] * Wz;
+      const double Iwy = I[3] * Wx + I[4] * Wy + I[5] * Wz;
+      const double Iwz = I[6] * Wx + I[7] * Wy + I[8] * Wz;
+      nx[j][l] = I[0] * Ax + I[1] * Ay + I[2] * Az + (Wy * Iwz - Wz * Iwy) + m * (cy * Lz - cz * Ly);
+      ny[j][l] = I[3] * Ax + I[4] * Ay + I[5] * Az + (Wz * Iwx - Wx * Iwz) + m * (cz * Lx - cx * Lz);
+      nz[j][l] = I[6] * Ax + I[7] * Ay + I[8] * Az + (Wx * Iwy - Wy * Iwx) + m * (cx * Ly - cy * Lx);
+      wx[l] = Wx; wy[l] = Wy; wz[l] = Wz;
+      alx[l] = Ax; aly[l] = Ay; alz[l] = Az;
+      ax[l] = Lx; ay[l] = Ly; az[l] = Lz;
+    }
+  }
+  // backward: F_j += X_{j+1} F_{j+1}, N_j += X_{j+1} N_{j+1} + p_{j+1} x (X_{j+1} F_{j+1})
+  for (int j = nq - 1; j >= 0; --j) {
+    const double arm = ch.J[j].armature;
+    TW_SIMD for (int l = 0; l < kBlock; ++l) tau[j][l] = nz[j][l] + arm * qdd[j][l];
+    if (j == 0) break;
+    const Joint& Jj = ch.J[j];
+    const double* R = Jj.R;
+    const double px = Jj.p[0], py = Jj.p[1], pz = Jj.p[2];
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      const double c = cs[j][l], s = sn[j][l];
+      const double ufx = c * fx[j][l] - s * fy[j][l], ufy = s * fx[j][l] + c * fy[j][l], ufz = fz[j][l];
+      const double unx = c * nx[j][l] - s * ny[j][l], uny = s * nx[j][l] + c * ny[j][l], unz = nz[j][l];
+      const double Fx = R[0] * ufx + R[1] * ufy + R[2] * ufz;
+      const double Fy = R[3] * ufx + R[4] * ufy + R[5] * ufz;
+      const double Fz = R[6] * ufx + R[7] * ufy + R[8] * ufz;
+      const double Nx = R[0] * unx + R[1] * uny + R[2] * unz;
+      const double Ny = R[3] * unx + R[4] * uny + R[5] * unz;
+      const double Nz = R[6] * unx + R[7] * uny + R[8] * unz;
+      fx[j - 1][l] += Fx;
+      fy[j - 1][l] += Fy;
+      fz[j - 1][l] += Fz;
+      nx[j - 1][l] += Nx + (py * Fz - pz * Fy);
+      ny[j - 1][l] += Ny + (pz * Fx - px * Fz);
+      nz[j - 1][l] += Nz + (px * Fy - py * Fx);
+    }
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Counter-based random numbers (the SplitMix64 sequence, indexed): value = f(key, index), no hidden state, so
+// draws are reproducible from (seed, step) and independent of how the work is split into blocks.
+inline uint64_t mix64(uint64_t z) {
+  z += 0x9E3779B97F4A7C15ull;
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+  return z ^ (z >> 31);
+}
+inline double uniform_open(uint64_t key, uint64_t index) {  // in (0, 1)
+  return (static_cast<double>(mix64(key + index * 0x9E3779B97F4A7C15ull) >> 11) + 0.5) * 0x1.0p-53;
+}
+inline uint64_t step_key(uint64_t seed, uint64_t step) { return mix64(seed ^ mix64(step + 0x51ED27ull)); }
+constexpr uint64_t kRedrawStream = 0xA5A5A5A5DEADBEEFull;
+constexpr uint64_t kResampleStream = 0x0123456789ABCDEFull;
+constexpr double kTwoPi = 6.283185307179586476925286766559;
+
+// Standard normal truncated to [-3, 3]: Box-Muller (both outputs) on counter-based uniforms; a draw outside
+// (0.27 %) is redrawn from a separate stream until it falls inside.
+// Two uniforms in (0, 1) with 32-bit resolution from one hash (enough for particle noise).
+inline void uniform_pair(uint64_t key, uint64_t index, double& u1, double& u2) {
+  const uint64_t bits = mix64(key + index * 0x9E3779B97F4A7C15ull);
+  u1 = (static_cast<double>(bits >> 32) + 0.5) * 0x1.0p-32;
+  u2 = (static_cast<double>(bits & 0xFFFFFFFFull) + 0.5) * 0x1.0p-32;
+}
+
+void truncated_normal(uint64_t key, int64_t count, double* out) {
+  const int64_t pairs = (count + 1) / 2;
+  const int64_t full = count / 2;
+  TW_SIMD for (int64_t k = 0; k < full; ++k) {
+    double u1, u2, s, c;
+    uniform_pair(key, static_cast<uint64_t>(k), u1, u2);
+    const double radius = std::sqrt(-2.0 * log_lane(u1));
+    sincos_lane(kTwoPi * u2, s, c);
+    out[2 * k] = radius * c;
+    out[2 * k + 1] = radius * s;
+  }
+  if (pairs > full) {
+    double u1, u2;
+    uniform_pair(key, static_cast<uint64_t>(full), u1, u2);
+    out[count - 1] = std::sqrt(-2.0 * log_lane(u1)) * std::cos(kTwoPi * u2);
+  }
+  const uint64_t redraw_key = key ^ kRedrawStream;
+  constexpr int64_t kScan = 64;  // find the few draws outside +-3 by a vectorized max per chunk
+  for (int64_t start = 0; start < count; start += kScan) {
+    const int64_t stop = std::min(count, start + kScan);
+    double largest = 0.0;
+    TW_SIMD for (int64_t i = start; i < stop; ++i) largest = std::max(largest, std::fabs(out[i]));
+    if (largest <= 3.0) continue;
+    for (int64_t i = start; i < stop; ++i) {
+      uint64_t attempt = 0;
+      while (std::fabs(out[i]) > 3.0) {
+        double u1, u2;
+        uniform_pair(redraw_key, (static_cast<uint64_t>(i) << 20) + attempt++, u1, u2);
+        out[i] = std::sqrt(-2.0 * log_lane(u1)) * std::cos(kTwoPi * u2);
+      }
+    }
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+Chain make_chain(In3 R, In2 p, In1 mass, In2 com, In3 inertia, In1 armature, In1 gravity) {
+  const int nq = static_cast<int>(mass.shape(0));
+  if (nq < 1 || nq > kMaxJoints) throw std::invalid_argument("chain must have 1..16 joints");
+  Chain ch;
+  ch.nq = nq;
+  for (int k = 0; k < 3; ++k) ch.g[k] = gravity(k);
+  ch.subtree_mass[nq] = 0.0;
+  for (int j = nq - 1; j >= 0; --j) ch.subtree_mass[j] = ch.subtree_mass[j + 1] + mass(j);
+  for (int j = 0; j < nq; ++j) {
+    Joint& Jj = ch.J[j];
+    for (int a = 0; a < 3; ++a)
+      for (int b = 0; b < 3; ++b) {
+        Jj.R[3 * a + b] = R(j, a, b);
+        Jj.I[3 * a + b] = inertia(j, a, b);
+      }
+    Jj.m = mass(j);
+    Jj.armature = armature(j);
+    for (int k = 0; k < 3; ++k) {
+      Jj.p[k] = p(j, k);
+      Jj.c[k] = com(j, k);
+      Jj.mc[k] = Jj.m * Jj.c[k];
+    }
+  }
+  for (int j = 0; j < nq; ++j)
+    for (int k = 0; k < 3; ++k)
+      ch.J[j].h_const[k] = ch.J[j].mc[k] + (j + 1 < nq ? ch.subtree_mass[j + 1] * ch.J[j + 1].p[k] : 0.0);
+  return ch;
+}
+
+class ChainKernels {
+ public:
+  ChainKernels(In3 R, In2 p, In1 mass, In2 com, In3 inertia, In1 armature, In1 gravity)
+      : ch_(make_chain(R, p, mass, com, inertia, armature, gravity)) {}
+
+  int nq() const { return ch_.nq; }
+
+  void gravity(In2 q, Out2 out) const {
+    const int n = static_cast<int>(q.shape(0));
+    const double* qp = q.data();
+    double* op = out.data();
+    nb::gil_scoped_release release;
+    alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock],
+        tb[kMaxJoints][kBlock];
+    for (int row = 0; row < n; row += kBlock) {
+      gather(qp, n, row, ch_.nq, qb);
+      sincos_block(ch_.nq, qb, cs, sn);
+      gravity_block(ch_, cs, sn, tb);
+      scatter(tb, n, row, ch_.nq, op);
+    }
+  }
+
+  void inverse_dynamics(In2 q, In2 qd, In2 qdd, Out2 out) const {
+    const int n = static_cast<int>(q.shape(0));
+    const double *qp = q.data(), *vp = qd.data(), *ap = qdd.data();
+    double* op = out.data();
+    nb::gil_scoped_release release;
+    alignas(64) double qb[kMaxJoints][kBlock], vb[kMaxJoints][kBlock], ab[kMaxJoints][kBlock],
+        cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock], tb[kMaxJoints][kBlock];
+    for (int row = 0; row < n; row += kBlock) {
+      gather(qp, n, row, ch_.nq, qb);
+      gather(vp, n, row, ch_.nq, vb);
+      gather(ap, n, row, ch_.nq, ab);
+      sincos_block(ch_.nq, qb, cs, sn);
+      rnea_block(ch_, cs, sn, vb, ab, tb);
+      scatter(tb, n, row, ch_.nq, op);
+    }
+  }
+
+  // One update of the seed's particle filter (DESIGN section 3), all in one pass:
+  //   x_n = q_ref + sigma_q * e_n, e_n ~ N(0, I) truncated at +-3      (prior particles, (N, nq))
+  //   log p_n = sum_i log N(tau_i - g_i(x_n); 0, sigma_tau^2)           (log likelihood, (N,))
+  //   log eta = logsumexp(log p) - log N                                 (returned)
+  //   systematic resampling of x by p into particles_out                 ((N, nq))
+  double seed_pf_step(In1 q_ref, In1 tau, double sigma_q, double sigma_tau, uint64_t seed, uint64_t step,
+                      Out2 particles_out, Out1 loglik_out, Out2 prior_out) const {
+    const int nq = ch_.nq;
+    const int n = static_cast<int>(particles_out.shape(0));
+    double* prior = prior_out.data();
+    double* ll = loglik_out.data();
+    double* post = particles_out.data();
+    double qr[kMaxJoints], tr[kMaxJoints];
+    for (int j = 0; j < nq; ++j) {
+      qr[j] = q_ref(j);
+      tr[j] = tau(j);
+    }
+    nb::gil_scoped_release release;
+    const uint64_t key = step_key(seed, step);
+    truncated_normal(key, static_cast<int64_t>(n) * nq, prior);
+    const double inv_var = 1.0 / (sigma_tau * sigma_tau);
+    const double log_norm = -nq * (std::log(sigma_tau) + 0.5 * std::log(kTwoPi));
+    alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock],
+        tb[kMaxJoints][kBlock], llb[kBlock];
+    for (int row = 0; row < n; row += kBlock) {
+      const int valid = std::min(kBlock, n - row);
+      for (int l = 0; l < valid; ++l)
+        for (int j = 0; j < nq; ++j) {
+          double& x = prior[(row + l) * nq + j];
+          x = qr[j] + sigma_q * x;
+          qb[j][l] = x;
+        }
+      for (int l = valid; l < kBlock; ++l)
+        for (int j = 0; j < nq; ++j) qb[j][l] = qr[j];
+      sincos_block(nq, qb, cs, sn);
+      gravity_block(ch_, cs, sn, tb);
+      TW_SIMD for (int l = 0; l < kBlock; ++l) llb[l] = 0.0;
+      for (int j = 0; j < nq; ++j) {
+        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+          const double r = tr[j] - tb[j][l];
+          llb[l] += r * r;
+        }
+      }
+      for (int l = 0; l < valid; ++l) ll[row + l] = log_norm - 0.5 * inv_var * llb[l];
+    }
+    double mx = ll[0];
+    for (int i = 1; i < n; ++i) mx = std::max(mx, ll[i]);
+    std::vector<double> cdf(n);
+    TW_SIMD for (int i = 0; i < n; ++i) cdf[i] = std::exp(ll[i] - mx);
+    double acc = 0.0;
+    for (int i = 0; i < n; ++i) {
+      acc += cdf[i];
+      cdf[i] = acc;
+    }
+    const double log_eta = mx + std::log(acc) - std::log(static_cast<double>(n));
+    // systematic resampling: u_k = (u0 + k) / N against the normalized cumulative weights
+    const double u0 = uniform_open(key ^ kResampleStream, 0);
+    const double scale = acc / n;
+    int src = 0;
+    for (int k = 0; k < n; ++k) {
+      const double u = (u0 + k) * scale;
+      while (src < n - 1 && cdf[src] < u) ++src;
+      std::memcpy(post + static_cast<int64_t>(k) * nq, prior + static_cast<int64_t>(src) * nq,
+                  sizeof(double) * nq);
+    }
+    return log_eta;
+  }
+
+ private:
+  Chain ch_;
+};
+
+void draw_truncated_normal(uint64_t seed, uint64_t step, Out1 out) {
+  truncated_normal(step_key(seed, step), static_cast<int64_t>(out.shape(0)), out.data());
+}
+
+double resampling_offset(uint64_t seed, uint64_t step) {
+  return uniform_open(step_key(seed, step) ^ kResampleStream, 0);
+}
+
+}  // namespace
+
+NB_MODULE(_kernels, m) {
+  m.doc() = "Compiled batched dynamics kernels (use torquewatch.kernels, which validates inputs).";
+  nb::class_<ChainKernels>(m, "ChainKernels")
+      .def(nb::init<In3, In2, In1, In2, In3, In1, In1>(), nb::arg("placement_rotation"),
+           nb::arg("placement_translation"), nb::arg("mass"), nb::arg("com"), nb::arg("inertia_origin"),
+           nb::arg("armature"), nb::arg("gravity"))
+      .def_prop_ro("nq", &ChainKernels::nq)
+      .def("gravity", &ChainKernels::gravity, nb::arg("q"), nb::arg("out"))
+      .def("inverse_dynamics", &ChainKernels::inverse_dynamics, nb::arg("q"), nb::arg("qd"), nb::arg("qdd"),
+           nb::arg("out"))
+      .def("seed_pf_step", &ChainKernels::seed_pf_step, nb::arg("q_ref"), nb::arg("tau"), nb::arg("sigma_q"),
+           nb::arg("sigma_tau"), nb::arg("seed"), nb::arg("step"), nb::arg("particles_out"),
+           nb::arg("loglik_out"), nb::arg("prior_out"));
+  m.def("draw_truncated_normal", &draw_truncated_normal, nb::arg("seed"), nb::arg("step"), nb::arg("out"));
+  m.def("resampling_offset", &resampling_offset, nb::arg("seed"), nb::arg("step"));
+  m.attr("BLOCK") = kBlock;
+  m.attr("MAX_JOINTS") = kMaxJoints;
+}

@@ -1,0 +1,88 @@
+"""Pure batched dynamics kernels over ``(N, nq)`` arrays (compiled, SIMD over configurations).
+
+The compiled code (``torquewatch._kernels``) trusts its inputs; the functions here check shapes and
+finiteness first and return new arrays (or fill ``out``). An ``(nq,)`` input returns ``(nq,)``.
+Use them through :class:`torquewatch.Robot` unless you hold a ``ChainKernels`` yourself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _kernels
+from .samples import InputError, as_joint_array
+
+__all__ = ["ChainKernels", "gravity", "inverse_dynamics", "draw_truncated_normal", "resampling_offset"]
+
+ChainKernels = _kernels.ChainKernels
+MAX_JOINTS: int = _kernels.MAX_JOINTS
+
+
+def _out(out: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    if out is None:
+        return np.empty(shape)
+    if out.shape != shape or out.dtype != np.float64 or not out.flags.c_contiguous:
+        raise InputError(f"out: expected a C-contiguous float64 array of shape {shape}")
+    return out
+
+
+def gravity(chain: ChainKernels, q: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
+    """Generalized gravity torque g(q).
+
+    Parameters
+    ----------
+    chain : ChainKernels
+        Compiled constants of the robot.
+    q : (nq,) or (N, nq) array
+        Joint angles (rad).
+    out : array shaped like ``q``, optional
+        Written in place and returned.
+
+    Returns
+    -------
+    (nq,) or (N, nq) array
+        Joint torques (N·m) that hold the arm still against gravity.
+    """
+    q = as_joint_array(q, "q", chain.nq)
+    result = _out(out, q.shape)
+    chain.gravity(np.atleast_2d(q), result.reshape(-1, chain.nq))
+    return result
+
+
+def inverse_dynamics(chain: ChainKernels, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, *,
+                     out: np.ndarray | None = None) -> np.ndarray:
+    """Inverse dynamics by RNEA: τ = M(q) q̈ + C(q, q̇) q̇ + g(q) (+ armature · q̈).
+
+    Parameters
+    ----------
+    q, qd, qdd : (nq,) or (N, nq) arrays, all the same shape
+        Joint angles (rad), velocities (rad/s) and accelerations (rad/s²).
+
+    Returns
+    -------
+    (nq,) or (N, nq) array
+        Joint torques (N·m). Joint damping and friction are not included (as in Pinocchio's rnea);
+        see :meth:`torquewatch.Robot.joint_friction`.
+    """
+    q = as_joint_array(q, "q", chain.nq)
+    qd = as_joint_array(qd, "qd", chain.nq)
+    qdd = as_joint_array(qdd, "qdd", chain.nq)
+    for name, arr in (("qd", qd), ("qdd", qdd)):
+        if arr.shape != q.shape:
+            raise InputError(f"{name}: expected the shape of q {q.shape}, got {arr.shape}")
+    result = _out(out, q.shape)
+    chain.inverse_dynamics(np.atleast_2d(q), np.atleast_2d(qd), np.atleast_2d(qdd),
+                           result.reshape(-1, chain.nq))
+    return result
+
+
+def draw_truncated_normal(seed: int, step: int, count: int) -> np.ndarray:
+    """The standard normal draws truncated at ±3 that ``seed_pf_step`` uses for (seed, step): (count,)."""
+    out = np.empty(count)
+    _kernels.draw_truncated_normal(seed, step, out)
+    return out
+
+
+def resampling_offset(seed: int, step: int) -> float:
+    """The systematic-resampling offset u0 in (0, 1) that ``seed_pf_step`` uses for (seed, step)."""
+    return float(_kernels.resampling_offset(seed, step))

@@ -1,0 +1,391 @@
+"""Robot models: URDF -> immutable :class:`Robot` (Pinocchio model + compiled batched kernels).
+
+A :class:`Robot` is built once by :func:`load_robot` and never changes. It holds a Pinocchio
+``Model`` of the serial chain (every joint not on the base -> tip path is locked), the joint and link
+names, limits, and the compiled constants used by the batched kernels. Per-call scratch (Pinocchio
+``Data``) lives in a thread-local cache, so a Robot can be shared freely.
+"""
+
+from __future__ import annotations
+
+import os
+import sysconfig
+import threading
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from . import kernels
+from .samples import InputError, as_joint_array, as_joint_vector
+
+__all__ = ["Robot", "load_robot", "known_robots"]
+
+_REVOLUTE = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
+
+
+@dataclass(frozen=True)
+class _KnownRobot:
+    source: str  # "embedded" or "example-robot-data"
+    path: str    # relative to the package data folder or to example-robot-data's robots/ folder
+    base: str | None
+    tip: str
+    description: str
+
+
+_KNOWN: dict[str, _KnownRobot] = {
+    "baxter_left": _KnownRobot("embedded", "baxter_left_arm.urdf", None, "left_hand",
+                               "Rethink Baxter, left arm (7 joints), no gripper"),
+    "panda": _KnownRobot("example-robot-data", "panda_description/urdf/panda.urdf", "panda_link0",
+                         "panda_hand", "Franka Emika Panda (7 joints), fingers locked"),
+    "ur3": _KnownRobot("example-robot-data", "ur_description/urdf/ur3_robot.urdf", "base_link", "tool0",
+                       "Universal Robots UR3 (6 joints)"),
+    "ur5": _KnownRobot("example-robot-data", "ur_description/urdf/ur5_robot.urdf", "base_link", "tool0",
+                       "Universal Robots UR5 (6 joints)"),
+    "ur10": _KnownRobot("example-robot-data", "ur_description/urdf/ur10_robot.urdf", "base_link", "tool0",
+                        "Universal Robots UR10 (6 joints)"),
+}
+
+
+def known_robots() -> dict[str, str]:
+    """Names accepted by :func:`load_robot`, with a one-line description each."""
+    return {name: entry.description for name, entry in _KNOWN.items()}
+
+
+def _example_robot_data_dir() -> Path:
+    candidates = [Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "share" / "example-robot-data"]
+    candidates += [Path(p) / "share" / "example-robot-data" for p in os.environ.get("CMAKE_PREFIX_PATH", "").split(":") if p]
+    for candidate in candidates:
+        if (candidate / "robots").is_dir():
+            return candidate / "robots"
+    raise InputError("robot: example-robot-data is not installed (pip install example-robot-data==6.0.0)")
+
+
+def _resolve(name_or_path: str | os.PathLike) -> tuple[Path, str | None, str | None, str]:
+    text = os.fspath(name_or_path)
+    if text in _KNOWN:
+        entry = _KNOWN[text]
+        if entry.source == "embedded":
+            path = Path(str(resources.files("torquewatch") / "data" / entry.path))
+        else:
+            path = _example_robot_data_dir() / entry.path
+        return path, entry.base, entry.tip, text
+    path = Path(text)
+    if path.suffix.lower() != ".urdf" and not path.exists():
+        raise InputError(f"robot: unknown robot name {text!r}; known names: {', '.join(_KNOWN)}, "
+                         "or a path to a URDF file")
+    return path, None, None, path.stem
+
+
+def load_robot(name_or_path: str | os.PathLike = "baxter_left", *, base: str | None = None,
+               tip: str | None = None) -> "Robot":
+    """Load a robot arm as an immutable :class:`Robot`.
+
+    Parameters
+    ----------
+    name_or_path : str or path
+        A known name (``baxter_left`` — the embedded default — ``panda``, ``ur3``, ``ur5``,
+        ``ur10``; see :func:`known_robots`) or the path of a URDF file.
+    base, tip : str, optional
+        Links bounding the serial chain. Joints outside the base -> tip path are locked at their
+        neutral position (their links become part of the rigid bodies they hang from). Default: the
+        URDF's root link, and the single leaf of the moving joints' chain.
+
+    Raises
+    ------
+    InputError
+        Unknown name, unreadable or invalid URDF (the message names the file), unknown link names,
+        a branching tree without ``tip``, or a joint type other than revolute on the chain.
+    """
+    path, default_base, default_tip, name = _resolve(name_or_path)
+    if not path.is_file():
+        raise InputError(f"urdf: no such file {str(path)!r}")
+    try:
+        path.read_bytes()
+    except OSError as err:
+        raise InputError(f"urdf: cannot read {str(path)!r}: {err.strerror}") from err
+    try:
+        full = pin.buildModelFromUrdf(str(path))
+    except (RuntimeError, ValueError) as err:
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise InputError(f"urdf: {str(path)!r} is not a valid URDF: {first_line}") from err
+    return Robot._from_full_model(full, name=name, urdf_path=path, base=base or default_base,
+                                  tip=tip or default_tip)
+
+
+def _link_parent_joint(model: pin.Model, link: str, field: str) -> int:
+    if not model.existFrame(link, pin.FrameType.BODY):
+        links = [f.name for f in model.frames if f.type == pin.FrameType.BODY]
+        raise InputError(f"{field}: no link {link!r} in the URDF (links: {', '.join(links)})")
+    return model.frames[model.getFrameId(link, pin.FrameType.BODY)].parentJoint
+
+
+def _chain_joints(model: pin.Model, base: str | None, tip: str | None) -> list[int]:
+    """Joint ids (of ``model``) on the path from ``base`` to ``tip``, root first."""
+    if tip is None:
+        moving = list(range(1, model.njoints))
+        children = {j: [k for k in moving if model.parents[k] == j] for j in range(model.njoints)}
+        leaves = [j for j in moving if not children[j]]
+        if len(leaves) != 1:
+            names = [model.names[j] for j in leaves]
+            raise InputError(f"tip: the URDF's joints branch (leaf joints: {', '.join(names)}); "
+                             "pass tip=<link> to choose the chain")
+        end = leaves[0]
+    else:
+        end = _link_parent_joint(model, tip, "tip")
+    path = []
+    j = end
+    while j != 0:
+        path.append(j)
+        j = model.parents[j]
+    path.reverse()
+    if base is not None:
+        base_joint = _link_parent_joint(model, base, "base")
+        if base_joint != 0 and base_joint not in path:
+            raise InputError(f"base: link {base!r} is not on the path to the tip")
+        if base_joint != 0:
+            path = path[path.index(base_joint) + 1:]
+    if not path:
+        raise InputError("tip: the chain from base to tip has no moving joint")
+    return path
+
+
+def _revolute_axis(joint: pin.JointModel, name: str) -> np.ndarray:
+    short = joint.shortname()
+    if short in _REVOLUTE:
+        return np.array(_REVOLUTE[short])
+    if short == "JointModelRevoluteUnaligned":
+        return np.array(joint.extract().axis, dtype=float)
+    raise InputError(f"urdf: joint {name!r} is {short.removeprefix('JointModel')}; torquewatch supports "
+                     "revolute joints on the chain (lock others with base=/tip=)")
+
+
+def _rotation_z_to(axis: np.ndarray) -> np.ndarray:
+    """A rotation A with A @ e_z = axis."""
+    return pin.Quaternion.FromTwoVectors(np.array([0.0, 0.0, 1.0]), axis).matrix()
+
+
+class Robot:
+    """An immutable serial-chain robot arm model.
+
+    Attributes (read-only)
+    ----------------------
+    name : str
+    joint_names : tuple[str, ...]
+        Moving joints in kinematic order; every array argument uses this order.
+    link_names : tuple[str, ...]
+        The link each joint moves (its child link).
+    nq : int
+    position_lower, position_upper : (nq,) arrays (rad)
+    velocity_limit : (nq,) array (rad/s)
+    effort_limit : (nq,) array (N·m)
+    damping : (nq,) array, viscous joint damping from the URDF (N·m·s/rad)
+    friction : (nq,) array, Coulomb joint friction from the URDF (N·m)
+    link_masses : (nq,) array, mass moved by each joint's link, fixed children merged (kg)
+    gravity_vector : (3,) array, gravity in the base frame (m/s²)
+    """
+
+    def __init__(self, model: pin.Model, *, name: str, urdf_path: Path | None, base: str | None,
+                 tip: str | None, link_names: Sequence[str]) -> None:
+        self._model = model
+        self.name = name
+        self.urdf_path = urdf_path
+        self.base_link = base
+        self.tip_link = tip
+        self.nq = int(model.nq)
+        self.joint_names = tuple(model.names[j] for j in range(1, model.njoints))
+        self.link_names = tuple(link_names)
+        self.position_lower = np.array(model.lowerPositionLimit, dtype=float)
+        self.position_upper = np.array(model.upperPositionLimit, dtype=float)
+        self.velocity_limit = np.array(model.velocityLimit, dtype=float)
+        self.effort_limit = np.array(model.effortLimit, dtype=float)
+        self.damping = np.array(model.damping, dtype=float)
+        self.friction = np.array(model.friction, dtype=float)
+        self.armature = np.array(model.armature, dtype=float)
+        self.link_masses = np.array([model.inertias[j].mass for j in range(1, model.njoints)])
+        self.gravity_vector = np.array(model.gravity.linear, dtype=float)
+        for arr in (self.position_lower, self.position_upper, self.velocity_limit, self.effort_limit,
+                    self.damping, self.friction, self.armature, self.link_masses, self.gravity_vector):
+            arr.setflags(write=False)
+        self._link_frame = {ln: model.getFrameId(ln, pin.FrameType.BODY) for ln in self.link_names}
+        self._link_joint = {ln: j + 1 for j, ln in enumerate(self.link_names)}
+        self.kernels = self._build_kernels(model)
+        self._local = threading.local()
+
+    # -- construction ---------------------------------------------------------------------------
+    @classmethod
+    def _from_full_model(cls, full: pin.Model, *, name: str, urdf_path: Path | None, base: str | None,
+                         tip: str | None) -> "Robot":
+        chain = _chain_joints(full, base, tip)
+        for j in chain:
+            if full.joints[j].nq != 1 or full.joints[j].nv != 1:
+                raise InputError(f"urdf: joint {full.names[j]!r} is {full.joints[j].shortname()}; "
+                                 "torquewatch supports revolute joints on the chain")
+            _revolute_axis(full.joints[j], full.names[j])
+        locked = [j for j in range(1, full.njoints) if j not in chain]
+        model = pin.buildReducedModel(full, locked, pin.neutral(full)) if locked else full.copy()
+        link_names = []
+        for j in range(1, model.njoints):
+            bodies = [f for f in model.frames if f.type == pin.FrameType.BODY and f.parentJoint == j]
+            link_names.append(bodies[0].name)
+        return cls(model, name=name, urdf_path=urdf_path, base=base, tip=tip, link_names=link_names)
+
+    @staticmethod
+    def _build_kernels(model: pin.Model) -> kernels.ChainKernels:
+        nq = model.nq
+        if nq > kernels.MAX_JOINTS:
+            raise InputError(f"urdf: chain has {nq} joints; the kernels support at most {kernels.MAX_JOINTS}")
+        rot = np.empty((nq, 3, 3))
+        trans = np.empty((nq, 3))
+        mass = np.empty(nq)
+        com = np.empty((nq, 3))
+        inertia = np.empty((nq, 3, 3))
+        fold_prev = np.eye(3)
+        for j in range(1, model.njoints):
+            if model.parents[j] != j - 1:
+                raise InputError("urdf: the joints do not form a serial chain")
+            fold = _rotation_z_to(_revolute_axis(model.joints[j], model.names[j]))
+            placement = model.jointPlacements[j]
+            # frame'_j = frame_j A_j turns about its own z: placement' = A_{j-1}^T P_j A_j
+            rot[j - 1] = fold_prev.T @ placement.rotation @ fold
+            trans[j - 1] = fold_prev.T @ placement.translation
+            body = model.inertias[j]
+            c = fold.T @ body.lever
+            i_com = fold.T @ body.inertia @ fold
+            mass[j - 1] = body.mass
+            com[j - 1] = c
+            inertia[j - 1] = i_com + body.mass * (c @ c * np.eye(3) - np.outer(c, c))
+            fold_prev = fold
+        return kernels.ChainKernels(rot, trans, mass, com, inertia, np.ascontiguousarray(model.armature, float),
+                                    np.ascontiguousarray(model.gravity.linear, float))
+
+    def with_dynamic_parameters(self, parameters: np.ndarray, *, damping: np.ndarray | None = None,
+                                friction: np.ndarray | None = None, name: str | None = None) -> "Robot":
+        """A new Robot with the same kinematics and other inertial parameters.
+
+        Parameters
+        ----------
+        parameters : (nq, 10) array
+            Per link, Pinocchio's dynamic parameters ``[m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy,
+            I_xz, I_yz, I_zz]`` (kg, kg·m, kg·m²; inertia about the joint origin, joint frame).
+        damping, friction : (nq,) arrays, optional
+            Viscous (N·m·s/rad) and Coulomb (N·m) joint friction; default: this robot's.
+        """
+        parameters = np.asarray(parameters, dtype=float)
+        if parameters.shape != (self.nq, 10) or not np.all(np.isfinite(parameters)):
+            raise InputError(f"parameters: expected finite values of shape ({self.nq}, 10)")
+        if np.any(parameters[:, 0] <= 0):
+            raise InputError("parameters: every link mass must be positive")
+        model = self._model.copy()
+        for j in range(self.nq):
+            model.inertias[j + 1] = pin.Inertia.FromDynamicParameters(parameters[j])
+        if damping is not None:
+            model.damping = as_joint_vector(damping, "damping", self.nq)
+        if friction is not None:
+            model.friction = as_joint_vector(friction, "friction", self.nq)
+        return Robot(model, name=name or self.name, urdf_path=self.urdf_path, base=self.base_link,
+                     tip=self.tip_link, link_names=self.link_names)
+
+    def dynamic_parameters(self) -> np.ndarray:
+        """Per-link dynamic parameters, shape (nq, 10); see :meth:`with_dynamic_parameters`."""
+        return np.array([self._model.inertias[j].toDynamicParameters() for j in range(1, self.nq + 1)])
+
+    # -- read-only views ------------------------------------------------------------------------
+    @property
+    def pin_model(self) -> pin.Model:
+        """A copy of the Pinocchio model of the chain (the Robot's own stays untouched)."""
+        return self._model.copy()
+
+    @property
+    def _data(self) -> pin.Data:
+        data = getattr(self._local, "data", None)
+        if data is None:
+            data = self._local.data = self._model.createData()
+        return data
+
+    def __repr__(self) -> str:
+        return f"Robot({self.name!r}, nq={self.nq}, joints={list(self.joint_names)})"
+
+    def link_index(self, link: str) -> int:
+        """Index (0-based joint index) of ``link`` in :attr:`link_names`."""
+        try:
+            return self.link_names.index(link)
+        except ValueError:
+            raise InputError(f"link: {link!r} is not one of {', '.join(self.link_names)}") from None
+
+    # -- batched dynamics ------------------------------------------------------------------------
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """Gravity torque g(q): q (nq,) or (N, nq) rad -> N·m, same shape."""
+        return kernels.gravity(self.kernels, q)
+
+    def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        """RNEA τ = M(q) q̈ + C(q, q̇) q̇ + g(q): arrays (nq,) or (N, nq) in rad, rad/s, rad/s² -> N·m.
+
+        Joint friction is separate: add :meth:`joint_friction` for the torque a motor must give.
+        """
+        return kernels.inverse_dynamics(self.kernels, q, qd, qdd)
+
+    def joint_friction(self, qd: np.ndarray) -> np.ndarray:
+        """Friction torque the joints resist with: damping · q̇ + friction · sign(q̇) (N·m), same shape as qd."""
+        qd = as_joint_array(qd, "qd", self.nq)
+        return self.damping * qd + self.friction * np.sign(qd)
+
+    # -- per-configuration quantities (Pinocchio) ---------------------------------------------------
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """Joint-space inertia matrix M(q), (nq, nq) kg·m², for q (nq,) rad (armature included)."""
+        q = as_joint_vector(q, "q", self.nq)
+        m = pin.crba(self._model, self._data, q)
+        return np.triu(m) + np.triu(m, 1).T
+
+    def coriolis_matrix(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """Coriolis matrix C(q, q̇), (nq, nq), with Ṁ − 2C skew-symmetric (Pinocchio's)."""
+        q = as_joint_vector(q, "q", self.nq)
+        qd = as_joint_vector(qd, "qd", self.nq)
+        return np.array(pin.computeCoriolisMatrix(self._model, self._data, q, qd))
+
+    def link_pose(self, q: np.ndarray, link: str) -> tuple[np.ndarray, np.ndarray]:
+        """World rotation (3, 3) and position (3,) m of ``link``'s frame at q (nq,) rad."""
+        q = as_joint_vector(q, "q", self.nq)
+        frame = self._link_frame[self.link_names[self.link_index(link)]]
+        pin.framesForwardKinematics(self._model, self._data, q)
+        placement = self._data.oMf[frame]
+        return np.array(placement.rotation), np.array(placement.translation)
+
+    def joint_origins(self, q: np.ndarray) -> np.ndarray:
+        """World positions of every joint origin, (nq, 3) m, at q (nq,) rad."""
+        q = as_joint_vector(q, "q", self.nq)
+        pin.forwardKinematics(self._model, self._data, q)
+        return np.array([self._data.oMi[j].translation for j in range(1, self.nq + 1)])
+
+    def point_jacobian(self, q: np.ndarray, link: str, point: np.ndarray) -> np.ndarray:
+        """Linear Jacobian (3, nq) of a point on ``link``, world frame.
+
+        Parameters
+        ----------
+        q : (nq,) array, rad
+        link : str, one of :attr:`link_names`
+        point : (3,) array, the point in the link's frame (m)
+
+        With a world-frame force F (N) at that point, the joint torque it causes is ``J.T @ F``.
+        """
+        q = as_joint_vector(q, "q", self.nq)
+        point = np.asarray(point, dtype=float)
+        if point.shape != (3,) or not np.all(np.isfinite(point)):
+            raise InputError(f"point: expected 3 finite coordinates (m), got shape {point.shape}")
+        frame = self._link_frame[self.link_names[self.link_index(link)]]
+        data = self._data
+        pin.computeJointJacobians(self._model, data, q)
+        pin.updateFramePlacements(self._model, data)
+        jac = pin.getFrameJacobian(self._model, data, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        offset = data.oMf[frame].rotation @ point
+        # v_point = v_frame + ω × r  =>  J_point = J_v − [r]× J_ω
+        return jac[:3] - np.cross(offset[:, None], jac[3:], axis=0)
+
+    def random_configuration(self, n: int, rng: np.random.Generator, *, margin: float = 0.05) -> np.ndarray:
+        """``n`` joint configurations (n, nq) rad drawn uniformly inside the limits (less ``margin``)."""
+        lower = np.where(np.isfinite(self.position_lower), self.position_lower + margin, -np.pi)
+        upper = np.where(np.isfinite(self.position_upper), self.position_upper - margin, np.pi)
+        return rng.uniform(lower, upper, size=(n, self.nq))
