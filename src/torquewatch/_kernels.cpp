@@ -50,10 +50,28 @@ using Out1 = nb::ndarray<double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
 
 // ---------------------------------------------------------------------------------------------
 // Block helpers: gather (N, nq) rows into [nq][kBlock] lanes, padding the tail with zeros.
-inline void gather(const double* src, int n_rows, int row0, int nq, double (*dst)[kBlock]) {
+// Returns false when a value is NaN or inf (tested on the exponent bits, which fast-math keeps).
+inline bool gather(const double* src, int n_rows, int row0, int nq, double (*dst)[kBlock]) {
   const int valid = std::min(kBlock, n_rows - row0);
-  for (int j = 0; j < nq; ++j)
-    for (int l = 0; l < kBlock; ++l) dst[j][l] = l < valid ? src[(row0 + l) * nq + j] : 0.0;
+  uint64_t exponent_all_ones = 0;
+  constexpr uint64_t kExp = 0x7FF0000000000000ull;
+  if (valid == kBlock) {
+    const double* base = src + static_cast<int64_t>(row0) * nq;
+    for (int l = 0; l < kBlock; ++l)
+      for (int j = 0; j < nq; ++j) {
+        const double v = base[l * nq + j];
+        exponent_all_ones |= static_cast<uint64_t>((__builtin_bit_cast(uint64_t, v) & kExp) == kExp);
+        dst[j][l] = v;
+      }
+  } else {
+    for (int j = 0; j < nq; ++j)
+      for (int l = 0; l < kBlock; ++l) {
+        const double v = l < valid ? src[(row0 + l) * nq + j] : 0.0;
+        exponent_all_ones |= static_cast<uint64_t>((__builtin_bit_cast(uint64_t, v) & kExp) == kExp);
+        dst[j][l] = v;
+      }
+  }
+  return exponent_all_ones == 0;
 }
 
 inline void scatter(const double (*src)[kBlock], int n_rows, int row0, int nq, double* dst) {
@@ -77,12 +95,15 @@ inline void sincos_lane(double x, double& s_out, double& c_out) {
   const double cr = 1.0 - 0.5 * z + z * z * (4.16666666666666019037e-02 + z * (-1.38888888888741095749e-03 +
                     z * (2.48015872894767294178e-05 + z * (-2.75573143513906633035e-07 +
                     z * (2.08757232129817482790e-09 + z * -1.13596475577881948265e-11)))));
-  const double quadrant = n - 4.0 * std::floor(n * 0.25);  // 0, 1, 2, 3
-  const bool swap = quadrant == 1.0 || quadrant == 3.0;
+  // quadrant n mod 4: odd swaps sin and cos; bit 1 flips sin's sign, bit 1 of n + 1 flips cos's
+  const int64_t quadrant = static_cast<int64_t>(n);
+  const bool swap = (quadrant & 1) != 0;
+  const uint64_t sin_sign = static_cast<uint64_t>(quadrant & 2) << 62;
+  const uint64_t cos_sign = static_cast<uint64_t>((quadrant + 1) & 2) << 62;
   const double s = swap ? cr : sr;
   const double c = swap ? sr : cr;
-  s_out = quadrant >= 2.0 ? -s : s;
-  c_out = (quadrant == 1.0 || quadrant == 2.0) ? -c : c;
+  s_out = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, s) ^ sin_sign);
+  c_out = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, c) ^ cos_sign);
 }
 
 // Natural log of a positive finite double, vectorizable: x = 2^k m with m in [sqrt(2)/2, sqrt(2)),
@@ -356,7 +377,8 @@ class ChainKernels {
 
   int nq() const { return ch_.nq; }
 
-  void gravity(In2 q, Out2 out) const {
+  // Returns false (output incomplete) when an input holds NaN or inf.
+  bool gravity(In2 q, Out2 out) const {
     const int n = static_cast<int>(q.shape(0));
     const double* qp = q.data();
     double* op = out.data();
@@ -364,14 +386,15 @@ class ChainKernels {
     alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock],
         tb[kMaxJoints][kBlock];
     for (int row = 0; row < n; row += kBlock) {
-      gather(qp, n, row, ch_.nq, qb);
+      if (!gather(qp, n, row, ch_.nq, qb)) return false;
       sincos_block(ch_.nq, qb, cs, sn);
       gravity_block(ch_, cs, sn, tb);
       scatter(tb, n, row, ch_.nq, op);
     }
+    return true;
   }
 
-  void inverse_dynamics(In2 q, In2 qd, In2 qdd, Out2 out) const {
+  bool inverse_dynamics(In2 q, In2 qd, In2 qdd, Out2 out) const {
     const int n = static_cast<int>(q.shape(0));
     const double *qp = q.data(), *vp = qd.data(), *ap = qdd.data();
     double* op = out.data();
@@ -379,13 +402,14 @@ class ChainKernels {
     alignas(64) double qb[kMaxJoints][kBlock], vb[kMaxJoints][kBlock], ab[kMaxJoints][kBlock],
         cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock], tb[kMaxJoints][kBlock];
     for (int row = 0; row < n; row += kBlock) {
-      gather(qp, n, row, ch_.nq, qb);
-      gather(vp, n, row, ch_.nq, vb);
-      gather(ap, n, row, ch_.nq, ab);
+      const bool finite = gather(qp, n, row, ch_.nq, qb) & gather(vp, n, row, ch_.nq, vb) &
+                          gather(ap, n, row, ch_.nq, ab);
+      if (!finite) return false;
       sincos_block(ch_.nq, qb, cs, sn);
       rnea_block(ch_, cs, sn, vb, ab, tb);
       scatter(tb, n, row, ch_.nq, op);
     }
+    return true;
   }
 
   // One update of the seed's particle filter (DESIGN section 3), all in one pass:

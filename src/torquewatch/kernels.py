@@ -26,6 +26,20 @@ def _out(out: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
     return out
 
 
+def _joint_array(value: object, field: str, nq: int) -> np.ndarray:
+    """Shape-checked float64 C-contiguous (nq,) or (N, nq); finiteness is checked by the kernel."""
+    if (isinstance(value, np.ndarray) and value.dtype == np.float64 and value.flags.c_contiguous
+            and value.ndim in (1, 2) and value.shape[-1] == nq):
+        return value
+    return as_joint_array(value, field, nq, check_finite=False)
+
+
+def _raise_non_finite(**arrays: np.ndarray) -> None:
+    for field, arr in arrays.items():
+        as_joint_array(arr, field, arr.shape[-1])  # raises InputError naming field and index
+    raise InputError("non-finite input")  # unreachable: the kernel saw a NaN or inf
+
+
 def gravity(chain: ChainKernels, q: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
     """Generalized gravity torque g(q).
 
@@ -42,10 +56,16 @@ def gravity(chain: ChainKernels, q: np.ndarray, *, out: np.ndarray | None = None
     -------
     (nq,) or (N, nq) array
         Joint torques (N·m) that hold the arm still against gravity.
+
+    Raises
+    ------
+    InputError
+        Wrong shape or a NaN/inf value (the message names ``q`` and the index).
     """
-    q = as_joint_array(q, "q", chain.nq)
+    q = _joint_array(q, "q", chain.nq)
     result = _out(out, q.shape)
-    chain.gravity(np.atleast_2d(q), result.reshape(-1, chain.nq))
+    if not chain.gravity(q.reshape(-1, chain.nq), result.reshape(-1, chain.nq)):
+        _raise_non_finite(q=q)
     return result
 
 
@@ -63,16 +83,22 @@ def inverse_dynamics(chain: ChainKernels, q: np.ndarray, qd: np.ndarray, qdd: np
     (nq,) or (N, nq) array
         Joint torques (N·m). Joint damping and friction are not included (as in Pinocchio's rnea);
         see :meth:`torquewatch.Robot.joint_friction`.
+
+    Raises
+    ------
+    InputError
+        Wrong or mismatched shapes, or a NaN/inf value (the message names the field).
     """
-    q = as_joint_array(q, "q", chain.nq)
-    qd = as_joint_array(qd, "qd", chain.nq)
-    qdd = as_joint_array(qdd, "qdd", chain.nq)
+    q = _joint_array(q, "q", chain.nq)
+    qd = _joint_array(qd, "qd", chain.nq)
+    qdd = _joint_array(qdd, "qdd", chain.nq)
     for name, arr in (("qd", qd), ("qdd", qdd)):
         if arr.shape != q.shape:
             raise InputError(f"{name}: expected the shape of q {q.shape}, got {arr.shape}")
     result = _out(out, q.shape)
-    chain.inverse_dynamics(np.atleast_2d(q), np.atleast_2d(qd), np.atleast_2d(qdd),
-                           result.reshape(-1, chain.nq))
+    flat = (-1, chain.nq)
+    if not chain.inverse_dynamics(q.reshape(flat), qd.reshape(flat), qdd.reshape(flat), result.reshape(flat)):
+        _raise_non_finite(q=q, qd=qd, qdd=qdd)
     return result
 
 

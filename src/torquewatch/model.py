@@ -34,11 +34,14 @@ class _KnownRobot:
     base: str | None
     tip: str
     description: str
+    poses: tuple[tuple[str, tuple[float, ...]], ...] = ()
 
 
 _KNOWN: dict[str, _KnownRobot] = {
     "baxter_left": _KnownRobot("embedded", "baxter_left_arm.urdf", None, "left_hand",
-                               "Rethink Baxter, left arm (7 joints), no gripper"),
+                               "Rethink Baxter, left arm (7 joints), no gripper",
+                               # baxter_interface Limb.move_to_neutral()
+                               (("neutral", (0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0)),)),
     "panda": _KnownRobot("example-robot-data", "panda_description/urdf/panda.urdf", "panda_link0",
                          "panda_hand", "Franka Emika Panda (7 joints), fingers locked"),
     "ur3": _KnownRobot("example-robot-data", "ur_description/urdf/ur3_robot.urdf", "base_link", "tool0",
@@ -112,8 +115,12 @@ def load_robot(name_or_path: str | os.PathLike = "baxter_left", *, base: str | N
     except (RuntimeError, ValueError) as err:
         first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise InputError(f"urdf: {str(path)!r} is not a valid URDF: {first_line}") from err
-    return Robot._from_full_model(full, name=name, urdf_path=path, base=base or default_base,
-                                  tip=tip or default_tip)
+    robot = Robot._from_full_model(full, name=name, urdf_path=path, base=base or default_base,
+                                   tip=tip or default_tip)
+    if name in _KNOWN and base is None and tip is None:
+        for pose_name, pose in _KNOWN[name].poses:
+            robot._add_pose(pose_name, np.array(pose))
+    return robot
 
 
 def _link_parent_joint(model: pin.Model, link: str, field: str) -> int:
@@ -214,6 +221,21 @@ class Robot:
         self._link_joint = {ln: j + 1 for j, ln in enumerate(self.link_names)}
         self.kernels = self._build_kernels(model)
         self._local = threading.local()
+        lower = np.where(np.isfinite(self.position_lower), self.position_lower, -np.pi)
+        upper = np.where(np.isfinite(self.position_upper), self.position_upper, np.pi)
+        self._poses: dict[str, np.ndarray] = {}
+        self._add_pose("zero", np.zeros(self.nq))
+        self._add_pose("mid_range", 0.5 * (lower + upper))
+
+    def _add_pose(self, name: str, q: np.ndarray) -> None:
+        q = np.array(q, dtype=float)
+        q.setflags(write=False)
+        self._poses[name] = q
+
+    @property
+    def named_poses(self) -> dict[str, np.ndarray]:
+        """Reference configurations (rad): ``zero``, ``mid_range`` and the robot's own (Baxter: ``neutral``)."""
+        return dict(self._poses)
 
     # -- construction ---------------------------------------------------------------------------
     @classmethod
@@ -286,8 +308,11 @@ class Robot:
             model.damping = as_joint_vector(damping, "damping", self.nq)
         if friction is not None:
             model.friction = as_joint_vector(friction, "friction", self.nq)
-        return Robot(model, name=name or self.name, urdf_path=self.urdf_path, base=self.base_link,
-                     tip=self.tip_link, link_names=self.link_names)
+        robot = Robot(model, name=name or self.name, urdf_path=self.urdf_path, base=self.base_link,
+                      tip=self.tip_link, link_names=self.link_names)
+        for pose_name, pose in self._poses.items():
+            robot._add_pose(pose_name, pose)
+        return robot
 
     def dynamic_parameters(self) -> np.ndarray:
         """Per-link dynamic parameters, shape (nq, 10); see :meth:`with_dynamic_parameters`."""

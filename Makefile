@@ -1,0 +1,29 @@
+# Two commands do all the set-up: `make demo` (the main job) and `make test` (the test suite).
+# Each creates .venv and installs the pinned dependencies on first use.
+PYTHON ?= python3.11
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.torquewatch-installed
+
+.PHONY: demo test test-slow bench clean
+
+demo: $(STAMP)
+	$(BIN)/torquewatch info baxter_left
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -m slow
+
+bench: $(STAMP)
+	$(BIN)/torquewatch bench
+
+$(STAMP): pyproject.toml CMakeLists.txt src/torquewatch/_kernels.cpp scripts/install-system-deps.sh
+	bash scripts/install-system-deps.sh $(PYTHON)
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	touch $@
+
+clean:
+	rm -rf $(VENV) build demo-output

@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Installs what torquewatch needs from Debian (12) when it is missing: Python's venv and headers,
+# a C++ compiler and CMake (for the compiled kernels). Called by the Makefile; safe to re-run.
+set -euo pipefail
+python=${1:-python3.11}
+missing=()
+command -v "$python" >/dev/null 2>&1 || missing+=(python3 python3-venv python3-dev)
+if command -v "$python" >/dev/null 2>&1; then
+  "$python" -c "import venv, ensurepip" >/dev/null 2>&1 || missing+=(python3-venv)
+  "$python" -c "import sysconfig, os, sys; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()['include'], 'Python.h')))" \
+    || missing+=(python3-dev)
+fi
+command -v g++ >/dev/null 2>&1 || missing+=(g++)
+command -v cmake >/dev/null 2>&1 || missing+=(cmake)
+command -v make >/dev/null 2>&1 || missing+=(make)
+[ ${#missing[@]} -eq 0 ] && exit 0
+echo "torquewatch: installing Debian packages: ${missing[*]}" >&2
+if [ "$(id -u)" -eq 0 ]; then sudo=""; elif command -v sudo >/dev/null 2>&1; then sudo="sudo"; else
+  echo "torquewatch: need root (or sudo) to run: apt-get install -y ${missing[*]}" >&2; exit 1
+fi
+$sudo apt-get update -qq
+DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >/dev/null

@@ -1,0 +1,158 @@
+"""Benchmarks: our batched kernels against a Python loop over Pinocchio, timed in the same run.
+
+These machines are noisy, so every figure is a ratio against a reference measured alongside it:
+our call and the reference are timed in alternation and each takes the minimum over its repeats.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable, Iterable
+
+import numpy as np
+
+from .model import Robot
+
+__all__ = ["BenchResult", "run_benchmarks", "cpu_description", "register_benchmark"]
+
+SIZES = (100, 1000, 10000)
+
+
+@dataclass(frozen=True)
+class BenchResult:
+    kernel: str
+    n: int
+    us: float
+    pinocchio_loop_us: float
+    speedup_vs_pinocchio_loop: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+# A benchmark builds, for (robot, n, rng), a pair of zero-argument callables (ours, reference)
+# that do the same work; `n` is the batch size (configurations or particles).
+BenchFactory = Callable[[Robot, int, np.random.Generator], tuple[Callable[[], object], Callable[[], object]]]
+_BENCHMARKS: dict[str, BenchFactory] = {}
+
+
+def register_benchmark(name: str) -> Callable[[BenchFactory], BenchFactory]:
+    """Register a benchmark factory under ``name`` (detectors and the simulator add theirs)."""
+
+    def decorate(factory: BenchFactory) -> BenchFactory:
+        _BENCHMARKS[name] = factory
+        return factory
+
+    return decorate
+
+
+@register_benchmark("gravity")
+def _bench_gravity(robot: Robot, n: int, rng: np.random.Generator):
+    import pinocchio as pin
+
+    q = robot.random_configuration(n, rng)
+    model = robot.pin_model
+    data = model.createData()
+
+    def reference() -> None:
+        for row in q:
+            pin.computeGeneralizedGravity(model, data, row)
+
+    return (lambda: robot.gravity(q)), reference
+
+
+@register_benchmark("inverse_dynamics")
+def _bench_inverse_dynamics(robot: Robot, n: int, rng: np.random.Generator):
+    import pinocchio as pin
+
+    q = robot.random_configuration(n, rng)
+    qd = rng.normal(size=q.shape)
+    qdd = rng.normal(size=q.shape)
+    model = robot.pin_model
+    data = model.createData()
+
+    def reference() -> None:
+        for a, b, c in zip(q, qd, qdd):
+            pin.rnea(model, data, a, b, c)
+
+    return (lambda: robot.inverse_dynamics(q, qd, qdd)), reference
+
+
+def _time_call(fn: Callable[[], object], budget_s: float) -> float:
+    """Seconds per call: calls are grouped so one group lasts about ``budget_s``."""
+    start = time.perf_counter()
+    fn()
+    once = max(time.perf_counter() - start, 1e-7)
+    number = max(1, int(budget_s / once))
+    start = time.perf_counter()
+    for _ in range(number):
+        fn()
+    return (time.perf_counter() - start) / number
+
+
+def _compare(ours: Callable[[], object], reference: Callable[[], object], repeats: int,
+             budget_s: float) -> tuple[float, float]:
+    ours()  # warm up
+    reference()
+    best_ours, best_ref = np.inf, np.inf
+    for _ in range(repeats):
+        best_ours = min(best_ours, _time_call(ours, budget_s))
+        best_ref = min(best_ref, _time_call(reference, budget_s))
+    return best_ours, best_ref
+
+
+def available_benchmarks() -> list[str]:
+    """Names of the registered benchmarks (importing the detectors registers theirs)."""
+    import importlib
+    import importlib.util
+
+    for module in ("torquewatch.detect", "torquewatch.sim"):  # each registers its own benchmarks
+        if importlib.util.find_spec(module) is not None:
+            importlib.import_module(module)
+    return list(_BENCHMARKS)
+
+
+def run_benchmarks(robot: Robot, *, kernels: Iterable[str] | None = None, sizes: Iterable[int] = SIZES,
+                   quick: bool = False, seed: int = 0,
+                   progress: Callable[[str, int], None] | None = None) -> list[BenchResult]:
+    """Time each kernel at each size against its Pinocchio-loop reference.
+
+    ``quick`` uses fewer and shorter repeats (a smoke test; ratios are noisier).
+    """
+    names = list(kernels) if kernels is not None else available_benchmarks()
+    unknown = [k for k in names if k not in _BENCHMARKS]
+    if unknown:
+        from .samples import InputError
+
+        raise InputError(f"kernel: unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(_BENCHMARKS)}")
+    repeats, budget = (2, 0.01) if quick else (7, 0.05)
+    rng = np.random.default_rng(seed)
+    results = []
+    for name in names:
+        for n in sizes:
+            if progress:
+                progress(name, n)
+            ours, reference = _BENCHMARKS[name](robot, n, rng)
+            t_ours, t_ref = _compare(ours, reference, repeats, budget)
+            results.append(BenchResult(name, n, t_ours * 1e6, t_ref * 1e6, t_ref / t_ours))
+    return results
+
+
+def cpu_description() -> str:
+    """The CPU model and its widest SIMD extension, e.g. ``Intel Xeon (AVX-512), 2 cores``."""
+    import os
+
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as handle:
+            for line in handle:
+                if line.startswith("model name") and model in ("", platform.machine(), platform.processor()):
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    simd = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "SSE" if flags else "unknown SIMD"
+    return f"{model} ({simd}), {os.cpu_count()} cores"

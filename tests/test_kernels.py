@@ -1,0 +1,154 @@
+"""Batched kernels against Pinocchio (1e-9 N·m), against themselves, and on bad input."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from scipy import stats
+
+import torquewatch as tw
+from torquewatch import kernels
+
+ARMS = ["baxter_left", "panda", "ur5"]
+TOL = 1e-9
+
+
+def _random_state(robot, n, rng):
+    q = robot.random_configuration(n, rng, margin=0.0)
+    qd = rng.uniform(-1, 1, size=q.shape) * robot.velocity_limit
+    qdd = rng.normal(scale=5.0, size=q.shape)
+    return q, qd, qdd
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_gravity_matches_pinocchio(name, rng):
+    robot = tw.load_robot(name)
+    model = robot.pin_model
+    data = model.createData()
+    q, _, _ = _random_state(robot, 257, rng)  # not a multiple of the SIMD block
+    expected = np.array([pin.computeGeneralizedGravity(model, data, row) for row in q])
+    np.testing.assert_allclose(robot.gravity(q), expected, rtol=0, atol=TOL)
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_inverse_dynamics_matches_pinocchio(name, rng):
+    robot = tw.load_robot(name)
+    model = robot.pin_model
+    data = model.createData()
+    q, qd, qdd = _random_state(robot, 257, rng)
+    expected = np.array([pin.rnea(model, data, a, b, c) for a, b, c in zip(q, qd, qdd)])
+    np.testing.assert_allclose(robot.inverse_dynamics(q, qd, qdd), expected, rtol=0, atol=TOL)
+
+
+def test_rnea_equals_mass_matrix_times_acceleration_plus_bias(baxter, rng):
+    q, qd, qdd = _random_state(baxter, 5, rng)
+    for a, b, c in zip(q, qd, qdd):
+        bias = baxter.inverse_dynamics(a, b, np.zeros(7))
+        np.testing.assert_allclose(baxter.inverse_dynamics(a, b, c), baxter.mass_matrix(a) @ c + bias, atol=TOL)
+        # and the bias splits into Coriolis and gravity
+        np.testing.assert_allclose(bias, baxter.coriolis_matrix(a, b) @ b + baxter.gravity(a), atol=TOL)
+
+
+def test_zero_velocity_and_acceleration_give_gravity(baxter, rng):
+    q = baxter.random_configuration(33, rng)
+    zero = np.zeros_like(q)
+    np.testing.assert_allclose(baxter.inverse_dynamics(q, zero, zero), baxter.gravity(q), atol=TOL)
+
+
+def test_gravity_is_the_gradient_of_potential_energy(baxter, rng):
+    model = baxter.pin_model
+    data = model.createData()
+    q = baxter.random_configuration(1, rng)[0]
+    eps = 1e-6
+
+    def potential(qq):
+        return pin.computePotentialEnergy(model, data, qq)
+
+    numeric = np.array([(potential(q + eps * e) - potential(q - eps * e)) / (2 * eps) for e in np.eye(7)])
+    np.testing.assert_allclose(baxter.gravity(q), numeric, atol=1e-6)
+
+
+def test_large_angles_all_quadrants(baxter, rng):
+    model = baxter.pin_model
+    data = model.createData()
+    q = rng.uniform(-200, 200, size=(64, 7))
+    q[0] = np.array([0.5, 1, 1.5, 2, 2.5, 3, 3.5]) * np.pi  # exact quadrant boundaries
+    expected = np.array([pin.computeGeneralizedGravity(model, data, row) for row in q])
+    np.testing.assert_allclose(baxter.gravity(q), expected, atol=TOL)
+
+
+def test_single_and_batched_shapes_agree(baxter, rng):
+    q, qd, qdd = _random_state(baxter, 9, rng)
+    batched_g = baxter.gravity(q)
+    batched_t = baxter.inverse_dynamics(q, qd, qdd)
+    assert batched_g.shape == (9, 7) and baxter.gravity(q[3]).shape == (7,)
+    for i in range(9):
+        np.testing.assert_array_equal(baxter.gravity(q[i]), batched_g[i])
+        np.testing.assert_array_equal(baxter.inverse_dynamics(q[i], qd[i], qdd[i]), batched_t[i])
+    assert baxter.gravity(np.empty((0, 7))).shape == (0, 7)
+
+
+def test_non_contiguous_and_integer_inputs(baxter, rng):
+    q = baxter.random_configuration(8, rng)
+    wide = np.zeros((8, 14))
+    wide[:, ::2] = q
+    np.testing.assert_array_equal(baxter.gravity(wide[:, ::2]), baxter.gravity(q))
+    np.testing.assert_allclose(baxter.gravity([0, 0, 0, 0, 0, 0, 0]), baxter.gravity(np.zeros(7)))
+
+
+def test_out_argument_is_filled(baxter, rng):
+    q = baxter.random_configuration(4, rng)
+    out = np.empty((4, 7))
+    result = kernels.gravity(baxter.kernels, q, out=out)
+    assert result is out
+    np.testing.assert_array_equal(out, baxter.gravity(q))
+    with pytest.raises(tw.InputError, match="out:"):
+        kernels.gravity(baxter.kernels, q, out=np.empty((4, 6)))
+
+
+def test_armature_is_included_like_pinocchio(baxter, rng):
+    model = baxter.pin_model
+    model.armature = np.linspace(0.1, 0.7, 7)
+    robot = tw.Robot(model, name="with_armature", urdf_path=None, base=None, tip=None,
+                     link_names=baxter.link_names)
+    data = model.createData()
+    q, qd, qdd = _random_state(robot, 17, rng)
+    expected = np.array([pin.rnea(model, data, a, b, c) for a, b, c in zip(q, qd, qdd)])
+    np.testing.assert_allclose(robot.inverse_dynamics(q, qd, qdd), expected, atol=TOL)
+
+
+@pytest.mark.parametrize("bad,match", [
+    (np.zeros(6), "q: expected 7 joint values, got 6"),
+    (np.zeros((3, 8)), r"q: expected shape \(N, 7\), got \(3, 8\)"),
+    (np.zeros((2, 2, 7)), r"q: expected shape \(7,\) or \(N, 7\)"),
+    ("abc", "q: expected an array of numbers"),
+])
+def test_bad_shapes_name_the_field(baxter, bad, match):
+    with pytest.raises(tw.InputError, match=match):
+        baxter.gravity(bad)
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_input_names_field_and_index(baxter, value):
+    q = np.zeros((20, 7))
+    q[13, 4] = value
+    with pytest.raises(tw.InputError, match=r"q: non-finite value \(NaN or inf\) at index \(13, 4\)"):
+        baxter.gravity(q)
+    qd = np.zeros((20, 7))
+    qd[2, 1] = value
+    with pytest.raises(tw.InputError, match=r"qd: non-finite .* \(2, 1\)"):
+        baxter.inverse_dynamics(np.zeros((20, 7)), qd, np.zeros((20, 7)))
+
+
+def test_mismatched_batch_shapes(baxter):
+    with pytest.raises(tw.InputError, match="qdd: expected the shape of q"):
+        baxter.inverse_dynamics(np.zeros((3, 7)), np.zeros((3, 7)), np.zeros((2, 7)))
+
+
+def test_truncated_normal_draws():
+    draws = kernels.draw_truncated_normal(7, 3, 200_001)  # odd count uses the tail path
+    assert np.abs(draws).max() <= 3.0
+    assert stats.kstest(draws, stats.truncnorm(-3, 3).cdf).pvalue > 1e-3
+    assert abs(np.corrcoef(draws[:-1:2], draws[1::2])[0, 1]) < 0.01
+    np.testing.assert_array_equal(draws, kernels.draw_truncated_normal(7, 3, 200_001))
+    assert not np.array_equal(draws[:100], kernels.draw_truncated_normal(7, 4, 100))
+    assert 0.0 < kernels.resampling_offset(7, 3) < 1.0
