@@ -156,3 +156,15 @@ def cpu_description() -> str:
         pass
     simd = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "SSE" if flags else "unknown SIMD"
     return f"{model} ({simd}), {os.cpu_count()} cores"
+
+
+def first_call_seconds(robot_name: str = "baxter_left") -> float:
+    """Wall time (s) of ``import torquewatch``, ``load_robot`` and a first gravity call, in a new process."""
+    import subprocess
+    import sys
+
+    code = ("import time; t = time.perf_counter(); import numpy as np; import torquewatch as tw; "
+            f"robot = tw.load_robot({robot_name!r}); robot.gravity(np.zeros((1000, robot.nq))); "
+            "print(time.perf_counter() - t)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(result.stdout.strip())

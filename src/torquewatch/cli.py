@@ -84,11 +84,11 @@ def bench(
         task = progress.add_task("benchmarking", total=len(names) * len(bench_module.SIZES))
 
         def step(name: str, n: int) -> None:
-            progress.update(task, advance=0 if progress.tasks[task].completed == 0 and False else 1,
-                            description=f"{name} n={n}")
+            progress.update(task, advance=1, description=f"{name} n={n}")
 
         results = bench_module.run_benchmarks(model, kernels=names, quick=quick, progress=step)
-    payload = {"results": [r.as_dict() for r in results], "cpu": bench_module.cpu_description()}
+    payload = {"results": [r.as_dict() for r in results], "cpu": bench_module.cpu_description(),
+               "first_call_s": bench_module.first_call_seconds(robot)}
     if as_json:
         _print_json(payload)
         return
@@ -99,6 +99,7 @@ def bench(
         table.add_row(r.kernel, str(r.n), f"{r.us:.1f}", f"{r.pinocchio_loop_us:.1f}",
                       f"{r.speedup_vs_pinocchio_loop:.1f}×")
     out_console.print(table)
+    out_console.print(f"first call in a new process (import, load, gravity): {payload['first_call_s']:.2f} s")
 
 
 def main() -> None:
