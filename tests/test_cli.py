@@ -32,6 +32,7 @@ def test_bench_quick_json_schema():
     assert result.returncode == 0, result.stderr
     payload = json.loads(result.stdout)
     assert isinstance(payload["cpu"], str) and payload["cpu"]
+    assert 0 < payload["first_call_s"] < 60
     rows = {(r["kernel"], r["n"]): r for r in payload["results"]}
     assert set(rows) == {(k, n) for k in ("gravity", "inverse_dynamics") for n in (100, 1000, 10000)}
     for row in rows.values():
