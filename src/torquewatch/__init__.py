@@ -3,8 +3,10 @@
 Joint angles, velocities and torques in; collision, contact link and force out.
 """
 
+from .detect import Decision, Detector, available_detectors, load_detector, make_detector
 from .model import Robot, known_robots, load_robot
-from .samples import InputError, Sample
+from .samples import InputError, Sample, SampleLog
 
-__all__ = ["InputError", "Robot", "Sample", "known_robots", "load_robot"]
+__all__ = ["Decision", "Detector", "InputError", "Robot", "Sample", "SampleLog", "available_detectors",
+           "known_robots", "load_detector", "load_robot", "make_detector"]
 __version__ = "0.1.0"

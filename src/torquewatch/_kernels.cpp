@@ -13,6 +13,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <stdexcept>
 #include <vector>
 
@@ -417,13 +418,17 @@ class ChainKernels {
   //   log p_n = sum_i log N(tau_i - g_i(x_n); 0, sigma_tau^2)           (log likelihood, (N,))
   //   log eta = logsumexp(log p) - log N                                 (returned)
   //   systematic resampling of x by p into particles_out                 ((N, nq))
+  //   posterior means of x and of g(x) (weights p_n) into mean_out and predicted_out ((nq,))
   double seed_pf_step(In1 q_ref, In1 tau, double sigma_q, double sigma_tau, uint64_t seed, uint64_t step,
-                      Out2 particles_out, Out1 loglik_out, Out2 prior_out) const {
+                      Out2 particles_out, Out1 loglik_out, Out2 prior_out, Out1 mean_out,
+                      Out1 predicted_out) const {
     const int nq = ch_.nq;
     const int n = static_cast<int>(particles_out.shape(0));
     double* prior = prior_out.data();
     double* ll = loglik_out.data();
     double* post = particles_out.data();
+    double* mean = mean_out.data();
+    double* predicted = predicted_out.data();
     double qr[kMaxJoints], tr[kMaxJoints];
     for (int j = 0; j < nq; ++j) {
       qr[j] = q_ref(j);
@@ -435,18 +440,43 @@ class ChainKernels {
     const double inv_var = 1.0 / (sigma_tau * sigma_tau);
     const double log_norm = -nq * (std::log(sigma_tau) + 0.5 * std::log(kTwoPi));
     alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock],
-        tb[kMaxJoints][kBlock], llb[kBlock];
+        tb[kMaxJoints][kBlock], llb[kBlock], wb[kBlock];
+    // running weighted sums of x and g(x) (weights exp(log p - running_max), rescaled when it grows)
+    double running_max = std::numeric_limits<double>::lowest(), sum_w = 0.0, sum_x[kMaxJoints] = {0.0}, sum_g[kMaxJoints] = {0.0};
+    // x = q_ref + d with |d| <= 3 sigma_q: when that is small, sin/cos x by the addition formula with
+    // short series in d (error below 3e-15 for |d| <= 0.1 rad) instead of a full range reduction
+    const bool small_offsets = 3.0 * sigma_q <= 0.1;
+    double sin_ref[kMaxJoints], cos_ref[kMaxJoints];
+    for (int j = 0; j < nq; ++j) sincos_lane(qr[j], sin_ref[j], cos_ref[j]);
+    alignas(64) double db[kMaxJoints][kBlock];
     for (int row = 0; row < n; row += kBlock) {
       const int valid = std::min(kBlock, n - row);
       for (int l = 0; l < valid; ++l)
         for (int j = 0; j < nq; ++j) {
           double& x = prior[(row + l) * nq + j];
-          x = qr[j] + sigma_q * x;
+          const double d = sigma_q * x;
+          x = qr[j] + d;
           qb[j][l] = x;
+          db[j][l] = d;
         }
       for (int l = valid; l < kBlock; ++l)
-        for (int j = 0; j < nq; ++j) qb[j][l] = qr[j];
-      sincos_block(nq, qb, cs, sn);
+        for (int j = 0; j < nq; ++j) {
+          qb[j][l] = qr[j];
+          db[j][l] = 0.0;
+        }
+      if (small_offsets) {
+        for (int j = 0; j < nq; ++j) {
+          TW_SIMD for (int l = 0; l < kBlock; ++l) {
+            const double d = db[j][l], z = d * d;
+            const double sd = d * (1.0 - z * (1.0 / 6 - z * (1.0 / 120 - z * (1.0 / 5040))));
+            const double cd = 1.0 - z * (0.5 - z * (1.0 / 24 - z * (1.0 / 720 - z * (1.0 / 40320))));
+            sn[j][l] = sin_ref[j] * cd + cos_ref[j] * sd;
+            cs[j][l] = cos_ref[j] * cd - sin_ref[j] * sd;
+          }
+        }
+      } else {
+        sincos_block(nq, qb, cs, sn);
+      }
       gravity_block(ch_, cs, sn, tb);
       TW_SIMD for (int l = 0; l < kBlock; ++l) llb[l] = 0.0;
       for (int j = 0; j < nq; ++j) {
@@ -455,10 +485,38 @@ class ChainKernels {
           llb[l] += r * r;
         }
       }
-      for (int l = 0; l < valid; ++l) ll[row + l] = log_norm - 0.5 * inv_var * llb[l];
+      double block_max = std::numeric_limits<double>::lowest();
+      for (int l = 0; l < valid; ++l) {
+        llb[l] = log_norm - 0.5 * inv_var * llb[l];
+        ll[row + l] = llb[l];
+        block_max = std::max(block_max, llb[l]);
+      }
+      if (block_max > running_max) {
+        const double rescale = std::exp(running_max - block_max);
+        sum_w *= rescale;
+        for (int j = 0; j < nq; ++j) {
+          sum_x[j] *= rescale;
+          sum_g[j] *= rescale;
+        }
+        running_max = block_max;
+      }
+      TW_SIMD for (int l = 0; l < kBlock; ++l) wb[l] = l < valid ? std::exp(llb[l] - running_max) : 0.0;
+      for (int l = 0; l < kBlock; ++l) sum_w += wb[l];
+      for (int j = 0; j < nq; ++j) {
+        double sx = 0.0, sg = 0.0;
+        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+          sx += wb[l] * qb[j][l];
+          sg += wb[l] * tb[j][l];
+        }
+        sum_x[j] += sx;
+        sum_g[j] += sg;
+      }
     }
-    double mx = ll[0];
-    for (int i = 1; i < n; ++i) mx = std::max(mx, ll[i]);
+    for (int j = 0; j < nq; ++j) {
+      mean[j] = sum_x[j] / sum_w;
+      predicted[j] = sum_g[j] / sum_w;
+    }
+    const double mx = running_max;
     std::vector<double> cdf(n);
     TW_SIMD for (int i = 0; i < n; ++i) cdf[i] = std::exp(ll[i] - mx);
     double acc = 0.0;
@@ -506,7 +564,7 @@ NB_MODULE(_kernels, m) {
            nb::arg("out"))
       .def("seed_pf_step", &ChainKernels::seed_pf_step, nb::arg("q_ref"), nb::arg("tau"), nb::arg("sigma_q"),
            nb::arg("sigma_tau"), nb::arg("seed"), nb::arg("step"), nb::arg("particles_out"),
-           nb::arg("loglik_out"), nb::arg("prior_out"));
+           nb::arg("loglik_out"), nb::arg("prior_out"), nb::arg("mean_out"), nb::arg("predicted_out"));
   m.def("draw_truncated_normal", &draw_truncated_normal, nb::arg("seed"), nb::arg("step"), nb::arg("out"));
   m.def("resampling_offset", &resampling_offset, nb::arg("seed"), nb::arg("step"));
   m.attr("BLOCK") = kBlock;

@@ -12,7 +12,8 @@ import numpy as np
 from . import _kernels
 from .samples import InputError, as_joint_array
 
-__all__ = ["ChainKernels", "gravity", "inverse_dynamics", "draw_truncated_normal", "resampling_offset"]
+__all__ = ["ChainKernels", "gravity", "inverse_dynamics", "seed_pf_step", "draw_truncated_normal",
+           "resampling_offset"]
 
 ChainKernels = _kernels.ChainKernels
 MAX_JOINTS: int = _kernels.MAX_JOINTS
@@ -112,3 +113,35 @@ def draw_truncated_normal(seed: int, step: int, count: int) -> np.ndarray:
 def resampling_offset(seed: int, step: int) -> float:
     """The systematic-resampling offset u0 in (0, 1) that ``seed_pf_step`` uses for (seed, step)."""
     return float(_kernels.resampling_offset(seed, step))
+
+
+def seed_pf_step(chain: ChainKernels, q_ref: np.ndarray, tau: np.ndarray, *, sigma_q: float, sigma_tau: float,
+                 n_particles: int, seed: int, step: int) -> dict[str, np.ndarray | float]:
+    """One update of the seed's particle filter (DESIGN §3), validated; returns all of its outputs.
+
+    Parameters
+    ----------
+    q_ref : (nq,) rad, the prior's centre (measured or commanded angles)
+    tau : (nq,) N·m, measured joint torques
+    sigma_q : rad, prior standard deviation (truncated at ±3 sigma_q)
+    sigma_tau : N·m, likelihood standard deviation per joint
+    n_particles : int;  seed, step : the random stream (draws are a function of both)
+
+    Returns
+    -------
+    dict with ``log_eta`` (log of the average likelihood), ``prior`` (N, nq), ``loglik`` (N,),
+    ``particles`` (resampled, (N, nq)), ``mean`` (posterior mean angle, (nq,)) and
+    ``predicted`` (posterior mean of g(x), (nq,)).
+    """
+    q_ref = as_joint_array(q_ref, "q_ref", chain.nq, allow_single=True)
+    tau = as_joint_array(tau, "tau", chain.nq, allow_single=True)
+    if q_ref.ndim != 1 or tau.ndim != 1:
+        raise InputError("q_ref, tau: expected single (nq,) vectors")
+    if not (sigma_q >= 0 and sigma_tau > 0 and n_particles >= 1):
+        raise InputError("sigma_q >= 0, sigma_tau > 0 and n_particles >= 1 are required")
+    nq = chain.nq
+    out = {"particles": np.empty((n_particles, nq)), "loglik": np.empty(n_particles),
+           "prior": np.empty((n_particles, nq)), "mean": np.empty(nq), "predicted": np.empty(nq)}
+    out["log_eta"] = chain.seed_pf_step(q_ref, tau, sigma_q, sigma_tau, seed, step, out["particles"],
+                                        out["loglik"], out["prior"], out["mean"], out["predicted"])
+    return out

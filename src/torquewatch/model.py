@@ -22,7 +22,17 @@ import pinocchio as pin
 from . import kernels
 from .samples import InputError, as_joint_array, as_joint_vector
 
-__all__ = ["Robot", "load_robot", "known_robots"]
+__all__ = ["Robot", "load_robot", "known_robots", "COULOMB_SMOOTHING", "smooth_sign"]
+
+#: Velocity scale (rad/s) below which Coulomb friction fades out: sign(q̇) ≈ tanh(q̇ / 0.01).
+COULOMB_SMOOTHING = 0.01
+#: Capsule radius (m) of a link whose robot gives none.
+DEFAULT_LINK_RADIUS = 0.05
+
+
+def smooth_sign(qd: np.ndarray) -> np.ndarray:
+    """sign(q̇) smoothed over :data:`COULOMB_SMOOTHING` (so friction is defined at rest)."""
+    return np.tanh(np.asarray(qd) / COULOMB_SMOOTHING)
 
 _REVOLUTE = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
 
@@ -35,13 +45,16 @@ class _KnownRobot:
     tip: str
     description: str
     poses: tuple[tuple[str, tuple[float, ...]], ...] = ()
+    link_radii: tuple[float, ...] = ()
 
 
 _KNOWN: dict[str, _KnownRobot] = {
     "baxter_left": _KnownRobot("embedded", "baxter_left_arm.urdf", None, "left_hand",
                                "Rethink Baxter, left arm (7 joints), no gripper",
                                # baxter_interface Limb.move_to_neutral()
-                               (("neutral", (0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0)),)),
+                               (("neutral", (0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0)),),
+                               # approximate shells of the links (m), for contact geometry
+                               (0.08, 0.07, 0.07, 0.06, 0.06, 0.05, 0.045)),
     "panda": _KnownRobot("example-robot-data", "panda_description/urdf/panda.urdf", "panda_link0",
                          "panda_hand", "Franka Emika Panda (7 joints), fingers locked"),
     "ur3": _KnownRobot("example-robot-data", "ur_description/urdf/ur3_robot.urdf", "base_link", "tool0",
@@ -120,6 +133,8 @@ def load_robot(name_or_path: str | os.PathLike = "baxter_left", *, base: str | N
     if name in _KNOWN and base is None and tip is None:
         for pose_name, pose in _KNOWN[name].poses:
             robot._add_pose(pose_name, np.array(pose))
+        if _KNOWN[name].link_radii:
+            robot._link_radii = np.array(_KNOWN[name].link_radii)
     return robot
 
 
@@ -226,6 +241,29 @@ class Robot:
         self._poses: dict[str, np.ndarray] = {}
         self._add_pose("zero", np.zeros(self.nq))
         self._add_pose("mid_range", 0.5 * (lower + upper))
+        self._link_radii = np.full(self.nq, DEFAULT_LINK_RADIUS)
+        self._segments = self._link_segments(model, tip)
+
+    def _link_segments(self, model: pin.Model, tip: str | None) -> np.ndarray:
+        """(nq, 2, 3): each link's axis segment in its own frame, from its joint to the next joint
+        (the last link: to the tip frame, or its centre of mass doubled when there is none)."""
+        segments = np.zeros((self.nq, 2, 3))
+        for j in range(1, self.nq + 1):
+            if j < self.nq:
+                segments[j - 1, 1] = model.jointPlacements[j + 1].translation
+            else:
+                end = 2.0 * model.inertias[j].lever
+                if tip is not None and model.existFrame(tip, pin.FrameType.BODY):
+                    frame = model.frames[model.getFrameId(tip, pin.FrameType.BODY)]
+                    if frame.parentJoint == j and np.linalg.norm(frame.placement.translation) > 1e-3:
+                        end = frame.placement.translation
+                segments[j - 1, 1] = end
+        return segments
+
+    def link_capsules(self) -> list[tuple[np.ndarray, np.ndarray, float]]:
+        """Contact geometry: per link, a capsule (start (3,), end (3,) in the link frame, m; radius m)."""
+        return [(self._segments[j, 0].copy(), self._segments[j, 1].copy(), float(self._link_radii[j]))
+                for j in range(self.nq)]
 
     def _add_pose(self, name: str, q: np.ndarray) -> None:
         q = np.array(q, dtype=float)
@@ -312,6 +350,7 @@ class Robot:
                       tip=self.tip_link, link_names=self.link_names)
         for pose_name, pose in self._poses.items():
             robot._add_pose(pose_name, pose)
+        robot._link_radii = self._link_radii.copy()
         return robot
 
     def dynamic_parameters(self) -> np.ndarray:
@@ -354,9 +393,12 @@ class Robot:
         return kernels.inverse_dynamics(self.kernels, q, qd, qdd)
 
     def joint_friction(self, qd: np.ndarray) -> np.ndarray:
-        """Friction torque the joints resist with: damping · q̇ + friction · sign(q̇) (N·m), same shape as qd."""
+        """Friction torque the joints resist with: damping · q̇ + friction · sign(q̇) (N·m), same shape as qd.
+
+        sign is smoothed (:func:`smooth_sign`), so the Coulomb term vanishes at rest.
+        """
         qd = as_joint_array(qd, "qd", self.nq)
-        return self.damping * qd + self.friction * np.sign(qd)
+        return self.damping * qd + self.friction * smooth_sign(qd)
 
     # -- per-configuration quantities (Pinocchio) ---------------------------------------------------
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:

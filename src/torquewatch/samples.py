@@ -7,12 +7,13 @@ inputs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-__all__ = ["InputError", "Sample", "as_joint_array", "as_joint_vector"]
+__all__ = ["InputError", "Sample", "SampleLog", "as_joint_array", "as_joint_vector"]
 
 
 class InputError(ValueError):
@@ -90,22 +91,139 @@ class Sample:
         except (TypeError, ValueError) as err:
             raise InputError(f"t: expected a number (s), got {type(self.t).__name__}") from err
         fields = {}
+        converted = type(self.t) is not float
         for name in ("q", "tau", "qd", "q_cmd"):
             value = getattr(self, name)
             if value is None:
                 if name in ("q", "tau"):
                     raise InputError(f"{name}: required")
                 fields[name] = None
+            elif type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (nq,):
+                fields[name] = value  # already what we need
             else:
                 fields[name] = as_joint_vector(value, name, nq, check_finite=False)
-        return Sample(t=t, **fields)
+                converted = True
+        return Sample(t=t, **fields) if converted else self
 
     def fault(self) -> str | None:
         """Name the first non-finite field of a checked sample, or None when all are finite."""
-        if not np.isfinite(self.t):
+        if not math.isfinite(self.t):
             return "t: non-finite time stamp"
-        for name in ("q", "tau", "qd", "q_cmd"):
-            value = getattr(self, name)
+        fields = (("q", self.q), ("tau", self.tau), ("qd", self.qd), ("q_cmd", self.q_cmd))
+        # a sum is finite when every term is (NaN and inf propagate); for 7-element arrays plain Python
+        # over tolist() is several times faster than numpy calls, and this runs on every sample
+        if math.isfinite(sum(sum(v.tolist()) for _, v in fields if v is not None)):
+            return None
+        for name, value in fields:
             if value is not None and not np.all(np.isfinite(value)):
                 return f"{name}: non-finite value (NaN or inf)"
-        return None
+        return None  # the sum overflowed; every value is finite
+
+
+@dataclass(frozen=True)
+class SampleLog:
+    """A stream of samples as named arrays (the ``.npz`` log format), with optional ground truth.
+
+    Attributes
+    ----------
+    t : (T,) s;  q : (T, nq) rad;  qd : (T, nq) rad/s or None;  tau : (T, nq) N·m;
+    q_cmd : (T, nq) rad or None
+    contact : (T,) bool or None — ground truth: a contact acts on the arm
+    link : (T,) int or None — index of the contact link (-1 when none)
+    force : (T, 3) N or None — contact force, world frame
+    point : (T, 3) m or None — contact point, world frame
+    joint_names : tuple[str, ...]
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    tau: np.ndarray
+    qd: np.ndarray | None = None
+    q_cmd: np.ndarray | None = None
+    contact: np.ndarray | None = None
+    link: np.ndarray | None = None
+    force: np.ndarray | None = None
+    point: np.ndarray | None = None
+    joint_names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.t, dtype=float)
+        if t.ndim != 1:
+            raise InputError(f"t: expected shape (T,), got {t.shape}")
+        n = t.shape[0]
+        q = np.asarray(self.q, dtype=float)
+        if q.ndim != 2 or q.shape[0] != n:
+            raise InputError(f"q: expected shape ({n}, nq), got {q.shape}")
+        nq = q.shape[1]
+        if self.joint_names and len(self.joint_names) != nq:
+            raise InputError(f"joint_names: {len(self.joint_names)} names for {nq} joints")
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "q", q)
+        for name in ("tau", "qd", "q_cmd"):
+            value = getattr(self, name)
+            if value is None:
+                if name == "tau":
+                    raise InputError("tau: required")
+                continue
+            arr = np.asarray(value, dtype=float)
+            if arr.shape != (n, nq):
+                raise InputError(f"{name}: expected shape ({n}, {nq}), got {arr.shape}")
+            object.__setattr__(self, name, arr)
+        for name, shape, dtype in (("contact", (n,), bool), ("link", (n,), int), ("force", (n, 3), float),
+                                   ("point", (n, 3), float)):
+            value = getattr(self, name)
+            if value is not None:
+                arr = np.asarray(value, dtype=dtype)
+                if arr.shape != shape:
+                    raise InputError(f"{name}: expected shape {shape}, got {arr.shape}")
+                object.__setattr__(self, name, arr)
+        object.__setattr__(self, "joint_names", tuple(self.joint_names))
+
+    @property
+    def nq(self) -> int:
+        return self.q.shape[1]
+
+    def __len__(self) -> int:
+        return self.t.shape[0]
+
+    @property
+    def duration(self) -> float:
+        """Time from the first to the last sample (s)."""
+        return float(self.t[-1] - self.t[0]) if len(self) > 1 else 0.0
+
+    def sample(self, i: int) -> Sample:
+        """Sample ``i`` (arrays are views)."""
+        return Sample(t=float(self.t[i]), q=self.q[i], tau=self.tau[i],
+                      qd=None if self.qd is None else self.qd[i],
+                      q_cmd=None if self.q_cmd is None else self.q_cmd[i])
+
+    def samples(self):
+        """Iterate over the samples in order."""
+        for i in range(len(self)):
+            yield self.sample(i)
+
+    def select(self, index) -> "SampleLog":
+        """A new log with the rows ``index`` (slice, mask or indices)."""
+        def take(arr):
+            return None if arr is None else arr[index]
+        return SampleLog(t=self.t[index], q=self.q[index], tau=self.tau[index], qd=take(self.qd),
+                         q_cmd=take(self.q_cmd), contact=take(self.contact), link=take(self.link),
+                         force=take(self.force), point=take(self.point), joint_names=self.joint_names)
+
+    @classmethod
+    def from_samples(cls, samples, nq: int) -> "SampleLog":
+        """Stack an iterable of :class:`Sample` (all with or all without qd / q_cmd)."""
+        rows = [s.checked(nq) for s in samples]
+        if not rows:
+            raise InputError("samples: empty")
+
+        def stack(name):
+            values = [getattr(r, name) for r in rows]
+            if all(v is None for v in values):
+                return None
+            if any(v is None for v in values):
+                raise InputError(f"{name}: given for some samples and not others")
+            return np.stack(values)
+
+        return cls(t=np.array([r.t for r in rows]), q=stack("q"), tau=stack("tau"), qd=stack("qd"),
+                   q_cmd=stack("q_cmd"))

@@ -1,0 +1,356 @@
+"""The detector protocol: ``update(Sample) -> Decision``, ``reset()``, ``calibrate(samples)``.
+
+A detector is a small class whose parameters are fixed at construction and whose state is read-only
+from outside. The base class owns what every detector shares: parameter checking, sensor-fault
+handling (NaN/inf, time going backwards, gaps), the calibrated model and thresholds, save/load.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Iterable, Mapping, NamedTuple
+
+import numpy as np
+
+from ..model import Robot
+from ..samples import InputError, Sample, SampleLog
+
+__all__ = ["Decision", "Detector", "Parameter", "Calibration", "as_log"]
+
+
+class Decision(NamedTuple):
+    """What a detector concludes from one sample (it does not latch: halting is the caller's job).
+    Immutable (a named tuple: cheap to create at 1 kHz).
+
+    Attributes
+    ----------
+    t : float, the sample's time (s)
+    collision : bool, a contact is declared for this sample (also True on a fault when fail-safe)
+    score : float, the detector's test statistic (NaN when not evaluated)
+    threshold : float, ``collision`` when ``score > threshold`` (same scale as ``score``)
+    evaluated : bool, False when the detector could not judge this sample (e.g. ``seed_pf`` in motion)
+    link : str or None, the estimated contact link (one of ``robot.link_names``)
+    force : (3,) array or None, estimated contact force, world frame (N)
+    fault : str or None, a sensor fault found in the sample (names the field)
+    external_torque : (nq,) array or None, estimated external joint torque τ_ext (N·m)
+    predicted_tau : (nq,) array or None, the model's joint torque for this sample (N·m)
+    """
+
+    t: float
+    collision: bool
+    score: float
+    threshold: float
+    evaluated: bool
+    link: str | None = None
+    force: np.ndarray | None = None
+    fault: str | None = None
+    external_torque: np.ndarray | None = None
+    predicted_tau: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A detector parameter: default, unit and meaning (also the help text of the CLI)."""
+
+    default: Any
+    unit: str
+    doc: str
+    kind: type = float
+    choices: tuple = ()
+    minimum: float | None = None
+
+    def check(self, name: str, value: Any) -> Any:
+        if self.choices:
+            if value not in self.choices:
+                raise InputError(f"{name}: expected one of {', '.join(map(str, self.choices))}, got {value!r}")
+            return value
+        if self.kind is bool:
+            if not isinstance(value, (bool, np.bool_)):
+                raise InputError(f"{name}: expected true or false, got {value!r}")
+            return bool(value)
+        try:
+            converted = self.kind(value)
+        except (TypeError, ValueError) as err:
+            raise InputError(f"{name}: expected a {self.kind.__name__} ({self.unit}), got {value!r}") from err
+        if self.kind in (int, float) and not math.isfinite(converted):
+            raise InputError(f"{name}: expected a finite number ({self.unit}), got {value!r}")
+        if self.minimum is not None and converted < self.minimum:
+            raise InputError(f"{name}: must be at least {self.minimum} {self.unit}, got {value!r}")
+        return converted
+
+
+COMMON_PARAMETERS: dict[str, Parameter] = {
+    "fail_safe": Parameter(True, "", "declare a collision on a sensor fault (NaN/inf, time going back, gap)",
+                           kind=bool),
+    "max_gap": Parameter(0.1, "s", "a longer time between samples is a fault; the detector restarts after it",
+                         minimum=1e-4),
+}
+
+
+@dataclass
+class Calibration:
+    """What ``calibrate`` learnt from collision-free samples; saved with the detector's configuration.
+
+    Attributes
+    ----------
+    dynamic_parameters : (nq, 10) identified link parameters (see ``Robot.with_dynamic_parameters``)
+    damping, friction : (nq,) identified viscous (N·m·s/rad) and Coulomb (N·m) friction
+    thresholds : detector-specific thresholds (``threshold`` and/or ``joint_thresholds``)
+    false_alarms_per_hour : the rate the thresholds were chosen for
+    samples, duration_s : size of the calibration log
+    rms_before_nm, rms_after_nm : (nq,) RMS joint-torque error of the nominal and identified models
+    """
+
+    dynamic_parameters: np.ndarray
+    damping: np.ndarray
+    friction: np.ndarray
+    thresholds: dict
+    false_alarms_per_hour: float
+    samples: int
+    duration_s: float
+    rms_before_nm: np.ndarray
+    rms_after_nm: np.ndarray
+
+    def as_dict(self) -> dict:
+        return {"dynamic_parameters": self.dynamic_parameters.tolist(), "damping": self.damping.tolist(),
+                "friction": self.friction.tolist(), "thresholds": _jsonable(self.thresholds),
+                "false_alarms_per_hour": self.false_alarms_per_hour, "samples": self.samples,
+                "duration_s": self.duration_s, "rms_before_nm": self.rms_before_nm.tolist(),
+                "rms_after_nm": self.rms_after_nm.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> "Calibration":
+        try:
+            return cls(dynamic_parameters=np.array(data["dynamic_parameters"], dtype=float),
+                       damping=np.array(data["damping"], dtype=float),
+                       friction=np.array(data["friction"], dtype=float), thresholds=dict(data["thresholds"]),
+                       false_alarms_per_hour=float(data["false_alarms_per_hour"]), samples=int(data["samples"]),
+                       duration_s=float(data["duration_s"]),
+                       rms_before_nm=np.array(data["rms_before_nm"], dtype=float),
+                       rms_after_nm=np.array(data["rms_after_nm"], dtype=float))
+        except (KeyError, TypeError, ValueError) as err:
+            raise InputError(f"calibration: invalid or incomplete calibration record ({err})") from err
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def as_log(samples: SampleLog | Iterable[Sample], nq: int) -> SampleLog:
+    """Accept a :class:`SampleLog` or an iterable of :class:`Sample`."""
+    if isinstance(samples, SampleLog):
+        if samples.nq != nq:
+            raise InputError(f"samples: expected {nq} joints, got {samples.nq}")
+        return samples
+    return SampleLog.from_samples(samples, nq)
+
+
+class Detector(ABC):
+    """Base class of all detectors. Subclasses set ``kind``, ``PARAMETERS`` and implement
+    ``_restart`` (state from a first sample), ``_step`` (one well-formed sample) and
+    ``_choose_thresholds`` (from collision-free samples)."""
+
+    kind: ClassVar[str]
+    summary: ClassVar[str]
+    PARAMETERS: ClassVar[dict[str, Parameter]]
+
+    def __init__(self, robot: Robot, **params: Any) -> None:
+        if not isinstance(robot, Robot):
+            raise InputError(f"robot: expected a torquewatch.Robot, got {type(robot).__name__}")
+        spec = self.parameter_spec()
+        unknown = sorted(set(params) - set(spec))
+        if unknown:
+            raise InputError(f"{', '.join(unknown)}: unknown parameter(s) of {self.kind}; "
+                             f"known: {', '.join(sorted(spec))}")
+        self._params = {name: p.default for name, p in spec.items()}
+        for name, value in params.items():
+            self._params[name] = spec[name].check(name, value)
+        self._validate_params()
+        self.nominal_robot = robot
+        self._robot = robot
+        self._calibration: Calibration | None = None
+        self._on_model_change()
+        self._set_thresholds(self._default_thresholds())
+        self.reset()
+
+    # -- parameters --------------------------------------------------------------------------------
+    @classmethod
+    def parameter_spec(cls) -> dict[str, Parameter]:
+        return {**cls.PARAMETERS, **COMMON_PARAMETERS}
+
+    @property
+    def params(self) -> dict[str, Any]:
+        """The parameters in force (a copy)."""
+        return dict(self._params)
+
+    def _validate_params(self) -> None:
+        """Cross-parameter checks (override)."""
+
+    @property
+    def robot(self) -> Robot:
+        """The model the detector predicts with: the identified one after ``calibrate``."""
+        return self._robot
+
+    @property
+    def calibration(self) -> Calibration | None:
+        return self._calibration
+
+    # -- state -----------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget all state (filters, particles, time); parameters and calibration stay."""
+        self._t_prev: float | None = None
+        self._started = False
+
+    def update(self, sample: Sample) -> Decision:
+        """Decide for this sample only.
+
+        Raises
+        ------
+        InputError
+            Wrong joint count or types, or a field the detector needs is missing.
+        """
+        if not isinstance(sample, Sample):
+            raise InputError(f"sample: expected a torquewatch.Sample, got {type(sample).__name__}")
+        s = sample.checked(self._robot.nq)
+        self._check_fields(s)
+        fault = s.fault()
+        restart = False
+        if fault is None and self._t_prev is not None:
+            dt = s.t - self._t_prev
+            if dt <= 0.0:
+                fault = f"t: time did not advance ({s.t:.6f} s after {self._t_prev:.6f} s)"
+            elif dt > self._params["max_gap"]:
+                fault = f"t: gap of {dt:.3f} s between samples (max_gap {self._params['max_gap']} s)"
+                restart = True
+        if fault is not None:
+            if restart:
+                self._t_prev = s.t
+                self._restart(s)
+            return Decision(t=s.t, collision=bool(self._params["fail_safe"]), score=math.nan,
+                            threshold=self.threshold, evaluated=False, fault=fault)
+        if self._t_prev is None:
+            self._t_prev = s.t
+            self._restart(s)
+            return self._first_decision(s)
+        dt = s.t - self._t_prev
+        self._t_prev = s.t
+        return self._step(s, dt)
+
+    def _check_fields(self, sample: Sample) -> None:
+        """Raise InputError when a field this detector needs is missing (override)."""
+
+    def _first_decision(self, sample: Sample) -> Decision:
+        return Decision(t=sample.t, collision=False, score=math.nan, threshold=self.threshold, evaluated=False)
+
+    @abstractmethod
+    def _restart(self, sample: Sample) -> None:
+        """Initialize the state from a (first, or first after a gap) well-formed sample."""
+
+    @abstractmethod
+    def _step(self, sample: Sample, dt: float) -> Decision:
+        """Advance by one well-formed sample, ``dt`` s after the previous one."""
+
+    # -- thresholds and calibration ------------------------------------------------------------------
+    @property
+    def threshold(self) -> float:
+        """The score threshold (score > threshold is a collision)."""
+        return self._threshold
+
+    def _set_thresholds(self, thresholds: dict) -> None:
+        self._thresholds = dict(thresholds)
+        self._threshold = float(thresholds["threshold"])
+
+    @abstractmethod
+    def _default_thresholds(self) -> dict:
+        """Thresholds before calibration, from the parameters."""
+
+    @abstractmethod
+    def _choose_thresholds(self, log: SampleLog, false_alarms_per_hour: float) -> dict:
+        """Thresholds for a false-alarm rate, from a collision-free log (model already identified)."""
+
+    def calibrate(self, samples: SampleLog | Iterable[Sample], false_alarms_per_hour: float = 0.1, *,
+                  identify: bool = True) -> Calibration:
+        """Learn from collision-free samples: identify the dynamic model, then set thresholds.
+
+        Parameters
+        ----------
+        samples : SampleLog or iterable of Sample
+            Collision-free data from the robot in use (rest and motion; the more poses the better).
+        false_alarms_per_hour : float
+            Target rate of false alarm onsets (1/h) in collision-free operation.
+        identify : bool
+            Identify link inertial parameters and joint friction first (regularized least squares on
+            Pinocchio's joint-torque regressor). With False, the nominal model is kept.
+        """
+        from .calibration import identify_dynamics
+
+        if not (false_alarms_per_hour > 0 and math.isfinite(false_alarms_per_hour)):
+            raise InputError(f"false_alarms_per_hour: expected a positive rate, got {false_alarms_per_hour!r}")
+        log = as_log(samples, self.nominal_robot.nq)
+        if identify:
+            identified = identify_dynamics(self.nominal_robot, log)
+            robot, rms_before, rms_after = identified.robot, identified.rms_before_nm, identified.rms_after_nm
+        else:
+            from .calibration import model_rms_error
+
+            robot = self.nominal_robot
+            rms_before = rms_after = model_rms_error(robot, log)
+        self._robot = robot
+        self._on_model_change()
+        self.reset()
+        thresholds = self._choose_thresholds(log, false_alarms_per_hour)
+        self._set_thresholds(thresholds)
+        self._calibration = Calibration(
+            dynamic_parameters=robot.dynamic_parameters(), damping=robot.damping.copy(),
+            friction=robot.friction.copy(), thresholds=thresholds, false_alarms_per_hour=false_alarms_per_hour,
+            samples=len(log), duration_s=log.duration, rms_before_nm=rms_before, rms_after_nm=rms_after)
+        self.reset()
+        return self._calibration
+
+    def _on_model_change(self) -> None:
+        """Called when the prediction model changes (calibration, load); override to rebuild caches."""
+
+    def scores(self, log: SampleLog) -> list[Decision]:
+        """Run the detector over a whole log from a reset state (the state is reset again after)."""
+        self.reset()
+        decisions = [self.update(s) for s in log.samples()]
+        self.reset()
+        return decisions
+
+    # -- configuration ----------------------------------------------------------------------------------
+    def config(self) -> dict:
+        """A JSON-able description: kind, parameters, calibration (model and thresholds)."""
+        return {"kind": self.kind, "robot": self.nominal_robot.name, "params": _jsonable(self._params),
+                "calibration": None if self._calibration is None else self._calibration.as_dict()}
+
+    def save(self, path: str | Path) -> None:
+        """Write :meth:`config` as JSON."""
+        Path(path).write_text(json.dumps(self.config(), indent=2))
+
+    def _apply_calibration(self, calibration: Calibration) -> None:
+        nq = self.nominal_robot.nq
+        if calibration.dynamic_parameters.shape != (nq, 10):
+            raise InputError(f"calibration: dynamic_parameters for {calibration.dynamic_parameters.shape[0]} "
+                             f"links, the robot has {nq}")
+        self._robot = self.nominal_robot.with_dynamic_parameters(
+            calibration.dynamic_parameters, damping=calibration.damping, friction=calibration.friction)
+        self._on_model_change()
+        self._set_thresholds(calibration.thresholds)
+        self._calibration = calibration
+        self.reset()
+
+    def __repr__(self) -> str:
+        state = "calibrated" if self._calibration else "uncalibrated"
+        return f"{type(self).__name__}({self.nominal_robot.name!r}, {state}, threshold={self.threshold:.4g})"

@@ -1,0 +1,104 @@
+"""Shared machinery of detectors that estimate the external joint torque τ_ext directly
+(``residual``, ``momentum_observer``): per-joint thresholds, a normalized score, debounce,
+isolation/identification at alarm, and per-joint threshold calibration.
+
+score = maxᵢ |τ̂_ext,ᵢ| / θᵢ with threshold 1; a collision needs ``debounce`` consecutive samples over it.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import abstractmethod
+
+import numpy as np
+
+from ..samples import InputError, Sample, SampleLog
+from .base import Decision, Detector, Parameter
+from .calibration import threshold_for_rate
+from .contact import ContactTracker
+
+__all__ = ["JointTorqueDetector"]
+
+JOINT_PARAMETERS = {
+    "threshold_nm": Parameter(2.5, "N·m", "per-joint |τ_ext| threshold before calibration", minimum=1e-6),
+    "debounce": Parameter(2, "samples", "consecutive samples over the threshold before a collision", kind=int,
+                          minimum=1),
+    "isolation_fraction": Parameter(0.5, "", "a joint's residual is significant above this fraction of its "
+                                    "threshold (isolation: the last significant joint bounds the link)",
+                                    minimum=0.0),
+    "isolation_interval": Parameter(0.02, "s", "during an alarm, the contact link and force are re-estimated "
+                                    "this often", minimum=0.0),
+}
+
+
+class JointTorqueDetector(Detector):
+    """Base of detectors whose estimate is τ̂_ext (nq,) N·m; subclasses implement ``_estimate``."""
+
+    def _default_thresholds(self) -> dict:
+        return {"threshold": 1.0, "joint_thresholds": [self._params["threshold_nm"]] * self.nominal_robot.nq}
+
+    def _set_thresholds(self, thresholds: dict) -> None:
+        joint = np.asarray(thresholds["joint_thresholds"], dtype=float)
+        if joint.shape != (self.nominal_robot.nq,) or not np.all(joint > 0):
+            raise InputError(f"joint_thresholds: expected {self.nominal_robot.nq} positive values (N·m)")
+        super()._set_thresholds(thresholds)
+        self._joint_thresholds = joint
+
+    @property
+    def joint_thresholds(self) -> np.ndarray:
+        """Per-joint |τ_ext| thresholds θ (nq,) N·m."""
+        return self._joint_thresholds.copy()
+
+    def _on_model_change(self) -> None:
+        self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])
+
+    def reset(self) -> None:
+        super().reset()
+        self._over_count = 0
+        self._tracker.reset()
+
+    @abstractmethod
+    def _estimate(self, sample: Sample, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(τ̂_ext (nq,), predicted τ (nq,)) in N·m for this sample."""
+
+    def _step(self, sample: Sample, dt: float) -> Decision:
+        external, predicted = self._estimate(sample, dt)
+        ratio = np.abs(external) / self._joint_thresholds
+        score = float(ratio.max())
+        self._over_count = self._over_count + 1 if score > 1.0 else 0
+        collision = self._over_count >= self._params["debounce"]
+        link = force = None
+        if collision:
+            significant = np.flatnonzero(ratio > self._params["isolation_fraction"])
+            first = int(significant[-1]) if significant.size else 0
+            estimate = self._tracker.estimate(sample.t, sample.q, external, first_link=first,
+                                              noise=self._noise_scale())
+            link, force = estimate.link, estimate.force
+        else:
+            self._tracker.reset()
+        return Decision(t=sample.t, collision=collision, score=score, threshold=1.0, evaluated=True, link=link,
+                        force=force, external_torque=external, predicted_tau=predicted)
+
+    def _noise_scale(self) -> np.ndarray:
+        """Per-joint noise scale (N·m) for the contact fit: the thresholds are a fixed multiple of it."""
+        return self._joint_thresholds / 6.0
+
+    def _choose_thresholds(self, log: SampleLog, false_alarms_per_hour: float) -> dict:
+        self.reset()
+        estimates = []
+        for sample in log.samples():
+            decision = self.update(sample)
+            if decision.evaluated and decision.external_torque is not None:
+                estimates.append(np.abs(decision.external_torque))
+        self.reset()
+        if not estimates:
+            raise InputError("samples: no sample could be evaluated")
+        values = np.array(estimates)
+        samples_per_hour = values.shape[0] / (max(log.duration, 1e-9) / 3600.0)
+        per_joint_rate = false_alarms_per_hour / self.nominal_robot.nq  # Bonferroni over joints
+        joint = [threshold_for_rate(values[:, j], false_alarms_per_hour=per_joint_rate,
+                                    samples_per_hour=samples_per_hour) for j in range(values.shape[1])]
+        return {"threshold": 1.0, "joint_thresholds": joint}
+
+    def _first_decision(self, sample: Sample) -> Decision:
+        return Decision(t=sample.t, collision=False, score=math.nan, threshold=1.0, evaluated=False)

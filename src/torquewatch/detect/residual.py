@@ -1,0 +1,45 @@
+"""``residual``: the direct joint-torque residual r = τ − (RNEA(q, q̇_f, q̈_f) + friction(q̇_f)).
+
+Velocity and acceleration are low-passed finite differences (``cutoff_hz``); the measured torque is
+low-passed the same way. The external torque estimate is τ̂_ext = −r (τ = model − τ_ext). Simple and
+immediate, but the acceleration estimate lags fast moves at 100 Hz: prefer ``momentum_observer``
+when the arm moves quickly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..samples import Sample
+from .base import Parameter
+from .filters import DerivativeFilter, lowpass_gain
+from .joint_torque import JOINT_PARAMETERS, JointTorqueDetector
+
+__all__ = ["TorqueResidual"]
+
+
+class TorqueResidual(JointTorqueDetector):
+    kind = "residual"
+    summary = "direct torque residual with filtered derivatives: rest and slow motion"
+    PARAMETERS = {
+        **JOINT_PARAMETERS,
+        "cutoff_hz": Parameter(8.0, "Hz", "low-pass cut-off of velocity, acceleration and torque", minimum=1e-3),
+    }
+
+    def reset(self) -> None:
+        super().reset()
+        self._derivatives = DerivativeFilter(self._params["cutoff_hz"])
+        self._tau_filtered: np.ndarray | None = None
+
+    def _restart(self, sample: Sample) -> None:
+        self._derivatives.restart(sample.q, sample.qd)
+        self._tau_filtered = sample.tau.copy()
+        self._over_count = 0
+
+    def _estimate(self, sample: Sample, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        self._derivatives.step(sample.q, sample.qd, dt)
+        a = lowpass_gain(self._params["cutoff_hz"], dt)
+        self._tau_filtered = self._tau_filtered + a * (sample.tau - self._tau_filtered)
+        qd, qdd = self._derivatives.qd, self._derivatives.qdd
+        predicted = self.robot.inverse_dynamics(sample.q, qd, qdd) + self.robot.joint_friction(qd)
+        return predicted - self._tau_filtered, predicted

@@ -1,0 +1,194 @@
+"""``seed_pf``: the 2017 seed's particle filter in joint-torque space, with its maths corrected.
+
+Each update (DESIGN §3):
+  x⁽ⁿ⁾ = q_ref + ε,  ε ~ N(0, σ_q² I) truncated at ±3σ_q   (q_ref = measured q, or q_cmd)
+  τ̂⁽ⁿ⁾ = g(x⁽ⁿ⁾)                                          (gravity only: valid at rest)
+  log p⁽ⁿ⁾ = Σᵢ log N(τᵢ − τ̂ᵢ⁽ⁿ⁾; 0, σ_τ²)
+  η = (1/N) Σₙ p⁽ⁿ⁾ (log-sum-exp);  score = −log η;  collision when score > threshold (η below e^−threshold)
+  systematic resampling of the particles by p (the posterior over the true joint angles)
+It is evaluated only at rest: |q̇| below ``settle_velocity`` for ``settle_time``, and with
+``prior="commanded"`` also the command unchanged for ``command_settle_time``; otherwise
+``evaluated=False``. The whole update runs in one compiled kernel (``ChainKernels.seed_pf_step``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..bench import register_benchmark
+from ..samples import InputError, Sample, SampleLog
+from .base import Decision, Detector, Parameter
+from .calibration import threshold_for_rate
+from .contact import ContactTracker
+
+__all__ = ["SeedParticleFilter", "reference_step"]
+
+
+class SeedParticleFilter(Detector):
+    kind = "seed_pf"
+    summary = "the seed's particle filter (gravity-only, corrected): at rest only"
+    PARAMETERS = {
+        "n_particles": Parameter(1000, "", "number of particles", kind=int, minimum=1),
+        "sigma_q": Parameter(0.0087, "rad", "joint-angle prior standard deviation (Baxter's 0.5° tolerance)",
+                             minimum=0.0),
+        "sigma_tau": Parameter(0.5, "N·m", "joint-torque likelihood standard deviation", minimum=1e-6),
+        "prior": Parameter("measured", "", "centre of the joint-angle prior", kind=str,
+                           choices=("measured", "commanded")),
+        "threshold": Parameter(30.0, "", "score (−log η) above which a collision is declared (uncalibrated)"),
+        "settle_velocity": Parameter(0.05, "rad/s", "the arm is at rest when every |q̇| is below this",
+                                     minimum=0.0),
+        "settle_time": Parameter(0.25, "s", "how long the arm must have been at rest", minimum=0.0),
+        "command_settle_time": Parameter(1.0, "s", "with prior='commanded': how long the command must be unchanged",
+                                         minimum=0.0),
+        "seed": Parameter(0, "", "random stream of the particles", kind=int, minimum=0),
+        "isolation_interval": Parameter(0.02, "s", "during an alarm, the contact link and force are re-estimated "
+                                        "this often", minimum=0.0),
+    }
+
+    def _default_thresholds(self) -> dict:
+        return {"threshold": self._params["threshold"]}
+
+    def _on_model_change(self) -> None:
+        self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])
+
+    def reset(self) -> None:
+        super().reset()
+        n, nq = self._params["n_particles"], self.nominal_robot.nq
+        self._particles = np.empty((n, nq))
+        self._prior = np.empty((n, nq))
+        self._loglik = np.empty(n)
+        self._mean = np.empty(nq)
+        self._predicted = np.empty(nq)
+        self._step_index = 0
+        self._still_since: float | None = None
+        self._command_since: float | None = None
+        self._q_cmd_prev: np.ndarray | None = None
+        self._q_prev: np.ndarray | None = None
+        self._velocity_filtered: np.ndarray | None = None
+        self._tracker.reset()
+
+    # -- read-only state ------------------------------------------------------------------------------
+    @property
+    def particles(self) -> np.ndarray:
+        """Resampled particles of the last evaluated update, (N, nq) rad (a copy)."""
+        return self._particles.copy()
+
+    @property
+    def q_estimate(self) -> np.ndarray:
+        """Posterior mean of the joint angles at the last evaluated update, (nq,) rad."""
+        return self._mean.copy()
+
+    def _check_fields(self, sample: Sample) -> None:
+        if self._params["prior"] == "commanded" and sample.q_cmd is None:
+            raise InputError("q_cmd: required by seed_pf with prior='commanded'")
+
+    def _restart(self, sample: Sample) -> None:
+        self._still_since = None
+        self._command_since = sample.t
+        self._q_cmd_prev = None if sample.q_cmd is None else sample.q_cmd.copy()
+        self._q_prev = sample.q.copy()
+        self._velocity_filtered = None
+
+    def _at_rest(self, sample: Sample, dt: float) -> bool:
+        if sample.qd is not None:
+            speed = max(map(abs, sample.qd.tolist()))
+        else:  # differentiate q, smoothed (encoder steps make raw differences spiky)
+            raw = (sample.q - self._q_prev) / dt
+            a = 1.0 - math.exp(-2.0 * math.pi * 5.0 * dt)
+            self._velocity_filtered = raw if self._velocity_filtered is None else (
+                self._velocity_filtered + a * (raw - self._velocity_filtered))
+            speed = float(np.max(np.abs(self._velocity_filtered)))
+            self._q_prev = sample.q.copy()
+        if speed > self._params["settle_velocity"]:
+            self._still_since = None
+        elif self._still_since is None:
+            self._still_since = sample.t
+        rest = self._still_since is not None and sample.t - self._still_since >= self._params["settle_time"]
+        if self._params["prior"] == "commanded":
+            if self._q_cmd_prev is None or not np.array_equal(sample.q_cmd, self._q_cmd_prev):
+                self._command_since = sample.t
+                self._q_cmd_prev = sample.q_cmd.copy()
+            rest = rest and sample.t - self._command_since >= self._params["command_settle_time"]
+        return rest
+
+    def _step(self, sample: Sample, dt: float) -> Decision:
+        if not self._at_rest(sample, dt):
+            return Decision(t=sample.t, collision=False, score=math.nan, threshold=self.threshold, evaluated=False)
+        q_ref = sample.q if self._params["prior"] == "measured" else sample.q_cmd
+        log_eta = self.robot.kernels.seed_pf_step(
+            q_ref, sample.tau, self._params["sigma_q"], self._params["sigma_tau"], self._params["seed"],
+            self._step_index, self._particles, self._loglik, self._prior, self._mean, self._predicted)
+        self._step_index += 1
+        score = -log_eta
+        collision = score > self.threshold
+        link = force = None
+        external = self._predicted - sample.tau  # τ_ext = g(x̂) − τ at rest
+        if collision:
+            significant = np.abs(external) > 3.0 * self._params["sigma_tau"]
+            first = int(np.flatnonzero(significant)[-1]) if significant.any() else 0
+            estimate = self._tracker.estimate(sample.t, self._mean, external, first_link=first,
+                                              noise=np.full(self.robot.nq, self._params["sigma_tau"]))
+            link, force = estimate.link, estimate.force
+        else:
+            self._tracker.reset()
+        return Decision(t=sample.t, collision=collision, score=score, threshold=self.threshold, evaluated=True,
+                        link=link, force=force, external_torque=external, predicted_tau=self._predicted.copy())
+
+    def _choose_thresholds(self, log: SampleLog, false_alarms_per_hour: float) -> dict:
+        decisions = self.scores(log)
+        scores = np.array([d.score for d in decisions])
+        evaluated = np.isfinite(scores)
+        hours = max(log.duration, 1e-9) / 3600.0
+        samples_per_hour = max(int(evaluated.sum()), 1) / hours
+        return {"threshold": threshold_for_rate(scores, false_alarms_per_hour=false_alarms_per_hour,
+                                                samples_per_hour=samples_per_hour)}
+
+
+def reference_step(model, data, q_ref: np.ndarray, tau: np.ndarray, *, sigma_q: float, sigma_tau: float,
+                   n_particles: int, seed: int, step: int) -> dict[str, np.ndarray | float]:
+    """The same update as the compiled kernel, in numpy with a Python loop over Pinocchio's gravity
+    (the benchmark's reference and the tests' independent implementation; same random draws)."""
+    import pinocchio as pin
+
+    from ..kernels import draw_truncated_normal, resampling_offset
+
+    nq = q_ref.shape[0]
+    prior = q_ref + sigma_q * draw_truncated_normal(seed, step, n_particles * nq).reshape(n_particles, nq)
+    predicted = np.array([pin.computeGeneralizedGravity(model, data, x) for x in prior])
+    loglik = (-0.5 * np.sum(((tau - predicted) / sigma_tau) ** 2, axis=1)
+              - nq * (math.log(sigma_tau) + 0.5 * math.log(2 * math.pi)))
+    top = loglik.max()
+    weights = np.exp(loglik - top)
+    total = weights.sum()
+    log_eta = top + math.log(total) - math.log(n_particles)
+    cdf = np.cumsum(weights)
+    u = (resampling_offset(seed, step) + np.arange(n_particles)) * (total / n_particles)
+    index = np.minimum(np.searchsorted(cdf, u, side="left"), n_particles - 1)
+    w = weights / total
+    return {"log_eta": log_eta, "prior": prior, "loglik": loglik, "particles": prior[index],
+            "mean": w @ prior, "predicted": w @ predicted}
+
+
+@register_benchmark("seed_pf_update")
+def _bench_seed_pf(robot, n: int, rng: np.random.Generator):
+    q = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    tau = robot.gravity(q) + rng.normal(scale=0.5, size=robot.nq)
+    detector = SeedParticleFilter(robot, n_particles=n, settle_time=0.0)
+    t = [0.0]
+
+    def ours() -> None:
+        t[0] += 0.01
+        detector.update(Sample(t=t[0], q=q, qd=np.zeros(robot.nq), tau=tau))
+
+    model = robot.pin_model
+    data = model.createData()
+    step = [0]
+
+    def reference() -> None:
+        step[0] += 1
+        reference_step(model, data, q, tau, sigma_q=0.0087, sigma_tau=0.5, n_particles=n, seed=0, step=step[0])
+
+    ours()
+    return ours, reference

@@ -1,0 +1,119 @@
+"""Metrics of a detector's decisions against a stream's ground truth (DESIGN §7)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..detect import Decision
+from ..samples import InputError, SampleLog
+
+__all__ = ["ContactOutcome", "StreamMetrics", "contact_intervals", "alarm_onsets", "score_stream"]
+
+
+@dataclass(frozen=True)
+class ContactOutcome:
+    """One ground-truth contact: when, whether and how fast it was detected, isolation and force error."""
+
+    onset_t: float
+    end_t: float
+    link_true: int
+    force_true_n: float
+    detected: bool
+    delay_s: float | None
+    link_estimated: int | None
+    force_rel_err: float | None
+
+
+@dataclass
+class StreamMetrics:
+    duration_s: float
+    contact_free_s: float
+    false_alarm_onsets: int
+    outcomes: list[ContactOutcome] = field(default_factory=list)
+
+    @property
+    def detection_rate(self) -> float:
+        return float(np.mean([o.detected for o in self.outcomes])) if self.outcomes else float("nan")
+
+    @property
+    def delays(self) -> np.ndarray:
+        return np.array([o.delay_s for o in self.outcomes if o.detected])
+
+    @property
+    def isolation_rate(self) -> float:
+        hits = [o.link_estimated == o.link_true for o in self.outcomes if o.detected]
+        return float(np.mean(hits)) if hits else float("nan")
+
+    @property
+    def force_errors(self) -> np.ndarray:
+        return np.array([o.force_rel_err for o in self.outcomes if o.force_rel_err is not None])
+
+    def merge(self, other: "StreamMetrics") -> "StreamMetrics":
+        return StreamMetrics(self.duration_s + other.duration_s, self.contact_free_s + other.contact_free_s,
+                             self.false_alarm_onsets + other.false_alarm_onsets, self.outcomes + other.outcomes)
+
+
+def contact_intervals(contact: np.ndarray) -> list[tuple[int, int]]:
+    """Index ranges [start, stop) of the runs of True in ``contact`` (T,)."""
+    padded = np.concatenate([[False], np.asarray(contact, bool), [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(int)))
+    return list(zip(edges[::2], edges[1::2]))
+
+
+def alarm_onsets(collision: np.ndarray) -> np.ndarray:
+    """Indices where ``collision`` (T,) turns True."""
+    collision = np.asarray(collision, bool)
+    return np.flatnonzero(collision & ~np.concatenate([[False], collision[:-1]]))
+
+
+def score_stream(log: SampleLog, decisions: list[Decision], *, grace_s: float = 0.3,
+                 force_window_s: float = 0.2, robot=None) -> StreamMetrics:
+    """Compare decisions with the ground truth of ``log``.
+
+    An alarm onset inside a contact (or up to ``grace_s`` after it) belongs to that contact; any other is
+    a false alarm (fault decisions included). A contact is detected by an alarm during it; its delay
+    runs from contact onset to the first alarm. Isolation uses the link estimated at the last alarm in
+    the ``force_window_s`` after detection (the estimate once the residual has settled); the force error
+    is the median of |F̂ − F| / |F| over the alarms in that window.
+    """
+    if log.contact is None:
+        raise InputError("log: has no ground truth (contact)")
+    if len(decisions) != len(log):
+        raise InputError(f"decisions: {len(decisions)} for {len(log)} samples")
+    t = log.t
+    collision = np.array([d.collision for d in decisions])
+    owned = np.zeros(len(log), bool)
+    outcomes = []
+    for start, stop in contact_intervals(log.contact):
+        end_t = t[stop - 1]
+        grace_stop = int(np.searchsorted(t, end_t + grace_s, side="right"))
+        owned[start:grace_stop] = True
+        hits = np.flatnonzero(collision[start:stop])
+        truth_force = log.force[start:stop]
+        if hits.size:
+            first = start + hits[0]
+            window = [i for i in range(first, stop) if collision[i] and t[i] <= t[first] + force_window_s
+                      and decisions[i].force is not None]
+            link_name = decisions[window[-1]].link if window else decisions[first].link
+            link_est = None if link_name is None else _link_index(decisions, link_name, robot)
+            errors = [np.linalg.norm(decisions[i].force - log.force[i]) / max(np.linalg.norm(log.force[i]), 1e-9)
+                      for i in window]
+            outcomes.append(ContactOutcome(t[start], end_t, int(log.link[start]),
+                                           float(np.linalg.norm(truth_force, axis=1).max()), True,
+                                           float(t[first] - t[start]), link_est,
+                                           float(np.median(errors)) if errors else None))
+        else:
+            outcomes.append(ContactOutcome(t[start], end_t, int(log.link[start]),
+                                           float(np.linalg.norm(truth_force, axis=1).max()), False, None, None, None))
+    false_onsets = int(np.sum(~owned[alarm_onsets(collision)]))
+    dt = np.diff(t, append=t[-1])
+    return StreamMetrics(duration_s=log.duration, contact_free_s=float(np.sum(dt[~owned])),
+                         false_alarm_onsets=false_onsets, outcomes=outcomes)
+
+
+def _link_index(decisions, name: str, robot) -> int | None:
+    if robot is None:
+        return None
+    return robot.link_names.index(name)

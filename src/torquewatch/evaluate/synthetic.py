@@ -1,0 +1,211 @@
+"""Model-based synthetic streams: exact dynamics of a (possibly perturbed) robot model, no physics engine.
+
+The measured torque is what the arm's actuators give for the motion:
+    τ = RNEA(q, q̇, q̈) + D q̇ + F_c sign(q̇) − J_cᵀ F + noise      (M q̈ + C q̇ + g = τ + τ_ext)
+Motions are quintic point-to-point moves separated by rests (like the seed's experiment); contacts are
+forces on points of the links' capsules. Every stream carries the ground truth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model import Robot
+from ..samples import InputError, SampleLog
+
+__all__ = ["ContactEvent", "Motion", "quintic", "moves_and_rests", "random_contact", "synthesize", "contact_stream",
+           "perturbed_robot"]
+
+
+def quintic(q0: np.ndarray, q1: np.ndarray, duration: float, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Rest-to-rest quintic from q0 to q1 over ``duration`` s at times t (T,): q, q̇, q̈ each (T, nq)."""
+    s = np.clip(np.asarray(t, dtype=float) / duration, 0.0, 1.0)[:, None]
+    delta = (np.asarray(q1) - np.asarray(q0))[None, :]
+    position = 10 * s**3 - 15 * s**4 + 6 * s**5
+    velocity = (30 * s**2 - 60 * s**3 + 30 * s**4) / duration
+    acceleration = (60 * s - 180 * s**2 + 120 * s**3) / duration**2
+    return q0 + delta * position, delta * velocity, delta * acceleration
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A commanded motion sampled at ``rate_hz``: t (T,) s, q/qd/qdd (T, nq), q_cmd (T, nq) the move targets,
+    moving (T,) bool, move_index (T,) int (1-based move number, 0 before the first)."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    q_cmd: np.ndarray
+    moving: np.ndarray
+    move_index: np.ndarray
+
+
+def moves_and_rests(robot: Robot, rng: np.random.Generator, *, n_moves: int, start: np.ndarray | None = None,
+                    amplitude: float = 0.3, move_time: float = 4.0, rest_time: float = 2.0,
+                    rate_hz: float = 100.0, joints: np.ndarray | None = None) -> Motion:
+    """Rest, then ``n_moves`` random quintic moves (±``amplitude`` rad around ``start``), each followed by a rest."""
+    start = robot.named_poses.get("neutral", robot.named_poses["mid_range"]) if start is None else np.asarray(start)
+    moving_joints = np.ones(robot.nq, bool) if joints is None else np.asarray(joints, bool)
+    lower, upper = robot.position_lower + 0.05, robot.position_upper - 0.05
+    dt = 1.0 / rate_hz
+    segments = []
+    current = start.copy()
+    t0 = 0.0
+
+    def rest(duration, pose, index):
+        n = int(round(duration * rate_hz))
+        zeros = np.zeros((n, robot.nq))
+        segments.append((t0 + dt * np.arange(n), np.tile(pose, (n, 1)), zeros, zeros, np.tile(pose, (n, 1)),
+                         np.zeros(n, bool), np.full(n, index)))
+        return t0 + n * dt
+
+    t0 = rest(rest_time, current, 0)
+    for k in range(1, n_moves + 1):
+        target = np.clip(start + rng.uniform(-amplitude, amplitude, robot.nq) * moving_joints, lower, upper)
+        n = int(round(move_time * rate_hz))
+        local = dt * np.arange(n)
+        q, qd, qdd = quintic(current, target, move_time, local)
+        segments.append((t0 + local, q, qd, qdd, np.tile(target, (n, 1)), np.ones(n, bool), np.full(n, k)))
+        t0 += n * dt
+        current = target
+        t0 = rest(rest_time, current, k)
+    parts = list(zip(*segments))
+    return Motion(*(np.concatenate(p) for p in parts))
+
+
+@dataclass(frozen=True)
+class ContactEvent:
+    """A contact force ``force`` (3,) N, world frame, at ``point`` (3,) m in link ``link``'s frame,
+    from ``t_on`` to ``t_off`` s (a step; ``ramp`` s of linear rise)."""
+
+    link: int
+    point: np.ndarray
+    force: np.ndarray
+    t_on: float
+    t_off: float
+    ramp: float = 0.0
+
+    def scale(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        on = (t >= self.t_on) & (t < self.t_off)
+        if self.ramp > 0:
+            return on * np.clip((t - self.t_on) / self.ramp, 0.0, 1.0)
+        return on.astype(float)
+
+
+def random_contact(robot: Robot, q: np.ndarray, rng: np.random.Generator, *, t_on: float, duration: float,
+                   links: tuple[int, ...] | None = None, magnitude: tuple[float, float] = (10.0, 40.0),
+                   min_peak_torque: float = 4.0, max_tries: int = 1000) -> ContactEvent:
+    """A push on a random capsule-surface point of a random link (default: links 3 to nq, 0-based 2..),
+    pointing into the surface (±30° off the normal), kept only if max |Jᵀ F| ≥ ``min_peak_torque`` N·m."""
+    links = tuple(range(2, robot.nq)) if links is None else links
+    capsules = robot.link_capsules()
+    for _ in range(max_tries):
+        k = int(rng.choice(links))
+        start, end, radius = capsules[k]
+        axis = end - start
+        length = np.linalg.norm(axis)
+        direction = axis / length if length > 1e-6 else np.array([0.0, 0.0, 1.0])
+        normal = rng.normal(size=3)
+        normal -= normal @ direction * direction
+        normal /= np.linalg.norm(normal)
+        point = start + rng.uniform(0.1, 0.9) * axis + radius * normal
+        rotation, _ = robot.link_pose(q, robot.link_names[k])
+        inward = -(rotation @ normal)
+        tangent = rng.normal(size=3)
+        tangent -= tangent @ inward * inward
+        tangent /= np.linalg.norm(tangent)
+        direction_world = inward + np.tan(np.radians(rng.uniform(0, 30))) * tangent
+        force = rng.uniform(*magnitude) * direction_world / np.linalg.norm(direction_world)
+        torque = robot.point_jacobian(q, robot.link_names[k], point).T @ force
+        if np.max(np.abs(torque)) >= min_peak_torque:
+            return ContactEvent(k, point, force, t_on, t_on + duration)
+    raise InputError("contact: no contact with a large enough torque signature was found")
+
+
+def perturbed_robot(robot: Robot, rng: np.random.Generator, *, model_error: float = 0.03,
+                    payload_kg: float = 0.0, payload_offset: float = 0.03) -> Robot:
+    """The 'real' robot: link masses scaled by 1 + U(±model_error), centres of mass shifted by up to
+    ``model_error`` × 0.1 m, and an optional point payload at the last link (its tip, + ``payload_offset`` m)."""
+    params = robot.dynamic_parameters().copy()
+    nq = robot.nq
+    for j in range(nq):
+        mass = params[j, 0]
+        com = params[j, 1:4] / mass
+        new_mass = mass * (1.0 + rng.uniform(-model_error, model_error))
+        new_com = com + rng.uniform(-1, 1, 3) * model_error * 0.1
+        # keep the rotational inertia about the centre of mass: I_o = I_c + m S(c)ᵀS(c)
+        inertia_o = _inertia_matrix(params[j, 4:])
+        inertia_c = inertia_o - mass * _lever_term(com)
+        new_o = inertia_c * (new_mass / mass) + new_mass * _lever_term(new_com)
+        params[j, 0], params[j, 1:4], params[j, 4:] = new_mass, new_mass * new_com, _inertia_vector(new_o)
+    if payload_kg > 0:
+        start, end, _ = robot.link_capsules()[-1]
+        axis = end - start
+        where = end + payload_offset * axis / max(np.linalg.norm(axis), 1e-9)
+        params[-1, 0] += payload_kg
+        params[-1, 1:4] += payload_kg * where
+        params[-1, 4:] += _inertia_vector(payload_kg * _lever_term(where))
+    return robot.with_dynamic_parameters(params, name=f"{robot.name} (perturbed)")
+
+
+def _lever_term(c: np.ndarray) -> np.ndarray:
+    return (c @ c) * np.eye(3) - np.outer(c, c)
+
+
+def _inertia_matrix(v: np.ndarray) -> np.ndarray:
+    ixx, ixy, iyy, ixz, iyz, izz = v
+    return np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+
+
+def _inertia_vector(m: np.ndarray) -> np.ndarray:
+    return np.array([m[0, 0], m[0, 1], m[1, 1], m[0, 2], m[1, 2], m[2, 2]])
+
+
+def synthesize(robot: Robot, motion: Motion, rng: np.random.Generator, *, contacts: tuple[ContactEvent, ...] = (),
+               torque_noise: float = 0.5, velocity_noise: float = 0.005, angle_resolution: float = 0.0) -> SampleLog:
+    """Measured samples of ``motion`` on ``robot`` with ``contacts``: torque noise (N·m, std), velocity noise
+    (rad/s, std) and encoder quantization (rad; 0 = none). Ground truth: contact, link, force, point."""
+    n = motion.t.shape[0]
+    tau = robot.inverse_dynamics(motion.q, motion.qd, motion.qdd) + robot.joint_friction(motion.qd)
+    contact = np.zeros(n, bool)
+    link = np.full(n, -1)
+    force = np.zeros((n, 3))
+    point = np.zeros((n, 3))
+    for event in contacts:
+        scale = event.scale(motion.t)
+        for i in np.flatnonzero(scale > 0):
+            f = scale[i] * event.force
+            jac = robot.point_jacobian(motion.q[i], robot.link_names[event.link], event.point)
+            tau[i] -= jac.T @ f
+            rotation, origin = robot.link_pose(motion.q[i], robot.link_names[event.link])
+            contact[i], link[i], force[i], point[i] = True, event.link, f, origin + rotation @ event.point
+    tau = tau + rng.normal(scale=torque_noise, size=tau.shape)
+    qd = motion.qd + rng.normal(scale=velocity_noise, size=motion.qd.shape)
+    q = motion.q if angle_resolution <= 0 else np.round(motion.q / angle_resolution) * angle_resolution
+    return SampleLog(t=motion.t, q=q, qd=qd, tau=tau, q_cmd=motion.q_cmd, contact=contact, link=link,
+                     force=force, point=point, joint_names=robot.joint_names)
+
+
+def contact_stream(robot: Robot, rng: np.random.Generator, *, n_moves: int, phase: str | None = "mixed",
+                   rate_hz: float = 100.0, magnitude: tuple[float, float] = (5.0, 30.0),
+                   min_peak_torque: float = 4.0, contact_duration: float = 0.5, rest_time: float = 3.0,
+                   torque_noise: float = 0.5, velocity_noise: float = 0.005) -> SampleLog:
+    """Moves and rests on ``robot`` with one contact per move: at rest (1 s into the rest after the move),
+    in motion (1 to 2.5 s into the move), ``mixed`` (alternating), or none (``phase=None``)."""
+    if phase not in (None, "rest", "motion", "mixed"):
+        raise InputError(f"phase: expected rest, motion, mixed or None, got {phase!r}")
+    motion = moves_and_rests(robot, rng, n_moves=n_moves, rate_hz=rate_hz, rest_time=rest_time)
+    contacts = []
+    for k in range(1, n_moves + 1) if phase else ():
+        at_rest = phase == "rest" or (phase == "mixed" and k % 2 == 0)
+        index = np.flatnonzero((motion.move_index == k) & (motion.moving != at_rest))
+        t_on = motion.t[index[0]] + (1.0 if at_rest else rng.uniform(1.0, 2.5))
+        i = int(np.searchsorted(motion.t, t_on))
+        contacts.append(random_contact(robot, motion.q[i], rng, t_on=t_on, duration=contact_duration,
+                                       magnitude=magnitude, min_peak_torque=min_peak_torque))
+    return synthesize(robot, motion, rng, contacts=tuple(contacts), torque_noise=torque_noise,
+                      velocity_noise=velocity_noise)
