@@ -353,4 +353,5 @@ class Detector(ABC):
 
     def __repr__(self) -> str:
         state = "calibrated" if self._calibration else "uncalibrated"
-        return f"{type(self).__name__}({self.nominal_robot.name!r}, {state}, threshold={self.threshold:.4g})"
+        return (f"{type(self).__name__}(kind={self.kind!r}, robot={self.nominal_robot.name!r}, {state}, "
+                f"threshold={self.threshold:.4g})")
