@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.torquewatch-installed
 .PHONY: demo test test-slow bench clean
 
 demo: $(STAMP)
-	$(BIN)/torquewatch info baxter_left
+	$(BIN)/torquewatch demo --out demo-output
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

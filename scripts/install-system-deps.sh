@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what torquewatch needs from Debian (12) when it is missing: Python's venv and headers,
-# a C++ compiler and CMake (for the compiled kernels). Called by the Makefile; safe to re-run.
+# a C++ compiler and CMake (for the compiled kernels), and EGL/Mesa for MuJoCo's headless renderer
+# (the demo's image of the arm). Called by the Makefile; safe to re-run.
 set -euo pipefail
 python=${1:-python3.11}
 missing=()
@@ -13,6 +14,13 @@ fi
 command -v g++ >/dev/null 2>&1 || missing+=(g++)
 command -v cmake >/dev/null 2>&1 || missing+=(cmake)
 command -v make >/dev/null 2>&1 || missing+=(make)
+have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
+have_lib 'libEGL.so.1 ' || missing+=(libegl1)
+have_lib 'libEGL_mesa.so.0 ' || missing+=(libegl-mesa0)
+have_lib 'libOpenGL.so.0 ' || missing+=(libopengl0)
+have_lib 'libGL.so.1 ' || missing+=(libgl1)
+[ -e /usr/lib/x86_64-linux-gnu/dri/swrast_dri.so ] || [ -e /usr/lib/aarch64-linux-gnu/dri/swrast_dri.so ] \
+  || missing+=(libgl1-mesa-dri)
 [ ${#missing[@]} -eq 0 ] && exit 0
 echo "torquewatch: installing Debian packages: ${missing[*]}" >&2
 if [ "$(id -u)" -eq 0 ]; then sudo=""; elif command -v sudo >/dev/null 2>&1; then sudo="sudo"; else

@@ -3,6 +3,12 @@
 Joint angles, velocities and torques in; collision, contact link and force out.
 """
 
+import os as _os
+
+# headless rendering (the demo's image of the arm) needs MuJoCo's EGL backend, chosen when mujoco is first
+# imported: default to it unless the user chose a backend
+_os.environ.setdefault("MUJOCO_GL", "egl")
+
 from .detect import Decision, Detector, available_detectors, load_detector, make_detector
 from .model import Robot, known_robots, load_robot
 from .samples import InputError, Sample, SampleLog

@@ -29,7 +29,10 @@ class BenchResult:
     speedup_vs_pinocchio_loop: float
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        row = asdict(self)
+        if self.kernel == "simulate":  # n physics steps of 1 ms: simulated time over wall time
+            row["real_time_factor"] = self.n * 1e3 / self.us
+        return row
 
 
 # A benchmark builds, for (robot, n, rng), a pair of zero-argument callables (ours, reference)
@@ -121,7 +124,8 @@ def run_benchmarks(robot: Robot, *, kernels: Iterable[str] | None = None, sizes:
 
     ``quick`` uses fewer and shorter repeats (a smoke test; ratios are noisier).
     """
-    names = list(kernels) if kernels is not None else available_benchmarks()
+    known = available_benchmarks()  # imports the modules that register theirs
+    names = list(kernels) if kernels is not None else known
     unknown = [k for k in names if k not in _BENCHMARKS]
     if unknown:
         from .samples import InputError

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 from typing import Optional
 
 import typer
@@ -100,6 +101,122 @@ def bench(
                       f"{r.speedup_vs_pinocchio_loop:.1f}×")
     out_console.print(table)
     out_console.print(f"first call in a new process (import, load, gravity): {payload['first_call_s']:.2f} s")
+
+
+@app.command()
+def demo(
+    detector: str = typer.Option("momentum_observer", help="Detector: seed_pf, residual or momentum_observer."),
+    seed: int = typer.Option(0, help="Random seed (model error, moves, noise)."),
+    out: Path = typer.Option(Path("demo-output"), help="Folder for summary.json, plots and logs."),
+    no_calibrate: bool = typer.Option(False, "--no-calibrate", help="Skip the calibration run."),
+    as_json: bool = typer.Option(False, "--json", help="Print summary.json on stdout."),
+) -> None:
+    """The seed's experiment in simulation: calibrate, 10 free moves, then a hand holds the arm after move 3."""
+    import logging
+
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .detect import detector_class
+    from .evaluate.demo import expected_outcome, run_demo
+
+    detector_class(detector)  # unknown names fail before any simulation
+    _log_to_stderr()
+    stages = ["calibration run", "run free", "run hold_after_move_3"] if not no_calibrate else \
+        ["run free", "run hold_after_move_3"]
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                  TimeElapsedColumn(), console=err_console, transient=False) as progress:
+        tasks = {name: progress.add_task(name, total=1.0) for name in stages}
+
+        def report(stage: str, fraction: float) -> None:
+            progress.update(tasks[stage], completed=min(fraction, 1.0))
+
+        if no_calibrate:
+            err_console.print("calibration skipped (--no-calibrate): the detector uses the nominal URDF model")
+        else:
+            err_console.print(f"calibrating {detector} on a separate collision-free run of the simulated arm, "
+                              "as you would on your own robot")
+        result = run_demo(detector=detector, seed=seed, calibrate=not no_calibrate, out=out, progress=report)
+        for task in tasks.values():
+            progress.update(task, completed=1.0)
+    if result.calibration is not None:
+        c = result.calibration
+        err_console.print(f"calibration: {c.samples} samples ({c.duration_s:.0f} s); model RMS error "
+                          f"{c.rms_before_nm.max():.2f} -> {c.rms_after_nm.max():.2f} N·m (worst joint); "
+                          f"thresholds for {c.false_alarms_per_hour} false alarms/h")
+    summary = result.summary
+    problems = expected_outcome(summary)
+    if as_json:
+        _print_json(summary)
+    else:
+        table = Table(title=f"torquewatch demo: {detector}, seed {seed}")
+        for column in ("run", "moves", "collision", "during move", "halted", "contact onset (s)", "detection (s)",
+                       "delay (s)"):
+            table.add_column(column, justify="left" if column == "run" else "right")
+        for run in summary["runs"]:
+            onset, found = run["contact_onset_t"], run["detection_t"]
+            delay = f"{found - onset:.2f}" if onset is not None and found is not None else "—"
+            table.add_row(run["name"], f"{run['moves_completed']}/{run['moves_commanded']}",
+                          "yes" if run["collision_detected"] else "no", str(run["detected_during_move"] or "—"),
+                          "yes" if run["halted"] else "no", f"{onset:.2f}" if onset is not None else "—",
+                          f"{found:.2f}" if found is not None else "—", delay)
+        out_console.print(table)
+        out_console.print(f"wrote {len(result.files)} files to {out}/ (summary.json, plots, logs, detector.json)")
+    if problems:
+        for problem in problems:
+            err_console.print(f"[bold red]unexpected:[/] {problem}", highlight=False)
+        raise typer.Exit(2)
+    err_console.print("as expected: no alarm in the free run; the hold was detected during move 4 and the arm halted")
+
+
+@app.command()
+def simulate(
+    scenario: str = typer.Option("free", help="free, hold, push or obstacle."),
+    out: Path = typer.Option(..., help="Log file to write (.npz)."),
+    duration: float = typer.Option(30.0, help="Simulated time (s)."),
+    seed: int = typer.Option(0, help="Random seed (model error, moves, contacts, noise)."),
+    rate: float = typer.Option(100.0, help="Sample publication rate (Hz), up to 1000."),
+    noise: float = typer.Option(0.5, help="Joint torque noise (N·m, standard deviation)."),
+    model_error: float = typer.Option(0.03, help="Relative error of link masses and centres of mass."),
+    payload: float = typer.Option(0.0, help="Unmodelled payload at the hand (kg)."),
+    robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    as_json: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
+) -> None:
+    """Simulate a scenario and write a sample log with ground truth (t, q, qd, tau, q_cmd, contact, link, force)."""
+    from rich.progress import Progress
+
+    from .io import write_log
+    from .model import load_robot
+    from .sim import SimConfig, simulate_scenario
+
+    if out.suffix != ".npz":
+        raise InputError(f"out: expected a .npz file, got {str(out)!r}")
+    if not duration > 0:
+        raise InputError(f"duration: expected > 0 s, got {duration}")
+    model = load_robot(robot)
+    config = SimConfig(rate_hz=rate, torque_noise=noise, model_error=model_error, payload_kg=payload, seed=seed)
+    with Progress(console=err_console, transient=True) as progress:
+        task = progress.add_task(f"simulating {scenario}", total=1.0)
+        run = simulate_scenario(model, scenario, duration=duration, config=config,
+                                progress=lambda t, end: progress.update(task, completed=t / end))
+    meta = {"robot": model.name, "scenario": scenario, "seed": seed, "rate_hz": rate, "torque_noise": noise,
+            "model_error": model_error, "payload_kg": payload}
+    write_log(out, run.log, meta=meta)
+    summary = {**meta, "file": str(out), "samples": len(run.log), "duration_s": run.log.duration,
+               "contact_samples": int(run.log.contact.sum()), "contact_onset_t": run.contact_onset_t}
+    if as_json:
+        _print_json(summary)
+    else:
+        err_console.print(f"wrote {len(run.log)} samples ({run.log.duration:.1f} s, {summary['contact_samples']} "
+                          f"with contact) to {out}")
+
+
+def _log_to_stderr() -> None:
+    import logging
+
+    from rich.logging import RichHandler
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(console=err_console,
+                                                                                        show_path=False)])
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ import pinocchio as pin
 from . import kernels
 from .samples import InputError, as_joint_array, as_joint_vector
 
-__all__ = ["Robot", "load_robot", "known_robots", "COULOMB_SMOOTHING", "smooth_sign"]
+__all__ = ["Robot", "load_robot", "known_robots", "perturbed_robot", "COULOMB_SMOOTHING", "smooth_sign"]
 
 #: Velocity scale (rad/s) below which Coulomb friction fades out: sign(q̇) ≈ tanh(q̇ / 0.01).
 COULOMB_SMOOTHING = 0.01
@@ -456,3 +456,42 @@ class Robot:
         lower = np.where(np.isfinite(self.position_lower), self.position_lower + margin, -np.pi)
         upper = np.where(np.isfinite(self.position_upper), self.position_upper - margin, np.pi)
         return rng.uniform(lower, upper, size=(n, self.nq))
+
+
+def perturbed_robot(robot: Robot, rng: np.random.Generator, *, model_error: float = 0.03,
+                    payload_kg: float = 0.0, payload_offset: float = 0.03) -> Robot:
+    """The 'real' robot: link masses scaled by 1 + U(±model_error), centres of mass shifted by up to
+    ``model_error`` × 0.1 m, and an optional point payload at the last link (its tip, + ``payload_offset`` m)."""
+    params = robot.dynamic_parameters().copy()
+    nq = robot.nq
+    for j in range(nq):
+        mass = params[j, 0]
+        com = params[j, 1:4] / mass
+        new_mass = mass * (1.0 + rng.uniform(-model_error, model_error))
+        new_com = com + rng.uniform(-1, 1, 3) * model_error * 0.1
+        # keep the rotational inertia about the centre of mass: I_o = I_c + m S(c)ᵀS(c)
+        inertia_o = _inertia_matrix(params[j, 4:])
+        inertia_c = inertia_o - mass * _lever_term(com)
+        new_o = inertia_c * (new_mass / mass) + new_mass * _lever_term(new_com)
+        params[j, 0], params[j, 1:4], params[j, 4:] = new_mass, new_mass * new_com, _inertia_vector(new_o)
+    if payload_kg > 0:
+        start, end, _ = robot.link_capsules()[-1]
+        axis = end - start
+        where = end + payload_offset * axis / max(np.linalg.norm(axis), 1e-9)
+        params[-1, 0] += payload_kg
+        params[-1, 1:4] += payload_kg * where
+        params[-1, 4:] += _inertia_vector(payload_kg * _lever_term(where))
+    return robot.with_dynamic_parameters(params, name=f"{robot.name} (perturbed)")
+
+
+def _lever_term(c: np.ndarray) -> np.ndarray:
+    return (c @ c) * np.eye(3) - np.outer(c, c)
+
+
+def _inertia_matrix(v: np.ndarray) -> np.ndarray:
+    ixx, ixy, iyy, ixz, iyz, izz = v
+    return np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+
+
+def _inertia_vector(m: np.ndarray) -> np.ndarray:
+    return np.array([m[0, 0], m[0, 1], m[1, 1], m[0, 2], m[1, 2], m[2, 2]])

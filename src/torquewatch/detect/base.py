@@ -36,6 +36,7 @@ class Decision(NamedTuple):
     link : str or None, the estimated contact link (one of ``robot.link_names``)
     force : (3,) array or None, estimated contact force, world frame (N)
     fault : str or None, a sensor fault found in the sample (names the field)
+    contact_point : (3,) array or None, estimated contact point, world frame (m)
     external_torque : (nq,) array or None, estimated external joint torque τ_ext (N·m)
     predicted_tau : (nq,) array or None, the model's joint torque for this sample (N·m)
     """
@@ -50,6 +51,7 @@ class Decision(NamedTuple):
     fault: str | None = None
     external_torque: np.ndarray | None = None
     predicted_tau: np.ndarray | None = None
+    contact_point: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -67,17 +67,17 @@ class JointTorqueDetector(Detector):
         score = float(ratio.max())
         self._over_count = self._over_count + 1 if score > 1.0 else 0
         collision = self._over_count >= self._params["debounce"]
-        link = force = None
+        link = force = point = None
         if collision:
             significant = np.flatnonzero(ratio > self._params["isolation_fraction"])
             first = int(significant[-1]) if significant.size else 0
             estimate = self._tracker.estimate(sample.t, sample.q, external, first_link=first,
                                               noise=self._noise_scale())
-            link, force = estimate.link, estimate.force
+            link, force, point = estimate.link, estimate.force, estimate.point
         else:
             self._tracker.reset()
         return Decision(t=sample.t, collision=collision, score=score, threshold=1.0, evaluated=True, link=link,
-                        force=force, external_torque=external, predicted_tau=predicted)
+                        force=force, external_torque=external, predicted_tau=predicted, contact_point=point)
 
     def _noise_scale(self) -> np.ndarray:
         """Per-joint noise scale (N·m) for the contact fit: the thresholds are a fixed multiple of it."""

@@ -123,18 +123,19 @@ class SeedParticleFilter(Detector):
         self._step_index += 1
         score = -log_eta
         collision = score > self.threshold
-        link = force = None
+        link = force = point = None
         external = self._predicted - sample.tau  # τ_ext = g(x̂) − τ at rest
         if collision:
             significant = np.abs(external) > 3.0 * self._params["sigma_tau"]
             first = int(np.flatnonzero(significant)[-1]) if significant.any() else 0
             estimate = self._tracker.estimate(sample.t, self._mean, external, first_link=first,
                                               noise=np.full(self.robot.nq, self._params["sigma_tau"]))
-            link, force = estimate.link, estimate.force
+            link, force, point = estimate.link, estimate.force, estimate.point
         else:
             self._tracker.reset()
         return Decision(t=sample.t, collision=collision, score=score, threshold=self.threshold, evaluated=True,
-                        link=link, force=force, external_torque=external, predicted_tau=self._predicted.copy())
+                        link=link, force=force, external_torque=external, predicted_tau=self._predicted.copy(),
+                        contact_point=point)
 
     def _choose_thresholds(self, log: SampleLog, false_alarms_per_hour: float) -> dict:
         decisions = self.scores(log)

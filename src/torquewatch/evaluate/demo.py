@@ -1,0 +1,140 @@
+"""The main job: the seed's experiment in simulation.
+
+A Baxter-like simulated arm (with model error) is calibrated on a collision-free run, as a user would on
+their own robot; then two runs of 10 random moves (±0.3 rad around the neutral pose, 4 s each) with the
+detector in the loop: ``free`` (no alarm expected) and ``hold_after_move_3`` (a hand holds the forearm
+after move 3: the alarm must come during move 4, and the arm is halted by commanding its measured position).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..detect import DEFAULT_DETECTOR, Calibration, Detector, make_detector
+from ..model import load_robot
+from ..sim import ArmSimulator, HoldSpec, MoveRun, SimConfig, default_hold, random_targets, run_moves
+
+__all__ = ["DemoResult", "run_demo", "expected_outcome"]
+
+log = logging.getLogger(__name__)
+
+N_MOVES = 10
+HOLD_AFTER = 3
+MOVE_TIME = 4.0
+AMPLITUDE = 0.3
+
+
+@dataclass
+class DemoResult:
+    summary: dict
+    runs: dict[str, MoveRun]
+    calibration: Calibration | None
+    detector: Detector
+    sim: ArmSimulator
+    files: list[Path]
+
+
+def _run_summary(name: str, run: MoveRun) -> dict:
+    return {"name": name, "moves_commanded": run.moves_commanded, "moves_completed": run.moves_completed,
+            "collision_detected": run.detection_t is not None, "detected_during_move": run.detected_during_move,
+            "halted": run.halted, "contact_onset_t": run.contact_onset_t, "detection_t": run.detection_t}
+
+
+def expected_outcome(summary: dict) -> list[str]:
+    """What went differently from the experiment's expectation (empty when all is as expected)."""
+    problems = []
+    runs = {r["name"]: r for r in summary["runs"]}
+    free, hold = runs["free"], runs["hold_after_move_3"]
+    if free["collision_detected"]:
+        problems.append(f"free run: false alarm at t = {free['detection_t']:.2f} s")
+    if free["moves_completed"] != N_MOVES:
+        problems.append(f"free run: {free['moves_completed']} of {N_MOVES} moves completed")
+    if not hold["collision_detected"]:
+        problems.append("hold run: the hold was not detected")
+    elif hold["detected_during_move"] != HOLD_AFTER + 1:
+        problems.append(f"hold run: detected during move {hold['detected_during_move']}, expected {HOLD_AFTER + 1}")
+    if hold["collision_detected"] and not hold["halted"]:
+        problems.append("hold run: the arm was not halted")
+    return problems
+
+
+def run_demo(*, detector: str = DEFAULT_DETECTOR, seed: int = 0, calibrate: bool = True,
+             robot: str = "baxter_left", out: Path | None = None, config: SimConfig | None = None,
+             progress: Callable[[str, float], None] | None = None, render: bool = True) -> DemoResult:
+    """Run the experiment; write ``summary.json``, plots, logs and the detector configuration to ``out``."""
+    model = load_robot(robot)
+    config = config or SimConfig(seed=seed)
+    start = model.named_poses.get("neutral", model.named_poses["mid_range"])
+    targets = random_targets(model, np.random.default_rng([seed, 10]), N_MOVES, start=start, amplitude=AMPLITUDE)
+    det = make_detector(detector, model)
+
+    def stage(name):
+        return (lambda t, end: progress(name, t / end)) if progress else None
+
+    calibration = None
+    if calibrate:
+        calibration_targets = random_targets(model, np.random.default_rng([seed, 11]), 15, start=start,
+                                             amplitude=AMPLITUDE)
+        calibration_run = run_moves(ArmSimulator(model, config, start=start), calibration_targets,
+                                    move_time=MOVE_TIME, progress=stage("calibration run"))
+        calibration = det.calibrate(calibration_run.log, false_alarms_per_hour=0.1)
+        log.info("calibrated %s on %.0f s of collision-free motion", detector, calibration.duration_s)
+    hold_spec = default_hold(model)
+    runs: dict[str, MoveRun] = {}
+    sim = None
+    for name, hold in (("free", None), ("hold_after_move_3", HoldSpec(hold_spec.link, hold_spec.point,
+                                                                      after_move=HOLD_AFTER))):
+        sim = ArmSimulator(model, config, start=start)
+        runs[name] = run_moves(sim, targets, move_time=MOVE_TIME, detector=det, halt_on_alarm=True, hold=hold,
+                               progress=stage(f"run {name}"))
+    summary = {"detector": detector, "seed": seed, "runs": [_run_summary(n, r) for n, r in runs.items()]}
+    files: list[Path] = []
+    if out is not None:
+        files = _write_outputs(Path(out), summary, runs, det, calibration, sim, model, render=render)
+    return DemoResult(summary, runs, calibration, det, sim, files)
+
+
+def _write_outputs(out: Path, summary: dict, runs: dict[str, MoveRun], det: Detector,
+                   calibration: Calibration | None, sim: ArmSimulator, model, *, render: bool) -> list[Path]:
+    from ..io import write_log
+    from .plots import plot_scores, plot_torques, save_alarm_image
+
+    out.mkdir(parents=True, exist_ok=True)
+    files = [out / "summary.json"]
+    files[0].write_text(json.dumps(summary, indent=2) + "\n")
+    det.save(out / "detector.json")
+    files.append(out / "detector.json")
+    for name, run in runs.items():
+        files.append(write_log(out / f"{name}.npz", run.log, meta={"robot": model.name, "run": name,
+                                                                   "detector": det.kind}))
+    hold = runs["hold_after_move_3"]
+    files.append(plot_torques(hold.log, hold.decisions, model.joint_names, out / "torques_hold_after_move_3.png",
+                              title=f"{det.kind}: measured vs predicted joint torque, hold after move 3"))
+    files.append(plot_torques(runs["free"].log, runs["free"].decisions, model.joint_names, out / "torques_free.png",
+                              title=f"{det.kind}: measured vs predicted joint torque, free run"))
+    files.append(plot_scores({name: (run.log, run.decisions) for name, run in runs.items()}, out / "scores.png",
+                             title=f"{det.kind}: score against threshold"))
+    if render and hold.alarm_qpos is not None:
+        try:
+            from ..sim.render import render_state
+
+            decision = hold.alarm_decision
+            index = int(np.searchsorted(hold.log.t, decision.t))
+            image = render_state(sim.model, hold.alarm_qpos, true_point=hold.log.point[index],
+                                 true_force=hold.log.force[index], estimated_point=decision.contact_point,
+                                 estimated_force=decision.force)
+            force = np.linalg.norm(decision.force) if decision.force is not None else float("nan")
+            true_force = np.linalg.norm(hold.log.force[index])
+            caption = (f"{det.kind}: alarm at t = {decision.t:.2f} s\nestimated: {decision.link}, |F| = {force:.1f} N "
+                       f"(red)   true: {model.link_names[hold.log.link[index]]}, |F| = {true_force:.1f} N (green)")
+            files.append(save_alarm_image(image, out / "alarm.png", caption=caption))
+        except Exception as err:  # no OpenGL on this machine: everything else is still written
+            log.warning("could not render the alarm image (%s: %s); set MUJOCO_GL=egl or osmesa",
+                        type(err).__name__, err)
+    return files

@@ -1,0 +1,97 @@
+"""Plots (matplotlib, imported lazily, Agg backend: files only)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..detect import Decision
+from ..samples import SampleLog
+
+__all__ = ["plot_torques", "plot_scores", "save_alarm_image"]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _shade_contacts(ax, log: SampleLog) -> None:
+    from .metrics import contact_intervals
+
+    if log.contact is None:
+        return
+    for start, stop in contact_intervals(log.contact):
+        ax.axvspan(log.t[start], log.t[stop - 1], color="tab:green", alpha=0.15, lw=0)
+
+
+def _mark_alarm(ax, decisions: list[Decision]) -> None:
+    first = next((d for d in decisions if d.collision), None)
+    if first is not None:
+        ax.axvline(first.t, color="tab:red", lw=1.2, ls="--")
+
+
+def plot_torques(log: SampleLog, decisions: list[Decision], joint_names: tuple[str, ...], path: Path, *,
+                 title: str) -> Path:
+    """Measured vs predicted joint torque per joint, contact interval shaded, first alarm dashed."""
+    plt = _pyplot()
+    nq = log.nq
+    predicted = np.array([d.predicted_tau if d.predicted_tau is not None else np.full(nq, np.nan) for d in decisions])
+    fig, axes = plt.subplots(nq, 1, figsize=(10, 1.6 * nq + 1), sharex=True)
+    for j, ax in enumerate(np.atleast_1d(axes)):
+        ax.plot(log.t, log.tau[:, j], color="0.35", lw=0.7, label="measured")
+        ax.plot(log.t, predicted[:, j], color="tab:blue", lw=1.0, label="predicted")
+        _shade_contacts(ax, log)
+        _mark_alarm(ax, decisions)
+        ax.set_ylabel(f"{joint_names[j]}\n(N·m)", fontsize=8)
+        ax.tick_params(labelsize=8)
+    axes[0].legend(loc="upper right", fontsize=8, ncol=2)
+    axes[0].set_title(title + "  (green: contact, red dashes: first alarm)", fontsize=10)
+    axes[-1].set_xlabel("t (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_scores(runs: dict[str, tuple[SampleLog, list[Decision]]], path: Path, *, title: str) -> Path:
+    """Detector score against its threshold for each run, contact shaded, first alarm dashed."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(runs), 1, figsize=(10, 2.6 * len(runs) + 0.6), sharex=False)
+    for ax, (name, (log, decisions)) in zip(np.atleast_1d(axes), runs.items()):
+        score = np.array([d.score for d in decisions], dtype=float)
+        threshold = np.array([d.threshold for d in decisions], dtype=float)
+        positive = score[np.isfinite(score)]
+        if positive.size and np.nanmax(positive) > 20 * np.nanmax(threshold) and np.all(positive > 0):
+            ax.set_yscale("log")
+        ax.plot(log.t, score, color="tab:blue", lw=0.8, label="score")
+        ax.plot(log.t, threshold, color="tab:red", lw=1.0, label="threshold")
+        _shade_contacts(ax, log)
+        _mark_alarm(ax, decisions)
+        ax.set_title(name, fontsize=9)
+        ax.set_ylabel("score")
+        ax.legend(loc="upper left", fontsize=8)
+    np.atleast_1d(axes)[-1].set_xlabel("t (s)")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def save_alarm_image(image: np.ndarray, path: Path, *, caption: str) -> Path:
+    plt = _pyplot()
+    band = 60
+    fig = plt.figure(figsize=(image.shape[1] / 100, (image.shape[0] + band) / 100), dpi=100)
+    ax = fig.add_axes([0, 0, 1, image.shape[0] / (image.shape[0] + band)])
+    ax.imshow(image)
+    ax.axis("off")
+    fig.text(0.5, 1 - band / 2 / (image.shape[0] + band), caption, ha="center", va="center", fontsize=10)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,67 @@
+"""Sample logs as ``.npz`` files.
+
+Named arrays (T samples, nq joints): ``t`` (T,) s; ``q`` (T, nq) rad; ``qd`` (T, nq) rad/s; ``tau`` (T, nq) N·m;
+``q_cmd`` (T, nq) rad; ground truth ``contact`` (T,) bool, ``link`` (T,) int (-1: none), ``force`` (T, 3) N and
+``point`` (T, 3) m in the world frame; ``joint_names`` (nq,) str; ``meta`` a JSON string (robot, scenario,
+settings). Optional arrays may be absent.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from ..samples import InputError, SampleLog
+
+__all__ = ["write_log", "read_log"]
+
+_ARRAYS = ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point")
+
+
+def write_log(path: str | Path, log: SampleLog, *, meta: dict | None = None) -> Path:
+    """Write ``log`` (and ``meta``) to ``path`` (.npz, compressed)."""
+    path = Path(path)
+    arrays = {name: getattr(log, name) for name in _ARRAYS if getattr(log, name) is not None}
+    arrays["joint_names"] = np.array(log.joint_names, dtype=str)
+    arrays["meta"] = np.array(json.dumps(meta or {}))
+    try:
+        with path.open("wb") as handle:
+            np.savez_compressed(handle, **arrays)
+    except OSError as err:
+        raise InputError(f"out: cannot write {str(path)!r}: {err.strerror}") from err
+    return path
+
+
+def read_log(path: str | Path) -> tuple[SampleLog, dict]:
+    """Read a log written by :func:`write_log`: (SampleLog, meta).
+
+    Raises
+    ------
+    InputError
+        Unreadable file, not an npz log, missing ``t``/``q``/``tau``, inconsistent shapes, or time not
+        increasing (the message names the file and field).
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+    except FileNotFoundError:
+        raise InputError(f"log: no such file {str(path)!r}") from None
+    except (OSError, ValueError, zipfile.BadZipFile) as err:
+        raise InputError(f"log: {str(path)!r} is not a readable .npz log ({err})") from err
+    for name in ("t", "q", "tau"):
+        if name not in arrays:
+            raise InputError(f"log: {str(path)!r} has no array {name!r}")
+    names = tuple(str(n) for n in arrays.get("joint_names", np.array([], dtype=str)))
+    try:
+        log = SampleLog(**{name: arrays[name] for name in _ARRAYS if name in arrays}, joint_names=names)
+    except InputError as err:
+        raise InputError(f"log: {str(path)!r}: {err}") from err
+    if len(log) > 1 and np.any(np.diff(log.t) <= 0):
+        bad = int(np.argmax(np.diff(log.t) <= 0)) + 1
+        raise InputError(f"log: {str(path)!r}: t does not increase at sample {bad}")
+    meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
+    return log, meta

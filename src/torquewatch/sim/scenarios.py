@@ -1,0 +1,255 @@
+"""Scenarios on the simulated arm: timed random moves (the seed's experiment), holds, pushes, obstacles,
+with an optional detector in the loop that halts the arm on alarm."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..detect import Decision, Detector
+from ..model import Robot
+from ..samples import InputError, SampleLog
+from .mjcf import Obstacle
+from .simulator import ArmSimulator, SimConfig
+
+__all__ = ["MoveRun", "HoldSpec", "PushSpec", "random_targets", "run_moves", "simulate_scenario", "SCENARIOS",
+           "default_hold"]
+
+SCENARIOS = ("free", "hold", "push", "obstacle")
+
+
+def random_targets(robot: Robot, rng: np.random.Generator, n: int, *, start: np.ndarray,
+                   amplitude: float = 0.3) -> np.ndarray:
+    """``n`` targets (n, nq) rad, each joint uniform within ±``amplitude`` of ``start``, inside the limits."""
+    lower, upper = robot.position_lower + 0.05, robot.position_upper - 0.05
+    return np.clip(start + rng.uniform(-amplitude, amplitude, size=(n, robot.nq)), lower, upper)
+
+
+@dataclass(frozen=True)
+class HoldSpec:
+    """A hand grips link ``link`` at ``point`` (link frame, m) from ``t_start`` s (or after move
+    ``after_move``: half a second before the next move is commanded) and holds it in place."""
+
+    link: int
+    point: np.ndarray
+    after_move: int | None = None
+    t_start: float | None = None
+
+
+@dataclass(frozen=True)
+class PushSpec:
+    """A force pulse ``force`` (3,) N, world frame, on link ``link`` at ``point`` (link frame), from ``t_start``."""
+
+    link: int
+    point: np.ndarray
+    force: np.ndarray
+    t_start: float
+    duration: float
+
+
+def default_hold(robot: Robot) -> HoldSpec:
+    """A hand around the forearm: 70 % along the third link from the end."""
+    k = max(0, robot.nq - 3)
+    start, end, _ = robot.link_capsules()[k]
+    return HoldSpec(k, start + 0.7 * (end - start))
+
+
+@dataclass
+class MoveRun:
+    """The record of a run: the log with ground truth, the move active at each sample (1-based; 0 before
+    the first command), the detector's decisions, and what happened."""
+
+    log: SampleLog
+    move_index: np.ndarray
+    moves_commanded: int
+    moves_completed: int
+    decisions: list[Decision] | None = None
+    detection_t: float | None = None
+    detected_during_move: int | None = None
+    halted: bool = False
+    contact_onset_t: float | None = None
+    alarm_qpos: np.ndarray | None = None
+    alarm_decision: Decision | None = None
+    move_start_t: list[float] = field(default_factory=list)
+
+
+def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0, rest_before: float = 1.0,
+              detector: Detector | None = None, halt_on_alarm: bool = False, hold: HoldSpec | None = None,
+              pushes: tuple[PushSpec, ...] = (), after_halt: float = 1.0, arrival_tolerance: float = 0.02,
+              duration: float | None = None, progress: Callable[[float, float], None] | None = None) -> MoveRun:
+    """Command ``targets`` one every ``move_time`` s after ``rest_before`` s of rest, then rest one more
+    ``move_time``; run ``detector`` on every sample and, with ``halt_on_alarm``, halt the arm at its first
+    alarm (no further commands; the run ends ``after_halt`` s later)."""
+    targets = np.atleast_2d(np.asarray(targets, dtype=float))
+    n_moves = targets.shape[0]
+    command_times = [rest_before + k * move_time for k in range(n_moves)]
+    end_t = rest_before + n_moves * move_time + move_time if duration is None else duration
+    hold_t = None
+    if hold is not None:
+        if hold.t_start is not None:
+            hold_t = hold.t_start
+        elif hold.after_move is not None:
+            if not 1 <= hold.after_move < n_moves:
+                raise InputError(f"hold: after_move must be between 1 and {n_moves - 1}")
+            hold_t = command_times[hold.after_move] - 0.5
+    pending_pushes = sorted(pushes, key=lambda p: p.t_start)
+    rows = {name: [] for name in ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point", "move")}
+    decisions: list[Decision] | None = [] if detector is not None else None
+    if detector is not None:
+        detector.reset()
+    next_move = 0
+    completed = 0
+    was_moving = False
+    run = MoveRun(log=None, move_index=None, moves_commanded=n_moves, moves_completed=0)  # type: ignore[arg-type]
+    halt_t = None
+    while sim.t < end_t - 1e-9 and (halt_t is None or sim.t < halt_t + after_halt - 1e-9):
+        if halt_t is None and next_move < n_moves and sim.t >= command_times[next_move] - 1e-9:
+            sim.command(targets[next_move])
+            run.move_start_t.append(sim.t)
+            next_move += 1
+            was_moving = True
+        if hold_t is not None and sim.t >= hold_t - 1e-9:
+            sim.start_hold(hold.link, hold.point)
+            hold_t = None
+        while pending_pushes and sim.t >= pending_pushes[0].t_start - 1e-9:
+            p = pending_pushes.pop(0)
+            sim.push(p.link, p.point, p.force, p.duration)
+        sample, truth = sim.advance()
+        if was_moving and not sim.moving and halt_t is None:
+            # a move is completed when the arm reached its target (a held arm does not)
+            if np.max(np.abs(sample.q - targets[next_move - 1])) <= arrival_tolerance:
+                completed += 1
+                was_moving = False
+        rows["t"].append(sample.t)
+        rows["q"].append(sample.q)
+        rows["qd"].append(sample.qd)
+        rows["tau"].append(sample.tau)
+        rows["q_cmd"].append(sample.q_cmd)
+        rows["contact"].append(truth.contact)
+        rows["link"].append(truth.link)
+        rows["force"].append(truth.force)
+        rows["point"].append(truth.point)
+        rows["move"].append(next_move)
+        if truth.contact and run.contact_onset_t is None:
+            run.contact_onset_t = sample.t
+        if detector is not None:
+            decision = detector.update(sample)
+            decisions.append(decision)
+            if decision.collision and run.detection_t is None:
+                run.detection_t = sample.t
+                run.detected_during_move = next_move if next_move > 0 else None
+                run.alarm_qpos = sim.data.qpos.copy()
+                run.alarm_decision = decision
+                if halt_on_alarm:
+                    sim.halt()
+                    run.halted = True
+                    halt_t = sample.t
+        if progress:
+            progress(sim.t, end_t)
+    run.log = SampleLog(t=np.array(rows["t"]), q=np.array(rows["q"]), qd=np.array(rows["qd"]),
+                        tau=np.array(rows["tau"]), q_cmd=np.array(rows["q_cmd"]), contact=np.array(rows["contact"]),
+                        link=np.array(rows["link"]), force=np.array(rows["force"]), point=np.array(rows["point"]),
+                        joint_names=sim.robot.joint_names)
+    run.move_index = np.array(rows["move"])
+    run.moves_completed = completed
+    run.decisions = decisions
+    return run
+
+
+def _obstacle_in_path(robot: Robot, start: np.ndarray, target: np.ndarray, *, half_size: float = 0.03,
+                      clearance: float = 0.05) -> tuple[Obstacle, int]:
+    """A box of ``half_size`` m that the middle of the forearm will reach during the move start -> target,
+    placed at the first point of the path at least ``clearance`` m clear of the arm's start pose."""
+    k = max(0, robot.nq - 3)
+    seg_start, seg_end, radius = robot.link_capsules()[k]
+    mid_local = 0.5 * (seg_start + seg_end)
+
+    def point_at(q):
+        rotation, origin = robot.link_pose(q, robot.link_names[k])
+        return origin + rotation @ mid_local
+
+    at_start = point_at(start)
+    for fraction in np.linspace(0.3, 1.0, 15):
+        centre = point_at(start + fraction * (target - start))
+        if np.linalg.norm(centre - at_start) > radius + half_size + clearance:
+            return Obstacle(tuple(centre), (half_size, half_size, half_size)), k
+    raise InputError("obstacle: the first move is too short to place an obstacle in its path; use another seed")
+
+
+def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, config: SimConfig | None = None,
+                      move_time: float = 4.0, amplitude: float = 0.3,
+                      progress: Callable[[float, float], None] | None = None) -> MoveRun:
+    """Run ``scenario`` (free, hold, push, obstacle) for about ``duration`` s of random moves."""
+    if scenario not in SCENARIOS:
+        raise InputError(f"scenario: expected one of {', '.join(SCENARIOS)}, got {scenario!r}")
+    config = config or SimConfig()
+    rng = np.random.default_rng([config.seed, 3])
+    start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    n_moves = max(2, int(np.ceil((duration - 1.0) / move_time)))
+    targets = random_targets(robot, rng, n_moves, start=start, amplitude=amplitude)
+    obstacles: tuple[Obstacle, ...] = ()
+    hold = None
+    pushes: tuple[PushSpec, ...] = ()
+    if scenario == "hold":
+        spec = default_hold(robot)
+        hold = HoldSpec(spec.link, spec.point, after_move=max(1, n_moves // 3))
+    elif scenario == "push":
+        capsules = robot.link_capsules()
+        pushes_list = []
+        for i, t in enumerate(np.arange(2.0, duration - 1.0, 3.0)):
+            k = int(rng.integers(2, robot.nq))
+            seg_start, seg_end, _ = capsules[k]
+            direction = rng.normal(size=3)
+            direction /= np.linalg.norm(direction)
+            pushes_list.append(PushSpec(k, seg_start + rng.uniform(0.2, 0.9) * (seg_end - seg_start),
+                                        rng.uniform(15.0, 40.0) * direction, float(t), 0.3))
+        pushes = tuple(pushes_list)
+    elif scenario == "obstacle":
+        obstacle, _ = _obstacle_in_path(robot, start, targets[0])
+        obstacles = (obstacle,)
+    sim = ArmSimulator(robot, config, obstacles=obstacles, start=start)
+    return run_moves(sim, targets, move_time=move_time, hold=hold, pushes=pushes, duration=duration,
+                     progress=progress)
+
+
+def _register_benchmark() -> None:
+    from ..bench import register_benchmark
+
+    @register_benchmark("simulate")
+    def _bench_simulate(robot: Robot, n: int, rng: np.random.Generator):
+        """n physics steps (1 kHz, Baxter-like servo, a move in progress, samples at 100 Hz); reference: the
+        same servo loop integrated with Pinocchio's ABA (semi-implicit Euler) in Python."""
+        import pinocchio as pin
+
+        start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+        target = random_targets(robot, rng, 1, start=start)[0]
+        config = SimConfig(seed=int(rng.integers(1 << 30)))
+        sim = ArmSimulator(robot, config, start=start)
+        targets = [target, start]
+
+        def ours() -> None:  # the simulator is built once; every call commands the next move
+            sim.command(targets[0])
+            targets.reverse()
+            for _ in range(n // sim._steps_per_sample):
+                sim.advance()
+
+        model = robot.pin_model
+        data = model.createData()
+        gains = ArmSimulator(robot, config, start=start).gains
+        dt = 1.0 / config.physics_hz
+
+        def reference() -> None:
+            q, v = start.copy(), np.zeros(robot.nq)
+            for k in range(n):
+                setpoint = start + (target - start) * min(1.0, k * dt / 3.0)
+                tau = (gains.kp * (setpoint - q) - gains.kv * v + pin.computeGeneralizedGravity(model, data, q))
+                a = pin.aba(model, data, q, v, tau - robot.damping * v)
+                v = v + dt * a
+                q = q + dt * v
+
+        return ours, reference
+
+
+_register_benchmark()

@@ -1,0 +1,304 @@
+"""The simulated arm: MuJoCo physics at 1 kHz, Baxter-like position control, Baxter-like sensors, contacts.
+
+The MuJoCo model (``mjModel``) is built once from the robot with its model error and stays constant;
+the state (``mjData``, the setpoint trajectory, active contacts, noise generator) belongs to one
+:class:`ArmSimulator` run. Everything is deterministic for a given seed.
+
+Control (Baxter's position mode): a command is a target pose; the controller plans a quintic from its
+current setpoint (and setpoint velocity) to the target, with a duration set by ``move_speed``, and a
+joint servo (PD about the setpoint, gravity compensated, torques clamped to the URDF's effort limits)
+tracks it. Halting is commanding the current measured position, as Baxter's SDK does.
+
+Sensors (``/robot/joint_states``): published at ``rate_hz`` (default 100 Hz); joint angles quantized by
+the encoder resolution, velocities with noise, and the measured joint torque at the actuator output
+(the servo's torque, as on Baxter's series-elastic actuators) with noise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import mujoco
+import numpy as np
+
+from ..model import Robot, perturbed_robot
+from ..samples import InputError, Sample
+from .mjcf import Obstacle, build_mjcf, servo_gains
+
+__all__ = ["SimConfig", "Truth", "ArmSimulator", "quintic_from"]
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulation settings (units in the names' docs).
+
+    physics_hz : physics and control rate (Hz);  rate_hz : sample publication rate (Hz), divides physics_hz
+    torque_noise : N·m (std);  velocity_noise : rad/s (std);  encoder_resolution : rad (0 = exact)
+    move_speed : rad/s, peak joint speed of a planned move;  min_move_time : s
+    model_error : relative perturbation of link masses and centres of mass of the simulated arm against
+        the nominal model;  payload_kg : unmodelled point mass at the hand (kg)
+    seed : random seed (model error and sensor noise)
+    """
+
+    physics_hz: float = 1000.0
+    rate_hz: float = 100.0
+    torque_noise: float = 0.5
+    velocity_noise: float = 0.005
+    encoder_resolution: float = 2 * math.pi / 2**16
+    move_speed: float = 0.4
+    min_move_time: float = 1.0
+    model_error: float = 0.03
+    payload_kg: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (0 < self.rate_hz <= self.physics_hz):
+            raise InputError(f"rate: expected 0 < rate <= {self.physics_hz} Hz, got {self.rate_hz}")
+        ratio = self.physics_hz / self.rate_hz
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise InputError(f"rate: {self.rate_hz} Hz must divide the physics rate {self.physics_hz} Hz")
+        for name in ("torque_noise", "velocity_noise", "encoder_resolution", "model_error", "payload_kg"):
+            value = getattr(self, name)
+            if not (value >= 0 and math.isfinite(value)):
+                raise InputError(f"{name}: expected a finite value >= 0, got {value}")
+        if self.move_speed <= 0:
+            raise InputError(f"move_speed: expected > 0 rad/s, got {self.move_speed}")
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth at a sample: a contact acts (bool), its link index (-1: none), the total contact
+    force on the arm (3,) N and the point it acts at (3,) m, world frame."""
+
+    contact: bool
+    link: int
+    force: np.ndarray
+    point: np.ndarray
+
+
+def quintic_from(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, duration: float,
+                 t: np.ndarray) -> np.ndarray:
+    """Positions (T, nq) of the quintic from (p0, v0, a=0) to (p1, v=0, a=0) in ``duration`` s at times t (T,)."""
+    tau = np.clip(np.asarray(t, dtype=float), 0.0, duration)[:, None]
+    h = p1 - p0 - v0 * duration
+    c3 = (10 * h - 6 * v0 * duration) / duration**3
+    c4 = (-15 * h + 8 * v0 * duration) / duration**4
+    c5 = (6 * h - 3 * v0 * duration) / duration**5
+    return p0 + v0 * tau + c3 * tau**3 + c4 * tau**4 + c5 * tau**5
+
+
+@dataclass
+class _PointForce:
+    body: int
+    link: int
+    point_local: np.ndarray
+    force: np.ndarray | None = None        # constant world force (push)
+    until: float = math.inf
+    anchor: np.ndarray | None = None       # hold: spring to this world point
+    stiffness: float = 0.0
+    damping: float = 0.0
+    max_force: float = math.inf
+    last_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    last_point: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class ArmSimulator:
+    """One simulated run of an arm (see the module docstring).
+
+    Parameters
+    ----------
+    robot : Robot
+        The nominal model (what detectors know); the simulated arm is this model with
+        ``config.model_error`` and ``config.payload_kg`` applied.
+    config : SimConfig
+    obstacles : boxes in the world (real MuJoCo contacts with the links' capsules)
+    start : (nq,) rad, initial pose (default: the robot's ``neutral`` or ``mid_range`` pose)
+    """
+
+    def __init__(self, robot: Robot, config: SimConfig | None = None, *, obstacles: tuple[Obstacle, ...] = (),
+                 start: np.ndarray | None = None) -> None:
+        self.config = config or SimConfig()
+        self.robot = robot
+        model_rng = np.random.default_rng([self.config.seed, 1])
+        if self.config.model_error > 0 or self.config.payload_kg > 0:
+            self.true_robot = perturbed_robot(robot, model_rng, model_error=self.config.model_error,
+                                              payload_kg=self.config.payload_kg)
+        else:
+            self.true_robot = robot
+        self.gains = servo_gains(robot)
+        self.obstacles = tuple(obstacles)
+        self.model = mujoco.MjModel.from_xml_string(
+            build_mjcf(self.true_robot, self.gains, obstacles=self.obstacles, timestep=1.0 / self.config.physics_hz))
+        self.data = mujoco.MjData(self.model)
+        self._bodies = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name) for name in robot.link_names]
+        self._body_to_link = {b: k for k, b in enumerate(self._bodies)}
+        self._robot_geoms = {mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name + "_capsule"): k
+                             for k, name in enumerate(robot.link_names)}
+        start = robot.named_poses.get("neutral", robot.named_poses["mid_range"]) if start is None else start
+        start = np.asarray(start, dtype=float)
+        if start.shape != (robot.nq,):
+            raise InputError(f"start: expected {robot.nq} joint angles, got shape {start.shape}")
+        self.data.qpos[:] = start
+        self.data.ctrl[:] = start
+        mujoco.mj_forward(self.model, self.data)
+        self._noise = np.random.default_rng([self.config.seed, 2])
+        self._steps_per_sample = int(round(self.config.physics_hz / self.config.rate_hz))
+        self._dt = 1.0 / self.config.physics_hz
+        self._step = 0
+        self._setpoints = start[None, :].copy()   # future setpoints, one per physics step
+        self._setpoint_index = 0
+        self._setpoint_velocity = np.zeros(robot.nq)
+        self.q_cmd = start.copy()
+        self._forces: list[_PointForce] = []
+        self._jacp = np.zeros((3, self.model.nv))
+        self._last_sample: Sample | None = None
+
+    # -- time -------------------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        """Simulated time (s)."""
+        return self._step * self._dt
+
+    @property
+    def setpoint(self) -> np.ndarray:
+        return self._setpoints[min(self._setpoint_index, len(self._setpoints) - 1)].copy()
+
+    @property
+    def moving(self) -> bool:
+        """True while the setpoint trajectory of the last command is still running."""
+        return self._setpoint_index < len(self._setpoints) - 1
+
+    # -- commands -----------------------------------------------------------------------------------
+    def command(self, q_target: np.ndarray) -> float:
+        """Command a target pose (rad, (nq,)); returns the planned move duration (s)."""
+        q_target = np.asarray(q_target, dtype=float)
+        if q_target.shape != (self.robot.nq,) or not np.all(np.isfinite(q_target)):
+            raise InputError(f"q_cmd: expected {self.robot.nq} finite joint angles")
+        q_target = np.clip(q_target, self.robot.position_lower, self.robot.position_upper)
+        start = self.setpoint
+        velocity = self._current_setpoint_velocity()
+        distance = float(np.max(np.abs(q_target - start)))
+        duration = max(self.config.min_move_time, 1.875 * distance / self.config.move_speed)
+        n = int(math.ceil(duration / self._dt))
+        times = self._dt * np.arange(1, n + 1)
+        self._setpoints = quintic_from(start, velocity, q_target, duration, times)
+        self._setpoint_index = 0
+        self.q_cmd = q_target.copy()
+        return duration
+
+    def halt(self) -> None:
+        """Command the current measured position (Baxter SDK's stop): the arm stays where it is."""
+        q = self._last_sample.q if self._last_sample is not None else self.data.qpos.copy()
+        self._setpoints = np.asarray(q, dtype=float)[None, :].copy()
+        self._setpoint_index = 0
+        self.q_cmd = self._setpoints[0].copy()
+
+    def _current_setpoint_velocity(self) -> np.ndarray:
+        i = self._setpoint_index
+        if i <= 0 or i >= len(self._setpoints):
+            return np.zeros(self.robot.nq)
+        return (self._setpoints[i] - self._setpoints[i - 1]) / self._dt
+
+    # -- contacts ---------------------------------------------------------------------------------------
+    def _point_world(self, body: int, point_local: np.ndarray) -> np.ndarray:
+        return self.data.xpos[body] + self.data.xmat[body].reshape(3, 3) @ point_local
+
+    def start_hold(self, link: int, point_local: np.ndarray, *, stiffness: float = 6000.0, damping: float = 80.0,
+                   max_force: float = 400.0) -> None:
+        """A hand grips ``point_local`` (link frame, m) of link ``link`` and holds it where it is now: a
+        spring-damper (N/m, N·s/m) to that world point, saturating at ``max_force`` N."""
+        body = self._bodies[link]
+        anchor = self._point_world(body, np.asarray(point_local, dtype=float))
+        self._forces.append(_PointForce(body, link, np.asarray(point_local, dtype=float), anchor=anchor,
+                                        stiffness=stiffness, damping=damping, max_force=max_force))
+
+    def release(self) -> None:
+        """End every hold and push."""
+        self._forces.clear()
+
+    def push(self, link: int, point_local: np.ndarray, force: np.ndarray, duration: float) -> None:
+        """A force pulse ``force`` (3,) N, world frame, at ``point_local`` of link ``link`` for ``duration`` s."""
+        self._forces.append(_PointForce(self._bodies[link], link, np.asarray(point_local, dtype=float),
+                                        force=np.asarray(force, dtype=float), until=self.t + duration))
+
+    def _apply_forces(self) -> None:
+        qfrc = self.data.qfrc_applied
+        qfrc[:] = 0.0
+        if not self._forces:
+            return
+        self._forces = [f for f in self._forces if self.t < f.until]
+        for source in self._forces:
+            point = self._point_world(source.body, source.point_local)
+            if source.anchor is not None:
+                mujoco.mj_jac(self.model, self.data, self._jacp, None, point, source.body)
+                velocity = self._jacp @ self.data.qvel
+                force = -source.stiffness * (point - source.anchor) - source.damping * velocity
+                magnitude = np.linalg.norm(force)
+                if magnitude > source.max_force:
+                    force *= source.max_force / magnitude
+            else:
+                force = source.force
+            source.last_force, source.last_point = force, point
+            mujoco.mj_applyFT(self.model, self.data, force, np.zeros(3), point, source.body, qfrc)
+
+    def _truth(self) -> Truth:
+        total = np.zeros(3)
+        moment_point = np.zeros(3)
+        link = -1
+        best = 0.0
+        for source in self._forces:
+            magnitude = float(np.linalg.norm(source.last_force))
+            total += source.last_force
+            if magnitude >= best:
+                best, link, moment_point = magnitude, source.link, source.last_point
+        wrench = np.zeros(6)
+        for i in range(self.data.ncon):
+            contact = self.data.contact[i]
+            g1, g2 = int(contact.geom1), int(contact.geom2)
+            if g1 in self._robot_geoms:
+                sign, k = -1.0, self._robot_geoms[g1]
+            elif g2 in self._robot_geoms:
+                sign, k = 1.0, self._robot_geoms[g2]
+            else:
+                continue
+            mujoco.mj_contactForce(self.model, self.data, i, wrench)
+            force = sign * contact.frame.reshape(3, 3).T @ wrench[:3]  # contact frame -> world, on the arm
+            magnitude = float(np.linalg.norm(force))
+            total += force
+            if magnitude >= best:
+                best, link, moment_point = magnitude, k, contact.pos.copy()
+        on = bool(self._forces) or best > 0.0
+        return Truth(on, link if on else -1, total, moment_point if on else np.zeros(3))
+
+    # -- stepping ---------------------------------------------------------------------------------------
+    def step(self) -> None:
+        """One physics step (1 ms by default): setpoint, contact forces, integration."""
+        self.data.ctrl[:] = self._setpoints[min(self._setpoint_index, len(self._setpoints) - 1)]
+        self._setpoint_index += 1
+        self._apply_forces()
+        mujoco.mj_step(self.model, self.data)
+        self._step += 1
+
+    def advance(self) -> tuple[Sample, Truth]:
+        """Run the physics to the next publication time and return the published sample and the truth."""
+        for _ in range(self._steps_per_sample):
+            self.step()
+        return self.measure()
+
+    def measure(self) -> tuple[Sample, Truth]:
+        """The sensors' reading now (Baxter-like noise and quantization) and the ground truth."""
+        cfg = self.config
+        mujoco.mj_forward(self.model, self.data)  # torques and kinematics of this very state
+        q = self.data.qpos.copy()
+        if cfg.encoder_resolution > 0:
+            q = np.round(q / cfg.encoder_resolution) * cfg.encoder_resolution
+        qd = self.data.qvel + self._noise.normal(scale=cfg.velocity_noise, size=self.robot.nq)
+        tau = self.data.qfrc_actuator + self._noise.normal(scale=cfg.torque_noise, size=self.robot.nq)
+        sample = Sample(t=self.t, q=q, qd=qd, tau=tau, q_cmd=self.q_cmd.copy())
+        self._last_sample = sample
+        return sample, self._truth()
+
+    def with_config(self, **changes) -> "ArmSimulator":
+        """A fresh simulator (same robot, obstacles) with some settings changed."""
+        return ArmSimulator(self.robot, replace(self.config, **changes), obstacles=self.obstacles)

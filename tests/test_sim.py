@@ -1,0 +1,233 @@
+"""The MuJoCo simulation: its physics against the model, Baxter-like control and sensors, contacts with ground
+truth, determinism, logs, and the demo end to end."""
+
+import json
+import os
+import subprocess
+import sys
+
+import mujoco
+import numpy as np
+import pytest
+
+import torquewatch as tw
+from torquewatch.io import read_log, write_log
+from torquewatch.sim import ArmSimulator, HoldSpec, PushSpec, SimConfig, default_hold, random_targets, run_moves
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return tw.load_robot("baxter_left")
+
+
+def _settle(sim, seconds):
+    samples = []
+    for _ in range(int(round(seconds * sim.config.rate_hz))):
+        samples.append(sim.advance())
+    return samples
+
+
+@pytest.mark.parametrize("name", ["baxter_left", "ur5"])
+def test_mujoco_model_has_the_robots_dynamics(name):
+    robot = tw.load_robot(name)
+    sim = ArmSimulator(robot, SimConfig(model_error=0.0))
+    rng = np.random.default_rng(3)
+    q = robot.random_configuration(1, rng)[0]
+    qd = rng.normal(size=robot.nq)
+    sim.data.qpos[:] = q
+    sim.data.qvel[:] = qd
+    mujoco.mj_forward(sim.model, sim.data)
+    mass = np.zeros((robot.nq, robot.nq))
+    mujoco.mj_fullM(sim.model, sim.data, mass)
+    np.testing.assert_allclose(mass, robot.mass_matrix(q), atol=1e-9)
+    np.testing.assert_allclose(sim.data.qfrc_bias, robot.inverse_dynamics(q, qd, np.zeros(robot.nq)), atol=1e-9)
+    np.testing.assert_allclose(sim.data.qfrc_passive, -robot.damping * qd, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["baxter_left", "ur5"])
+def test_gravity_compensation_holds_a_pose(name):
+    robot = tw.load_robot(name)
+    sim = ArmSimulator(robot, SimConfig(seed=1))
+    start = sim.data.qpos.copy()
+    samples = _settle(sim, 2.0)
+    final = samples[-1][0].q
+    assert np.max(np.abs(final - start)) < 1e-3
+
+
+def test_at_rest_the_measured_torque_is_gravity_within_noise(robot):
+    sim = ArmSimulator(robot, SimConfig(seed=2, model_error=0.05))
+    samples = [s for s, _ in _settle(sim, 3.0)]
+    q = np.array([s.q for s in samples])
+    tau = np.array([s.tau for s in samples])
+    error = tau - sim.true_robot.gravity(q)
+    assert np.all(np.abs(error.mean(axis=0)) < 0.1)
+    np.testing.assert_allclose(error.std(axis=0), 0.5, rtol=0.15)
+    # the detector's nominal model differs from the simulated arm (model error)
+    assert np.abs(tau.mean(axis=0) - robot.gravity(q[0])).max() > 0.2
+
+
+def test_encoder_quantization_and_publication_rate(robot):
+    sim = ArmSimulator(robot, SimConfig(rate_hz=1000.0, encoder_resolution=1e-3))
+    samples = [s for s, _ in _settle(sim, 0.5)]
+    assert len(samples) == 500
+    np.testing.assert_allclose(np.diff([s.t for s in samples]), 1e-3, atol=1e-12)
+    q = samples[-1].q
+    np.testing.assert_allclose(q / 1e-3, np.round(q / 1e-3), atol=1e-9)
+    with pytest.raises(tw.InputError, match="rate: 300.0 Hz must divide"):
+        SimConfig(rate_hz=300.0)
+
+
+def test_a_push_shows_up_as_jacobian_transpose_force(robot):
+    sim = ArmSimulator(robot, SimConfig(seed=4, model_error=0.0, torque_noise=0.0, velocity_noise=0.0))
+    _settle(sim, 0.5)
+    link = 4
+    point = np.array([0.0, 0.04, 0.15])
+    force = np.array([10.0, -15.0, 20.0])
+    sim.push(link, point, force, duration=2.0)
+    readings = _settle(sim, 1.5)
+    sample, truth = readings[-1]
+    assert truth.contact and truth.link == link
+    np.testing.assert_allclose(truth.force, force)
+    # quasi-static: the servo balances gravity and the push, τ = g(q) − Jᵀ F
+    jacobian = robot.point_jacobian(sample.q, robot.link_names[link], point)
+    np.testing.assert_allclose(sample.tau, robot.gravity(sample.q) - jacobian.T @ force, atol=0.05)
+    # and it ends: no contact once the pulse is over
+    later = _settle(sim, 0.6)
+    assert not later[-1][1].contact
+
+
+def test_the_hold_stops_the_arm(robot):
+    start = robot.named_poses["neutral"]
+    targets = random_targets(robot, np.random.default_rng(8), 3, start=start)
+    spec = default_hold(robot)
+
+    def held_point_travel(hold):
+        sim = ArmSimulator(robot, SimConfig(seed=8))
+        run = run_moves(sim, targets, hold=hold)
+        index = np.flatnonzero(run.log.t >= 5.0 - 0.5)  # from the hold on
+        points = []
+        for i in index:
+            rotation, origin = sim.true_robot.link_pose(run.log.q[i], robot.link_names[spec.link])
+            points.append(origin + rotation @ spec.point)
+        return np.linalg.norm(np.array(points) - points[0], axis=1).max(), run
+
+    free_travel, _ = held_point_travel(None)
+    held_travel, run = held_point_travel(HoldSpec(spec.link, spec.point, after_move=1))
+    assert free_travel > 0.15
+    assert held_travel < 0.05
+    assert run.moves_completed == 1  # the held arm does not reach the later targets
+    assert run.log.contact[run.log.t > 4.6].all() and run.log.link[run.log.contact][0] == spec.link
+
+
+def test_obstacle_is_a_real_contact_with_ground_truth(robot, tmp_path):
+    from torquewatch.sim import simulate_scenario
+
+    run = simulate_scenario(robot, "obstacle", duration=10.0, config=SimConfig(seed=0))
+    assert run.log.contact.any() and not run.log.contact[:50].any()
+    touching = np.flatnonzero(run.log.contact)
+    assert np.linalg.norm(run.log.force[touching], axis=1).max() > 5.0
+    # the momentum observer sees the same force the physics engine reports (direction)
+    detector = tw.make_detector("momentum_observer", robot)
+    decisions = detector.scores(run.log)
+    agreeing = [float(d.force @ run.log.force[i]) / (np.linalg.norm(d.force) * np.linalg.norm(run.log.force[i]))
+                for i, d in enumerate(decisions) if d.collision and run.log.contact[i]
+                and np.linalg.norm(run.log.force[i]) > 10.0]
+    assert agreeing and np.median(agreeing) > 0.9
+
+
+def test_same_seed_same_log(robot):
+    def log(seed):
+        sim = ArmSimulator(robot, SimConfig(seed=seed))
+        targets = random_targets(robot, np.random.default_rng(seed), 2, start=robot.named_poses["neutral"])
+        return run_moves(sim, targets, pushes=(PushSpec(5, np.array([0.05, 0, 0.02]), np.array([0, 0, -20.0]),
+                                                        2.0, 0.3),)).log
+
+    first, second, other = log(3), log(3), log(4)
+    for name in ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force"):
+        np.testing.assert_array_equal(getattr(first, name), getattr(second, name))
+    assert not np.array_equal(first.tau, other.tau)
+
+
+def test_log_roundtrip_and_bad_files(robot, tmp_path):
+    sim = ArmSimulator(robot, SimConfig(seed=5))
+    run = run_moves(sim, random_targets(robot, np.random.default_rng(5), 1, start=robot.named_poses["neutral"]),
+                    move_time=2.0)
+    path = write_log(tmp_path / "run.npz", run.log, meta={"scenario": "free"})
+    log, meta = read_log(path)
+    assert meta == {"scenario": "free"} and log.joint_names == robot.joint_names
+    for name in ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point"):
+        np.testing.assert_array_equal(getattr(log, name), getattr(run.log, name))
+    with pytest.raises(tw.InputError, match="log: no such file"):
+        read_log(tmp_path / "missing.npz")
+    (tmp_path / "junk.npz").write_text("not a zip")
+    with pytest.raises(tw.InputError, match="not a readable .npz log"):
+        read_log(tmp_path / "junk.npz")
+    np.savez(tmp_path / "partial.npz", t=np.arange(3.0), q=np.zeros((3, 7)))
+    with pytest.raises(tw.InputError, match="has no array 'tau'"):
+        read_log(tmp_path / "partial.npz")
+    np.savez(tmp_path / "backwards.npz", t=np.array([0.0, 0.2, 0.1]), q=np.zeros((3, 7)), tau=np.zeros((3, 7)))
+    with pytest.raises(tw.InputError, match="t does not increase at sample 2"):
+        read_log(tmp_path / "backwards.npz")
+
+
+# -- the main job --------------------------------------------------------------------------------------------
+SUMMARY_KEYS = {"name", "moves_commanded", "moves_completed", "collision_detected", "detected_during_move", "halted",
+                "contact_onset_t", "detection_t"}
+
+
+@pytest.mark.parametrize("detector", ["momentum_observer", "seed_pf"])
+def test_demo_end_to_end(detector, tmp_path):
+    from torquewatch.evaluate.demo import expected_outcome, run_demo
+
+    result = run_demo(detector=detector, seed=0, out=tmp_path)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary == result.summary
+    assert set(summary) == {"detector", "seed", "runs"} and summary["detector"] == detector
+    runs = {r["name"]: r for r in summary["runs"]}
+    assert list(runs) == ["free", "hold_after_move_3"]
+    assert all(set(r) == SUMMARY_KEYS for r in runs.values())
+    free, hold = runs["free"], runs["hold_after_move_3"]
+    assert free == {"name": "free", "moves_commanded": 10, "moves_completed": 10, "collision_detected": False,
+                    "detected_during_move": None, "halted": False, "contact_onset_t": None, "detection_t": None}
+    assert hold["collision_detected"] and hold["detected_during_move"] == 4 and hold["halted"]
+    assert hold["moves_completed"] == 3 and hold["contact_onset_t"] < hold["detection_t"]
+    assert expected_outcome(summary) == []
+    # halting means commanding the measured position: the command stops at the arm
+    run = result.runs["hold_after_move_3"]
+    after = run.log.t > hold["detection_t"] + 0.05
+    np.testing.assert_allclose(run.log.q_cmd[after][-1], run.log.q[run.log.t >= hold["detection_t"]][0], atol=1e-9)
+    for name in ("scores.png", "torques_hold_after_move_3.png", "torques_free.png", "detector.json", "free.npz",
+                 "hold_after_move_3.npz"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert result.calibration is not None and result.calibration.samples > 1000
+
+
+def test_demo_renders_the_alarm(tmp_path):
+    pytest.importorskip("OpenGL.EGL", reason="no EGL (install libegl1 libgl1-mesa-dri: scripts/install-system-deps.sh)")
+    from torquewatch.evaluate.demo import run_demo
+
+    run_demo(detector="residual", out=tmp_path)
+    image = tmp_path / "alarm.png"
+    assert image.exists() and image.stat().st_size > 10_000
+
+
+def test_cli_demo_and_simulate(tmp_path):
+    env = {**os.environ, "COLUMNS": "120"}
+    result = subprocess.run([sys.executable, "-m", "torquewatch", "demo", "--out", str(tmp_path / "demo"), "--json",
+                             "--detector", "residual", "--seed", "1"], capture_output=True, text=True, env=env,
+                            timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["detector"] == "residual"
+    assert "calibrating residual" in result.stderr
+    result = subprocess.run([sys.executable, "-m", "torquewatch", "simulate", "--scenario", "push", "--duration", "8",
+                             "--out", str(tmp_path / "push.npz"), "--json"], capture_output=True, text=True, env=env,
+                            timeout=600)
+    assert result.returncode == 0, result.stderr
+    log, meta = read_log(tmp_path / "push.npz")
+    assert meta["scenario"] == "push" and log.contact.any() and abs(log.duration - 8.0) < 0.5
+    bad = subprocess.run([sys.executable, "-m", "torquewatch", "simulate", "--scenario", "tornado", "--out",
+                          str(tmp_path / "x.npz")], capture_output=True, text=True, env=env, timeout=600)
+    assert bad.returncode == 1 and "scenario: expected one of free, hold, push, obstacle" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "torquewatch", "demo", "--detector", "nope", "--out",
+                          str(tmp_path / "d")], capture_output=True, text=True, env=env, timeout=600)
+    assert bad.returncode == 1 and "unknown detector 'nope'" in bad.stderr
