@@ -231,3 +231,60 @@ def test_cli_demo_and_simulate(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "torquewatch", "demo", "--detector", "nope", "--out",
                           str(tmp_path / "d")], capture_output=True, text=True, env=env, timeout=600)
     assert bad.returncode == 1 and "unknown detector 'nope'" in bad.stderr
+
+
+def test_cli_calibrate_then_replay(tmp_path):
+    """simulate (an arm with a 0.5 kg unmodelled payload) -> calibrate -> replay: pushes found, nothing else."""
+    from torquewatch.evaluate.metrics import contact_intervals
+
+    def cli(*args):
+        result = subprocess.run([sys.executable, "-m", "torquewatch", *args], capture_output=True, text=True,
+                                timeout=600)
+        assert result.returncode == 0, result.stderr
+        return result
+
+    cli("simulate", "--scenario", "free", "--duration", "60", "--payload", "0.5", "--out", str(tmp_path / "cal.npz"))
+    cli("simulate", "--scenario", "push", "--duration", "20", "--seed", "2", "--payload", "0.5",
+        "--out", str(tmp_path / "push.npz"))
+    calibration = json.loads(cli("calibrate", str(tmp_path / "cal.npz"), "--out", str(tmp_path / "det.json"),
+                                 "--json").stdout)
+    assert calibration["rms_before_nm"][1] > 1.0 and max(calibration["rms_after_nm"]) < 0.6
+    result = json.loads(cli("replay", str(tmp_path / "push.npz"), "--config", str(tmp_path / "det.json"),
+                            "--json").stdout)
+    assert set(result) == {"detector", "samples", "duration_s", "first_detection_stamp", "detections"}
+    assert result["detector"] == "momentum_observer" and result["samples"] == 2000
+    log, _ = read_log(tmp_path / "push.npz")
+    pushes = [(log.t[a], log.t[b - 1]) for a, b in contact_intervals(log.contact)]
+    found = [d for d in result["detections"] if any(a <= d["stamp"] <= b + 0.3 for a, b in pushes)]
+    assert len(found) == len(result["detections"])  # no false alarm
+    assert len(found) >= 0.8 * len(pushes)
+    assert result["first_detection_stamp"] == result["detections"][0]["stamp"]
+    assert set(result["detections"][0]) == {"stamp", "t", "link", "force", "score"}
+    # on another collision-free log of the same arm: the payload alone raises alarms without calibration
+    cli("simulate", "--scenario", "free", "--duration", "30", "--seed", "9", "--payload", "0.5",
+        "--out", str(tmp_path / "free.npz"))
+    assert json.loads(cli("replay", str(tmp_path / "free.npz"), "--json").stdout)["detections"]
+    calibrated = json.loads(cli("replay", str(tmp_path / "free.npz"), "--config", str(tmp_path / "det.json"),
+                                "--json").stdout)
+    assert calibrated["detections"] == [] and calibrated["first_detection_stamp"] is None
+
+
+def test_replay_matches_joints_by_name(tmp_path, robot):
+    from torquewatch.io import match_joints
+
+    sim = ArmSimulator(robot, SimConfig(seed=6))
+    run = run_moves(sim, random_targets(robot, np.random.default_rng(6), 1, start=robot.named_poses["neutral"]),
+                    move_time=2.0)
+    order = [6, 0, 5, 1, 4, 2, 3]
+    shuffled = tw.SampleLog(t=run.log.t, q=run.log.q[:, order], tau=run.log.tau[:, order], qd=run.log.qd[:, order],
+                            joint_names=tuple(robot.joint_names[i] for i in order))
+    matched = match_joints(shuffled, robot.joint_names)
+    np.testing.assert_array_equal(matched.q, run.log.q)
+    np.testing.assert_array_equal(matched.tau, run.log.tau)
+    partial = tw.SampleLog(t=run.log.t, q=run.log.q[:, :6], tau=run.log.tau[:, :6],
+                           joint_names=robot.joint_names[:6])
+    with pytest.raises(tw.InputError, match="joint_names: the log lacks left_w2"):
+        match_joints(partial, robot.joint_names)
+    bad = subprocess.run([sys.executable, "-m", "torquewatch", "replay", str(tmp_path / "none.npz")],
+                         capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 1 and "log: no such file" in bad.stderr

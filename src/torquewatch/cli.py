@@ -210,6 +210,84 @@ def simulate(
                           f"with contact) to {out}")
 
 
+def _load_log(path: Path, model):
+    from .io import match_joints, read_log
+
+    log, meta = read_log(path)
+    return match_joints(log, model.joint_names), meta
+
+
+@app.command()
+def calibrate(
+    log_file: Path = typer.Argument(..., help="Collision-free log (.npz) of the robot in use."),
+    out: Path = typer.Option(..., help="Detector configuration to write (.json)."),
+    detector: str = typer.Option("momentum_observer", help="Detector: seed_pf, residual or momentum_observer."),
+    false_alarms_per_hour: float = typer.Option(0.1, help="Target false-alarm rate (1/h)."),
+    identify: bool = typer.Option(True, help="Identify link parameters and friction before setting thresholds."),
+    robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    as_json: bool = typer.Option(False, "--json", help="Print the calibration as JSON on stdout."),
+) -> None:
+    """Calibrate a detector on a collision-free log: identified model and thresholds, saved as JSON."""
+    from .detect import make_detector
+    from .model import load_robot
+
+    model = load_robot(robot)
+    log, _ = _load_log(log_file, model)
+    det = make_detector(detector, model)
+    calibration = det.calibrate(log, false_alarms_per_hour=false_alarms_per_hour, identify=identify)
+    det.save(out)
+    if as_json:
+        _print_json({"detector": detector, "config": str(out), **calibration.as_dict()})
+        return
+    err_console.print(f"calibrated {detector} on {calibration.samples} samples ({calibration.duration_s:.0f} s): "
+                      f"model RMS error {calibration.rms_before_nm.max():.2f} -> {calibration.rms_after_nm.max():.2f} "
+                      f"N·m (worst joint); wrote {out}")
+
+
+@app.command()
+def replay(
+    log_file: Path = typer.Argument(..., help="Log to replay (.npz)."),
+    detector: Optional[str] = typer.Option(None, help="Detector with default parameters (default: momentum_observer)."),
+    config: Optional[Path] = typer.Option(None, help="Calibrated detector configuration (from `calibrate`)."),
+    robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
+) -> None:
+    """Run a detector over a recorded log; one detection per alarm onset."""
+    import numpy as np
+
+    from .detect import DEFAULT_DETECTOR, load_detector, make_detector
+    from .model import load_robot
+
+    if detector is not None and config is not None:
+        raise InputError("detector, config: give one of them")
+    model = load_robot(robot)
+    log, _ = _load_log(log_file, model)
+    det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
+    decisions = det.scores(log)
+    detections = []
+    previous = False
+    for i, d in enumerate(decisions):
+        if d.collision and not previous:
+            detections.append({"stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0]), "link": d.link,
+                               "force": None if d.force is None else [float(v) for v in d.force],
+                               "score": None if not np.isfinite(d.score) else float(d.score),
+                               **({"fault": d.fault} if d.fault else {})})
+        previous = d.collision
+    result = {"detector": det.kind, "samples": len(log), "duration_s": log.duration,
+              "first_detection_stamp": detections[0]["stamp"] if detections else None, "detections": detections}
+    if as_json:
+        _print_json(result)
+        return
+    table = Table(title=f"{det.kind} over {log_file} ({len(log)} samples, {log.duration:.1f} s)")
+    for column in ("t (s)", "link", "|F| (N)", "score"):
+        table.add_column(column, justify="right")
+    for d in detections:
+        force = "—" if d["force"] is None else f"{np.linalg.norm(d['force']):.1f}"
+        table.add_row(f"{d['t']:.2f}", d["link"] or (d.get("fault") or "—"), force,
+                      "—" if d["score"] is None else f"{d['score']:.3g}")
+    out_console.print(table if detections else f"no detection in {log_file}")
+
+
 def _log_to_stderr() -> None:
     import logging
 

@@ -1,5 +1,5 @@
 """Input/output at the edges: sample logs (.npz), and later ROS bags and the live node."""
 
-from .logs import read_log, write_log
+from .logs import match_joints, read_log, write_log
 
-__all__ = ["read_log", "write_log"]
+__all__ = ["match_joints", "read_log", "write_log"]

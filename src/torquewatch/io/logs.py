@@ -16,7 +16,7 @@ import numpy as np
 
 from ..samples import InputError, SampleLog
 
-__all__ = ["write_log", "read_log"]
+__all__ = ["write_log", "read_log", "match_joints"]
 
 _ARRAYS = ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point")
 
@@ -65,3 +65,31 @@ def read_log(path: str | Path) -> tuple[SampleLog, dict]:
         raise InputError(f"log: {str(path)!r}: t does not increase at sample {bad}")
     meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
     return log, meta
+
+
+def match_joints(log: SampleLog, joint_names: tuple[str, ...]) -> SampleLog:
+    """``log`` with its joint columns in ``joint_names`` order (matched by name; a log without names must
+    already have the right number of joints).
+
+    Raises
+    ------
+    InputError
+        When joints the robot needs are missing from the log, or the count differs without names.
+    """
+    if not log.joint_names:
+        if log.nq != len(joint_names):
+            raise InputError(f"log: {log.nq} joints and no joint_names, the robot has {len(joint_names)}")
+        return log
+    if log.joint_names == tuple(joint_names):
+        return log
+    missing = [name for name in joint_names if name not in log.joint_names]
+    if missing:
+        raise InputError(f"joint_names: the log lacks {', '.join(missing)} (it has {', '.join(log.joint_names)})")
+    order = [log.joint_names.index(name) for name in joint_names]
+
+    def pick(arr):
+        return None if arr is None else arr[:, order]
+
+    return SampleLog(t=log.t, q=pick(log.q), tau=pick(log.tau), qd=pick(log.qd), q_cmd=pick(log.q_cmd),
+                     contact=log.contact, link=log.link, force=log.force, point=log.point,
+                     joint_names=tuple(joint_names))

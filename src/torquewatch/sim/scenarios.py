@@ -40,13 +40,16 @@ class HoldSpec:
 
 @dataclass(frozen=True)
 class PushSpec:
-    """A force pulse ``force`` (3,) N, world frame, on link ``link`` at ``point`` (link frame), from ``t_start``."""
+    """A force pulse ``force`` (3,) N on link ``link`` at ``point`` (link frame, m), from ``t_start`` s for
+    ``duration`` s; ``force`` is in the world frame, or with ``link_frame`` in the link's frame at the
+    pulse's start (then held fixed in the world)."""
 
     link: int
     point: np.ndarray
     force: np.ndarray
     t_start: float
     duration: float
+    link_frame: bool = False
 
 
 def default_hold(robot: Robot) -> HoldSpec:
@@ -115,7 +118,11 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
             hold_t = None
         while pending_pushes and sim.t >= pending_pushes[0].t_start - 1e-9:
             p = pending_pushes.pop(0)
-            sim.push(p.link, p.point, p.force, p.duration)
+            force = p.force
+            if p.link_frame:
+                rotation, _ = sim.true_robot.link_pose(sim.data.qpos.copy(), sim.robot.link_names[p.link])
+                force = rotation @ p.force
+            sim.push(p.link, p.point, force, p.duration)
         sample, truth = sim.advance()
         if was_moving and not sim.moving and halt_t is None:
             # a move is completed when the arm reached its target (a held arm does not)
@@ -158,6 +165,25 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
     return run
 
 
+def _random_push(robot: Robot, rng: np.random.Generator, t_start: float, *, duration: float = 0.3,
+                 magnitude: tuple[float, float] = (15.0, 40.0)) -> PushSpec:
+    """A push on a random point of the surface of links 3.. (capsules), into the surface within 30° of the
+    inward normal (link frame)."""
+    k = int(rng.integers(min(2, robot.nq - 1), robot.nq))
+    start, end, radius = robot.link_capsules()[k]
+    axis = end - start
+    direction = axis / max(np.linalg.norm(axis), 1e-9)
+    normal = rng.normal(size=3)
+    normal -= normal @ direction * direction
+    normal /= np.linalg.norm(normal)
+    tangent = np.cross(normal, direction)
+    angle = np.radians(rng.uniform(0.0, 30.0))
+    push = -np.cos(angle) * normal + np.sin(angle) * (np.cos(rng.uniform(0, 2 * np.pi)) * tangent)
+    point = start + rng.uniform(0.2, 0.9) * axis + radius * normal
+    return PushSpec(k, point, rng.uniform(*magnitude) * push / np.linalg.norm(push), t_start, duration,
+                    link_frame=True)
+
+
 def _obstacle_in_path(robot: Robot, start: np.ndarray, target: np.ndarray, *, half_size: float = 0.03,
                       clearance: float = 0.05) -> tuple[Obstacle, int]:
     """A box of ``half_size`` m that the middle of the forearm will reach during the move start -> target,
@@ -196,16 +222,7 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
         spec = default_hold(robot)
         hold = HoldSpec(spec.link, spec.point, after_move=max(1, n_moves // 3))
     elif scenario == "push":
-        capsules = robot.link_capsules()
-        pushes_list = []
-        for i, t in enumerate(np.arange(2.0, duration - 1.0, 3.0)):
-            k = int(rng.integers(2, robot.nq))
-            seg_start, seg_end, _ = capsules[k]
-            direction = rng.normal(size=3)
-            direction /= np.linalg.norm(direction)
-            pushes_list.append(PushSpec(k, seg_start + rng.uniform(0.2, 0.9) * (seg_end - seg_start),
-                                        rng.uniform(15.0, 40.0) * direction, float(t), 0.3))
-        pushes = tuple(pushes_list)
+        pushes = tuple(_random_push(robot, rng, float(t)) for t in np.arange(2.0, duration - 1.0, 3.0))
     elif scenario == "obstacle":
         obstacle, _ = _obstacle_in_path(robot, start, targets[0])
         obstacles = (obstacle,)
