@@ -22,7 +22,8 @@ import pinocchio as pin
 from . import kernels
 from .samples import InputError, as_joint_array, as_joint_vector
 
-__all__ = ["Robot", "load_robot", "known_robots", "perturbed_robot", "COULOMB_SMOOTHING", "smooth_sign"]
+__all__ = ["Robot", "load_robot", "known_robots", "perturbed_robot", "random_surface_push", "COULOMB_SMOOTHING",
+           "smooth_sign"]
 
 #: Velocity scale (rad/s) below which Coulomb friction fades out: sign(q̇) ≈ tanh(q̇ / 0.01).
 COULOMB_SMOOTHING = 0.01
@@ -495,3 +496,22 @@ def _inertia_matrix(v: np.ndarray) -> np.ndarray:
 
 def _inertia_vector(m: np.ndarray) -> np.ndarray:
     return np.array([m[0, 0], m[0, 1], m[1, 1], m[0, 2], m[1, 2], m[2, 2]])
+
+
+def random_surface_push(robot: Robot, link: int, rng: np.random.Generator, *, along: tuple[float, float] = (0.1, 0.9),
+                        max_angle_deg: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+    """A random point on link ``link``'s capsule surface (``along`` its axis, as fractions) and a unit push
+    direction into the surface within ``max_angle_deg`` of the inward normal; both in the link frame."""
+    start, end, radius = robot.link_capsules()[link]
+    axis = end - start
+    length = np.linalg.norm(axis)
+    direction = axis / length if length > 1e-6 else np.array([0.0, 0.0, 1.0])
+    normal = rng.normal(size=3)
+    normal -= normal @ direction * direction
+    normal /= np.linalg.norm(normal)
+    point = start + rng.uniform(*along) * axis + radius * normal
+    tangent = rng.normal(size=3)
+    tangent -= tangent @ normal * normal
+    tangent /= np.linalg.norm(tangent)
+    push = -normal + np.tan(np.radians(rng.uniform(0.0, max_angle_deg))) * tangent
+    return point, push / np.linalg.norm(push)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..model import Robot, perturbed_robot
+from ..model import Robot, perturbed_robot, random_surface_push
 from ..samples import InputError, SampleLog
 
 __all__ = ["ContactEvent", "Motion", "quintic", "moves_and_rests", "random_contact", "synthesize", "contact_stream",
@@ -102,24 +102,11 @@ def random_contact(robot: Robot, q: np.ndarray, rng: np.random.Generator, *, t_o
     """A push on a random capsule-surface point of a random link (default: links 3 to nq, 0-based 2..),
     pointing into the surface (±30° off the normal), kept only if max |Jᵀ F| ≥ ``min_peak_torque`` N·m."""
     links = tuple(range(2, robot.nq)) if links is None else links
-    capsules = robot.link_capsules()
     for _ in range(max_tries):
         k = int(rng.choice(links))
-        start, end, radius = capsules[k]
-        axis = end - start
-        length = np.linalg.norm(axis)
-        direction = axis / length if length > 1e-6 else np.array([0.0, 0.0, 1.0])
-        normal = rng.normal(size=3)
-        normal -= normal @ direction * direction
-        normal /= np.linalg.norm(normal)
-        point = start + rng.uniform(0.1, 0.9) * axis + radius * normal
+        point, push = random_surface_push(robot, k, rng)
         rotation, _ = robot.link_pose(q, robot.link_names[k])
-        inward = -(rotation @ normal)
-        tangent = rng.normal(size=3)
-        tangent -= tangent @ inward * inward
-        tangent /= np.linalg.norm(tangent)
-        direction_world = inward + np.tan(np.radians(rng.uniform(0, 30))) * tangent
-        force = rng.uniform(*magnitude) * direction_world / np.linalg.norm(direction_world)
+        force = rng.uniform(*magnitude) * (rotation @ push)
         torque = robot.point_jacobian(q, robot.link_names[k], point).T @ force
         if np.max(np.abs(torque)) >= min_peak_torque:
             return ContactEvent(k, point, force, t_on, t_on + duration)

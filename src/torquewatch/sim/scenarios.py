@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from ..detect import Decision, Detector
-from ..model import Robot
+from ..model import Robot, random_surface_push
 from ..samples import InputError, SampleLog
 from .mjcf import Obstacle
 from .simulator import ArmSimulator, SimConfig
@@ -170,18 +170,8 @@ def _random_push(robot: Robot, rng: np.random.Generator, t_start: float, *, dura
     """A push on a random point of the surface of links 3.. (capsules), into the surface within 30° of the
     inward normal (link frame)."""
     k = int(rng.integers(min(2, robot.nq - 1), robot.nq))
-    start, end, radius = robot.link_capsules()[k]
-    axis = end - start
-    direction = axis / max(np.linalg.norm(axis), 1e-9)
-    normal = rng.normal(size=3)
-    normal -= normal @ direction * direction
-    normal /= np.linalg.norm(normal)
-    tangent = np.cross(normal, direction)
-    angle = np.radians(rng.uniform(0.0, 30.0))
-    push = -np.cos(angle) * normal + np.sin(angle) * (np.cos(rng.uniform(0, 2 * np.pi)) * tangent)
-    point = start + rng.uniform(0.2, 0.9) * axis + radius * normal
-    return PushSpec(k, point, rng.uniform(*magnitude) * push / np.linalg.norm(push), t_start, duration,
-                    link_frame=True)
+    point, push = random_surface_push(robot, k, rng, along=(0.2, 0.9))
+    return PushSpec(k, point, rng.uniform(*magnitude) * push, t_start, duration, link_frame=True)
 
 
 def _obstacle_in_path(robot: Robot, start: np.ndarray, target: np.ndarray, *, half_size: float = 0.03,
