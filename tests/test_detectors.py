@@ -39,7 +39,7 @@ def contact_streams_100hz(robot):
 @pytest.mark.parametrize("kind", DETECTORS)
 def test_no_false_alarm_over_a_minute_without_contact(robot, contact_free_100hz, kind):
     detector = tw.make_detector(kind, robot)
-    decisions = detector.scores(contact_free_100hz)
+    decisions = detector.run(contact_free_100hz)
     assert not any(d.collision for d in decisions)
     assert not any(d.fault for d in decisions)
     evaluated = [d for d in decisions if d.evaluated]
@@ -50,7 +50,7 @@ def test_no_false_alarm_over_a_minute_without_contact(robot, contact_free_100hz,
 def test_contacts_detected_at_100hz(robot, contact_streams_100hz, kind, phase):
     log = contact_streams_100hz[phase]
     assert len(synthetic_contacts(log)) == 20
-    metrics = score_stream(log, tw.make_detector(kind, robot).scores(log), robot=robot)
+    metrics = score_stream(log, tw.make_detector(kind, robot).run(log), robot=robot)
     assert metrics.detection_rate >= 0.95
     assert np.median(metrics.delays) <= 0.050
     assert metrics.false_alarm_onsets == 0
@@ -65,7 +65,7 @@ def synthetic_contacts(log):
 @pytest.mark.parametrize("kind,phase", CASES)
 def test_contacts_detected_at_1khz_without_false_alarms(robot, kind, phase):
     log = synthetic.contact_stream(robot, np.random.default_rng(303), n_moves=8, phase=phase, rate_hz=1000.0)
-    metrics = score_stream(log, tw.make_detector(kind, robot).scores(log), robot=robot)
+    metrics = score_stream(log, tw.make_detector(kind, robot).run(log), robot=robot)
     assert metrics.false_alarm_onsets == 0
     assert metrics.detection_rate >= 0.95
     assert np.median(metrics.delays) <= 0.050
@@ -75,7 +75,7 @@ def test_momentum_observer_isolation_and_force_error_are_measured(robot, contact
     detector = tw.make_detector("momentum_observer", robot)
     results = {}
     for phase, log in contact_streams_100hz.items():
-        metrics = score_stream(log, detector.scores(log), robot=robot)
+        metrics = score_stream(log, detector.run(log), robot=robot)
         results[phase] = (metrics.isolation_rate, float(np.median(metrics.force_errors)))
         record_property(f"isolation_rate_{phase}", metrics.isolation_rate)
         record_property(f"force_rel_err_median_{phase}", results[phase][1])
@@ -86,7 +86,7 @@ def test_momentum_observer_isolation_and_force_error_are_measured(robot, contact
 
 
 def test_seed_pf_is_not_evaluated_in_motion(robot, contact_free_100hz):
-    decisions = tw.make_detector("seed_pf", robot).scores(contact_free_100hz)
+    decisions = tw.make_detector("seed_pf", robot).run(contact_free_100hz)
     fast = np.max(np.abs(contact_free_100hz.qd), axis=1) > 0.1
     assert fast.any()
     assert not any(decisions[i].evaluated for i in np.flatnonzero(fast))
@@ -175,7 +175,7 @@ def test_residual_works_without_measured_velocity(robot):
     no_velocity = tw.SampleLog(t=log.t, q=log.q, tau=log.tau, q_cmd=log.q_cmd, contact=log.contact, link=log.link,
                                force=log.force, point=log.point)
     for kind in ("residual", "momentum_observer"):
-        metrics = score_stream(no_velocity, tw.make_detector(kind, robot).scores(no_velocity), robot=robot)
+        metrics = score_stream(no_velocity, tw.make_detector(kind, robot).run(no_velocity), robot=robot)
         assert metrics.detection_rate >= 0.8 and metrics.false_alarm_onsets == 0
 
 
@@ -295,16 +295,16 @@ def real_logs(real_arm):
 @pytest.mark.parametrize("kind", DETECTORS)
 def test_calibration_removes_false_alarms_of_model_error(robot, real_logs, kind, tmp_path):
     detector = tw.make_detector(kind, robot)
-    uncalibrated = score_stream(real_logs["free"], detector.scores(real_logs["free"]))
+    uncalibrated = score_stream(real_logs["free"], detector.run(real_logs["free"]))
     assert uncalibrated.false_alarm_onsets > 0
 
     calibration = detector.calibrate(real_logs["calibration"], false_alarms_per_hour=0.1)
     assert np.all(calibration.rms_after_nm < 0.6)  # down to the sensor noise
     assert calibration.rms_before_nm.max() > 1.0
-    calibrated = score_stream(real_logs["free"], detector.scores(real_logs["free"]))
+    calibrated = score_stream(real_logs["free"], detector.run(real_logs["free"]))
     assert calibrated.false_alarm_onsets == 0
     contacts = real_logs["rest"] if kind == "seed_pf" else real_logs["mixed"]
-    metrics = score_stream(contacts, detector.scores(contacts), robot=robot)
+    metrics = score_stream(contacts, detector.run(contacts), robot=robot)
     assert metrics.detection_rate >= 0.9
     assert metrics.false_alarm_onsets == 0
 

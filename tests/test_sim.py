@@ -128,7 +128,7 @@ def test_obstacle_is_a_real_contact_with_ground_truth(robot, tmp_path):
     assert np.linalg.norm(run.log.force[touching], axis=1).max() > 5.0
     # the momentum observer sees the same force the physics engine reports (direction)
     detector = tw.make_detector("momentum_observer", robot)
-    decisions = detector.scores(run.log)
+    decisions = detector.run(run.log)
     agreeing = [float(d.force @ run.log.force[i]) / (np.linalg.norm(d.force) * np.linalg.norm(run.log.force[i]))
                 for i, d in enumerate(decisions) if d.collision and run.log.contact[i]
                 and np.linalg.norm(run.log.force[i]) > 10.0]

@@ -112,8 +112,6 @@ def demo(
     as_json: bool = typer.Option(False, "--json", help="Print summary.json on stdout."),
 ) -> None:
     """The seed's experiment in simulation: calibrate, 10 free moves, then a hand holds the arm after move 3."""
-    import logging
-
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .detect import detector_class
@@ -263,7 +261,7 @@ def replay(
     model = load_robot(robot)
     log, _ = _load_log(log_file, model)
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
-    decisions = det.scores(log)
+    decisions = det.run(log)
     detections = []
     previous = False
     for i, d in enumerate(decisions):

@@ -324,8 +324,8 @@ class Detector(ABC):
     def _on_model_change(self) -> None:
         """Called when the prediction model changes (calibration, load); override to rebuild caches."""
 
-    def scores(self, log: SampleLog) -> list[Decision]:
-        """Run the detector over a whole log from a reset state (the state is reset again after)."""
+    def run(self, log: SampleLog) -> list[Decision]:
+        """The decisions for every sample of ``log``, from a reset state (the state is reset again after)."""
         self.reset()
         decisions = [self.update(s) for s in log.samples()]
         self.reset()

@@ -7,7 +7,6 @@ score = maxᵢ |τ̂_ext,ᵢ| / θᵢ with threshold 1; a collision needs ``debo
 
 from __future__ import annotations
 
-import math
 from abc import abstractmethod
 
 import numpy as np
@@ -99,6 +98,3 @@ class JointTorqueDetector(Detector):
         joint = [threshold_for_rate(values[:, j], false_alarms_per_hour=per_joint_rate,
                                     samples_per_hour=samples_per_hour) for j in range(values.shape[1])]
         return {"threshold": 1.0, "joint_thresholds": joint}
-
-    def _first_decision(self, sample: Sample) -> Decision:
-        return Decision(t=sample.t, collision=False, score=math.nan, threshold=1.0, evaluated=False)

@@ -138,7 +138,7 @@ class SeedParticleFilter(Detector):
                         contact_point=point)
 
     def _choose_thresholds(self, log: SampleLog, false_alarms_per_hour: float) -> dict:
-        decisions = self.scores(log)
+        decisions = self.run(log)
         scores = np.array([d.score for d in decisions])
         evaluated = np.isfinite(scores)
         hours = max(log.duration, 1e-9) / 3600.0

@@ -97,7 +97,7 @@ def score_stream(log: SampleLog, decisions: list[Decision], *, grace_s: float = 
             window = [i for i in range(first, stop) if collision[i] and t[i] <= t[first] + force_window_s
                       and decisions[i].force is not None]
             link_name = decisions[window[-1]].link if window else decisions[first].link
-            link_est = None if link_name is None else _link_index(decisions, link_name, robot)
+            link_est = None if link_name is None else _link_index(link_name, robot)
             errors = [np.linalg.norm(decisions[i].force - log.force[i]) / max(np.linalg.norm(log.force[i]), 1e-9)
                       for i in window]
             outcomes.append(ContactOutcome(t[start], end_t, int(log.link[start]),
@@ -113,7 +113,7 @@ def score_stream(log: SampleLog, decisions: list[Decision], *, grace_s: float = 
                          false_alarm_onsets=false_onsets, outcomes=outcomes)
 
 
-def _link_index(decisions, name: str, robot) -> int | None:
+def _link_index(name: str, robot) -> int | None:
     if robot is None:
         return None
     return robot.link_names.index(name)

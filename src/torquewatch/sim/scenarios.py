@@ -105,12 +105,14 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
     next_move = 0
     completed = 0
     was_moving = False
-    run = MoveRun(log=None, move_index=None, moves_commanded=n_moves, moves_completed=0)  # type: ignore[arg-type]
+    events = {"detection_t": None, "detected_during_move": None, "halted": False, "contact_onset_t": None,
+              "alarm_qpos": None, "alarm_decision": None}
+    move_start_t: list[float] = []
     halt_t = None
     while sim.t < end_t - 1e-9 and (halt_t is None or sim.t < halt_t + after_halt - 1e-9):
         if halt_t is None and next_move < n_moves and sim.t >= command_times[next_move] - 1e-9:
             sim.command(targets[next_move])
-            run.move_start_t.append(sim.t)
+            move_start_t.append(sim.t)
             next_move += 1
             was_moving = True
         if hold_t is not None and sim.t >= hold_t - 1e-9:
@@ -139,30 +141,26 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
         rows["force"].append(truth.force)
         rows["point"].append(truth.point)
         rows["move"].append(next_move)
-        if truth.contact and run.contact_onset_t is None:
-            run.contact_onset_t = sample.t
+        if truth.contact and events["contact_onset_t"] is None:
+            events["contact_onset_t"] = sample.t
         if detector is not None:
             decision = detector.update(sample)
             decisions.append(decision)
-            if decision.collision and run.detection_t is None:
-                run.detection_t = sample.t
-                run.detected_during_move = next_move if next_move > 0 else None
-                run.alarm_qpos = sim.data.qpos.copy()
-                run.alarm_decision = decision
+            if decision.collision and events["detection_t"] is None:
+                events.update(detection_t=sample.t, detected_during_move=next_move if next_move > 0 else None,
+                              alarm_qpos=sim.data.qpos.copy(), alarm_decision=decision)
                 if halt_on_alarm:
                     sim.halt()
-                    run.halted = True
+                    events["halted"] = True
                     halt_t = sample.t
         if progress:
             progress(sim.t, end_t)
-    run.log = SampleLog(t=np.array(rows["t"]), q=np.array(rows["q"]), qd=np.array(rows["qd"]),
-                        tau=np.array(rows["tau"]), q_cmd=np.array(rows["q_cmd"]), contact=np.array(rows["contact"]),
-                        link=np.array(rows["link"]), force=np.array(rows["force"]), point=np.array(rows["point"]),
-                        joint_names=sim.robot.joint_names)
-    run.move_index = np.array(rows["move"])
-    run.moves_completed = completed
-    run.decisions = decisions
-    return run
+    log = SampleLog(t=np.array(rows["t"]), q=np.array(rows["q"]), qd=np.array(rows["qd"]),
+                    tau=np.array(rows["tau"]), q_cmd=np.array(rows["q_cmd"]), contact=np.array(rows["contact"]),
+                    link=np.array(rows["link"]), force=np.array(rows["force"]), point=np.array(rows["point"]),
+                    joint_names=sim.robot.joint_names)
+    return MoveRun(log=log, move_index=np.array(rows["move"]), moves_commanded=n_moves, moves_completed=completed,
+                   decisions=decisions, move_start_t=move_start_t, **events)
 
 
 def _random_push(robot: Robot, rng: np.random.Generator, t_start: float, *, duration: float = 0.3,

@@ -17,7 +17,7 @@ the encoder resolution, velocities with noise, and the measured joint torque at 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -298,7 +298,3 @@ class ArmSimulator:
         sample = Sample(t=self.t, q=q, qd=qd, tau=tau, q_cmd=self.q_cmd.copy())
         self._last_sample = sample
         return sample, self._truth()
-
-    def with_config(self, **changes) -> "ArmSimulator":
-        """A fresh simulator (same robot, obstacles) with some settings changed."""
-        return ArmSimulator(self.robot, replace(self.config, **changes), obstacles=self.obstacles)
