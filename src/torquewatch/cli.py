@@ -146,15 +146,18 @@ def demo(
     if as_json:
         _print_json(summary)
     else:
-        table = Table(title=f"torquewatch demo: {detector}, seed {seed}")
-        for column in ("run", "moves", "collision", "during move", "halted", "contact onset (s)", "detection (s)",
-                       "delay (s)"):
-            table.add_column(column, justify="left" if column == "run" else "right")
+        from rich import box
+
+        table = Table(title=f"torquewatch demo: {detector}, seed {seed}", box=box.SIMPLE_HEAD, pad_edge=False)
+        for column in ("run", "moves", "alarm", "halted", "onset s", "alarm s", "delay s"):
+            table.add_column(column, justify="left" if column == "run" else "right", no_wrap=True,
+                             min_width=len(column))
         for run in summary["runs"]:
             onset, found = run["contact_onset_t"], run["detection_t"]
             delay = f"{found - onset:.2f}" if onset is not None and found is not None else "—"
-            table.add_row(run["name"], f"{run['moves_completed']}/{run['moves_commanded']}",
-                          "yes" if run["collision_detected"] else "no", str(run["detected_during_move"] or "—"),
+            alarm = (f"move {run['detected_during_move']}" if run["detected_during_move"] else "yes") \
+                if run["collision_detected"] else "no"
+            table.add_row(run["name"], f"{run['moves_completed']}/{run['moves_commanded']}", alarm,
                           "yes" if run["halted"] else "no", f"{onset:.2f}" if onset is not None else "—",
                           f"{found:.2f}" if found is not None else "—", delay)
         out_console.print(table)
