@@ -289,6 +289,57 @@ def replay(
     out_console.print(table if detections else f"no detection in {log_file}")
 
 
+@app.command()
+def evaluate(
+    suite: str = typer.Option("quick", help="Scenario suite: quick (minutes), full (simulated hours) or smoke."),
+    out: Path = typer.Option(..., help="Folder for metrics.json, plots and report.md."),
+    jobs: int = typer.Option(0, help="Local worker processes (0: one per core)."),
+    detector: Optional[list[str]] = typer.Option(None, help="Evaluate only these detectors (repeatable)."),
+    robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    as_json: bool = typer.Option(False, "--json", help="Print metrics.json on stdout."),
+) -> None:
+    """Every detector side by side on simulated scenarios: false alarms, detection, delay, isolation, force."""
+    import os
+
+    from rich.progress import Progress
+
+    from .detect import detector_class
+    from .evaluate.suite import run_suite, suite_tasks, write_report
+
+    suite_tasks(suite)
+    for kind in detector or ():
+        detector_class(kind)
+    workers = jobs if jobs > 0 else (os.cpu_count() or 1)
+    with Progress(console=err_console, transient=True) as progress:
+        task = progress.add_task(f"suite {suite}", total=1.0)
+        evaluation = run_suite(suite, robot=robot, detectors=tuple(detector) if detector else None, jobs=workers,
+                               progress=lambda done, total: progress.update(task, completed=done / total))
+    command = f"torquewatch evaluate --suite {suite} --out {out}" + "".join(f" --detector {d}" for d in detector or ())
+    write_report(out, evaluation, command=command)
+    metrics = evaluation["metrics"]
+    if as_json:
+        _print_json(metrics)
+        return
+    from rich import box
+
+    table = Table(title=f"suite {suite}: {metrics['scenarios']} scenarios, {metrics['sim_hours'] * 60:.1f} sim. min",
+                  box=box.SIMPLE_HEAD, pad_edge=False)
+    for column in ("detector", "FA/h", "detected", "delay ms", "link ok", "F err", "AUC"):
+        table.add_column(column, justify="left" if column == "detector" else "right", no_wrap=True,
+                         min_width=max(len(column), 5))
+
+    def pct(value):
+        return "—" if value is None else f"{100 * value:.0f} %"
+
+    for kind, m in metrics["detectors"].items():
+        table.add_row(kind, "—" if m["false_alarms_per_hour"] is None else f"{m['false_alarms_per_hour']:.1f}",
+                      pct(m["detection_rate"]), "—" if m["median_delay_s"] is None else f"{1000 * m['median_delay_s']:.0f}",
+                      pct(m["isolation_rate"]), pct(m["force_rel_err_median"]),
+                      "—" if m["auc"] is None else f"{m['auc']:.2f}")
+    out_console.print(table)
+    out_console.print(f"wrote metrics.json, report.md and plots to {out}/")
+
+
 def _log_to_stderr() -> None:
     import logging
 

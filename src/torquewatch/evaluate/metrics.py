@@ -9,7 +9,7 @@ import numpy as np
 from ..detect import Decision
 from ..samples import InputError, SampleLog
 
-__all__ = ["ContactOutcome", "StreamMetrics", "contact_intervals", "alarm_onsets", "score_stream"]
+__all__ = ["ContactOutcome", "StreamMetrics", "contact_intervals", "episodes", "alarm_onsets", "score_stream"]
 
 
 @dataclass(frozen=True)
@@ -55,11 +55,25 @@ class StreamMetrics:
                              self.false_alarm_onsets + other.false_alarm_onsets, self.outcomes + other.outcomes)
 
 
-def contact_intervals(contact: np.ndarray) -> list[tuple[int, int]]:
-    """Index ranges [start, stop) of the runs of True in ``contact`` (T,)."""
+def contact_intervals(contact: np.ndarray, *, merge_gap: int = 0) -> list[tuple[int, int]]:
+    """Index ranges [start, stop) of the runs of True in ``contact`` (T,); runs separated by at most
+    ``merge_gap`` samples are one contact episode (a contact that chatters)."""
     padded = np.concatenate([[False], np.asarray(contact, bool), [False]])
     edges = np.flatnonzero(np.diff(padded.astype(int)))
-    return list(zip(edges[::2], edges[1::2]))
+    runs = list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+    merged: list[tuple[int, int]] = []
+    for start, stop in runs:
+        if merged and start - merged[-1][1] <= merge_gap:
+            merged[-1] = (merged[-1][0], stop)
+        else:
+            merged.append((start, stop))
+    return merged
+
+
+def episodes(log: SampleLog, grace_s: float = 0.3) -> list[tuple[int, int]]:
+    """Contact episodes of a log: contact intervals with gaps shorter than ``grace_s`` merged."""
+    step = float(np.median(np.diff(log.t))) if len(log) > 1 else 1.0
+    return contact_intervals(log.contact, merge_gap=int(round(grace_s / step)))
 
 
 def alarm_onsets(collision: np.ndarray) -> np.ndarray:
@@ -72,7 +86,8 @@ def score_stream(log: SampleLog, decisions: list[Decision], *, grace_s: float = 
                  force_window_s: float = 0.2, robot=None) -> StreamMetrics:
     """Compare decisions with the ground truth of ``log``.
 
-    An alarm onset inside a contact (or up to ``grace_s`` after it) belongs to that contact; any other is
+    Contact intervals less than ``grace_s`` apart are one contact (a chattering contact). An alarm onset
+    inside a contact (or up to ``grace_s`` after it) belongs to that contact; any other is
     a false alarm (fault decisions included). A contact is detected by an alarm during it; its delay
     runs from contact onset to the first alarm. Isolation uses the link estimated at the last alarm in
     the ``force_window_s`` after detection (the estimate once the residual has settled); the force error
@@ -86,7 +101,7 @@ def score_stream(log: SampleLog, decisions: list[Decision], *, grace_s: float = 
     collision = np.array([d.collision for d in decisions])
     owned = np.zeros(len(log), bool)
     outcomes = []
-    for start, stop in contact_intervals(log.contact):
+    for start, stop in episodes(log, grace_s):
         end_t = t[stop - 1]
         grace_stop = int(np.searchsorted(t, end_t + grace_s, side="right"))
         owned[start:grace_stop] = True

@@ -9,7 +9,7 @@ import numpy as np
 from ..detect import Decision
 from ..samples import SampleLog
 
-__all__ = ["plot_torques", "plot_scores", "save_alarm_image"]
+__all__ = ["plot_torques", "plot_scores", "save_alarm_image", "plot_roc", "plot_delays"]
 
 
 def _pyplot():
@@ -93,5 +93,39 @@ def save_alarm_image(image: np.ndarray, path: Path, *, caption: str) -> Path:
     ax.axis("off")
     fig.text(0.5, 1 - band / 2 / (image.shape[0] + band), caption, ha="center", va="center", fontsize=10)
     fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_roc(rocs: dict[str, tuple[list[float], list[float]]], aucs: dict[str, float | None], path: Path) -> Path:
+    """ROC curves (contact windows against contact-free windows), one per detector."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    for name, (fpr, tpr) in rocs.items():
+        auc = aucs.get(name)
+        ax.step(fpr, tpr, where="post", label=f"{name} (AUC {auc:.3f})" if auc is not None else name)
+    ax.plot([0, 1], [0, 1], color="0.7", lw=0.8, ls=":")
+    ax.set_xlabel("false-positive rate (contact-free windows)")
+    ax.set_ylabel("true-positive rate (contacts)")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_delays(delays: dict[str, list[float]], path: Path) -> Path:
+    """Distribution of detection delays (ms), one box per detector."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    names = [name for name, values in delays.items() if values]
+    if names:
+        ax.boxplot([np.asarray(delays[n]) * 1000 for n in names], tick_labels=names, showfliers=True)
+    ax.set_ylabel("detection delay (ms)")
+    ax.set_yscale("symlog", linthresh=100)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -172,10 +172,11 @@ def _random_push(robot: Robot, rng: np.random.Generator, t_start: float, *, dura
     return PushSpec(k, point, rng.uniform(*magnitude) * push, t_start, duration, link_frame=True)
 
 
-def _obstacle_in_path(robot: Robot, start: np.ndarray, target: np.ndarray, *, half_size: float = 0.03,
+def _obstacle_in_path(robot: Robot, start: np.ndarray, targets: np.ndarray, *, half_size: float = 0.03,
                       clearance: float = 0.05) -> tuple[Obstacle, int]:
-    """A box of ``half_size`` m that the middle of the forearm will reach during the move start -> target,
-    placed at the first point of the path at least ``clearance`` m clear of the arm's start pose."""
+    """A box of ``half_size`` m that the middle of the forearm will reach during one of the moves, placed at
+    the first point of a path at least ``clearance`` m clear of the arm's start pose and of the pose that
+    move starts from. Returns the box and the (0-based) move that reaches it."""
     k = max(0, robot.nq - 3)
     seg_start, seg_end, radius = robot.link_capsules()[k]
     mid_local = 0.5 * (seg_start + seg_end)
@@ -184,18 +185,23 @@ def _obstacle_in_path(robot: Robot, start: np.ndarray, target: np.ndarray, *, ha
         rotation, origin = robot.link_pose(q, robot.link_names[k])
         return origin + rotation @ mid_local
 
-    at_start = point_at(start)
-    for fraction in np.linspace(0.3, 1.0, 15):
-        centre = point_at(start + fraction * (target - start))
-        if np.linalg.norm(centre - at_start) > radius + half_size + clearance:
-            return Obstacle(tuple(centre), (half_size, half_size, half_size)), k
-    raise InputError("obstacle: the first move is too short to place an obstacle in its path; use another seed")
+    away = radius + half_size + clearance
+    previous = start
+    for move, target in enumerate(targets):
+        for fraction in np.linspace(0.3, 1.0, 15):
+            centre = point_at(previous + fraction * (target - previous))
+            if min(np.linalg.norm(centre - point_at(start)), np.linalg.norm(centre - point_at(previous))) > away:
+                return Obstacle(tuple(centre), (half_size, half_size, half_size)), move
+        previous = target
+    raise InputError("obstacle: no move reaches far enough to place an obstacle in its path; use another seed")
 
 
 def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, config: SimConfig | None = None,
                       move_time: float = 4.0, amplitude: float = 0.3,
+                      push_magnitude: tuple[float, float] = (15.0, 40.0),
                       progress: Callable[[float, float], None] | None = None) -> MoveRun:
-    """Run ``scenario`` (free, hold, push, obstacle) for about ``duration`` s of random moves."""
+    """Run ``scenario`` (free, hold, push, obstacle) for ``duration`` s of random moves (±``amplitude`` rad,
+    one every ``move_time`` s). ``push``: a 0.3 s push of ``push_magnitude`` N every 3 s on a random link."""
     if scenario not in SCENARIOS:
         raise InputError(f"scenario: expected one of {', '.join(SCENARIOS)}, got {scenario!r}")
     config = config or SimConfig()
@@ -210,9 +216,10 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
         spec = default_hold(robot)
         hold = HoldSpec(spec.link, spec.point, after_move=max(1, n_moves // 3))
     elif scenario == "push":
-        pushes = tuple(_random_push(robot, rng, float(t)) for t in np.arange(2.0, duration - 1.0, 3.0))
+        pushes = tuple(_random_push(robot, rng, float(t), magnitude=push_magnitude)
+                       for t in np.arange(2.0, duration - 1.0, 3.0))
     elif scenario == "obstacle":
-        obstacle, _ = _obstacle_in_path(robot, start, targets[0])
+        obstacle, _ = _obstacle_in_path(robot, start, targets)
         obstacles = (obstacle,)
     sim = ArmSimulator(robot, config, obstacles=obstacles, start=start)
     return run_moves(sim, targets, move_time=move_time, hold=hold, pushes=pushes, duration=duration,

@@ -38,7 +38,8 @@ class SimConfig:
     move_speed : rad/s, peak joint speed of a planned move;  min_move_time : s
     model_error : relative perturbation of link masses and centres of mass of the simulated arm against
         the nominal model;  payload_kg : unmodelled point mass at the hand (kg)
-    seed : random seed (model error and sensor noise)
+    seed : random seed (moves, contacts, sensor noise; and the model error unless ``arm_seed`` is given)
+    arm_seed : random seed of the model error alone (the same arm in runs with different ``seed``)
     """
 
     physics_hz: float = 1000.0
@@ -51,6 +52,7 @@ class SimConfig:
     model_error: float = 0.03
     payload_kg: float = 0.0
     seed: int = 0
+    arm_seed: int | None = None
 
     def __post_init__(self) -> None:
         if not (0 < self.rate_hz <= self.physics_hz):
@@ -120,7 +122,8 @@ class ArmSimulator:
                  start: np.ndarray | None = None) -> None:
         self.config = config or SimConfig()
         self.robot = robot
-        model_rng = np.random.default_rng([self.config.seed, 1])
+        arm_seed = self.config.seed if self.config.arm_seed is None else self.config.arm_seed
+        model_rng = np.random.default_rng([arm_seed, 1])
         if self.config.model_error > 0 or self.config.payload_kg > 0:
             self.true_robot = perturbed_robot(robot, model_rng, model_error=self.config.model_error,
                                               payload_kg=self.config.payload_kg)

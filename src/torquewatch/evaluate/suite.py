@@ -1,0 +1,273 @@
+"""Evaluation of every detector side by side on simulated scenarios (DESIGN §7, §8).
+
+A suite is a list of arms (each with its own model error and payload) and scenarios on them. Every
+arm is calibrated once per detector on its own collision-free run; then each scenario is an
+independent task (simulate, run every detector, score against the ground truth), run on local
+processes. Results depend only on the seeds, not on how many processes ran them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..samples import InputError
+
+__all__ = ["Arm", "Scenario", "SUITES", "suite_tasks", "run_suite", "detector_metrics"]
+
+WINDOW_S = 0.5  # ROC: contact windows against contact-free windows of this length
+PUSH_MAGNITUDE_N = (3.0, 40.0)  # pushes from barely felt to firm, to find the smallest detectable force
+
+
+@dataclass(frozen=True)
+class Arm:
+    """A simulated arm: the nominal robot with ``model_error`` and ``payload_kg``, drawn from ``seed``."""
+
+    name: str
+    model_error: float
+    payload_kg: float
+    seed: int
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One task: ``kind`` (free, push, hold, obstacle) on ``arm`` for ``duration`` s, from ``seed``."""
+
+    arm: str
+    kind: str
+    seed: int
+    duration: float
+
+
+def _suite(arms: list[Arm], per_arm: list[tuple[str, float, int]]) -> tuple[list[Arm], list[Scenario]]:
+    """Every arm gets ``copies`` scenarios of each (kind, duration, copies), each with its own seed."""
+    scenarios = [Scenario(arm.name, kind, 1000 * (i + 1) + 100 * k + c, duration)
+                 for i, arm in enumerate(arms) for k, (kind, duration, copies) in enumerate(per_arm)
+                 for c in range(copies)]
+    return arms, scenarios
+
+
+SUITES = {
+    "smoke": _suite([Arm("baxter_3pct", 0.03, 0.0, 0)], [("push", 10.0, 1), ("hold", 12.0, 1)]),
+    "quick": _suite([Arm("baxter_3pct", 0.03, 0.0, 0), Arm("baxter_5pct_gripper", 0.05, 0.3, 1)],
+                    [("free", 60.0, 1), ("push", 45.0, 2), ("hold", 25.0, 1), ("obstacle", 15.0, 1)]),
+    "full": _suite([Arm(f"baxter_{int(100 * e)}pct_{p:g}kg_{s}", e, p, s)
+                    for s, (e, p) in enumerate([(0.0, 0.0), (0.03, 0.0), (0.05, 0.3), (0.08, 0.5), (0.03, 1.0)])],
+                   [("free", 300.0, 2), ("push", 120.0, 6), ("hold", 25.0, 4), ("obstacle", 15.0, 4)]),
+}
+
+
+def suite_tasks(suite: str) -> tuple[list[Arm], list[Scenario]]:
+    try:
+        return SUITES[suite]
+    except KeyError:
+        raise InputError(f"suite: expected one of {', '.join(SUITES)}, got {suite!r}") from None
+
+
+# -- tasks (module-level functions: they run in worker processes) ----------------------------------------
+def _calibrate_arm(robot_name: str, arm: Arm, detectors: tuple[str, ...]) -> dict[str, dict]:
+    from ..detect import make_detector
+    from ..model import load_robot
+    from ..sim import ArmSimulator, SimConfig, random_targets, run_moves
+
+    robot = load_robot(robot_name)
+    config = SimConfig(model_error=arm.model_error, payload_kg=arm.payload_kg, seed=arm.seed)
+    start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    targets = random_targets(robot, np.random.default_rng([arm.seed, 11]), 15, start=start)
+    log = run_moves(ArmSimulator(robot, config, start=start), targets).log
+    configs = {}
+    for kind in detectors:
+        detector = make_detector(kind, robot)
+        detector.calibrate(log, false_alarms_per_hour=0.1)
+        configs[kind] = detector.config()
+    return configs
+
+
+def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[str, dict]) -> dict:
+    from ..detect import Calibration, make_detector
+    from ..model import load_robot
+    from ..sim import SimConfig, simulate_scenario
+    from .metrics import episodes, score_stream
+
+    robot = load_robot(robot_name)
+    # the arm (model error) comes from the arm's seed; the scenario's moves, contacts and noise from its own
+    config = SimConfig(model_error=arm.model_error, payload_kg=arm.payload_kg, seed=scenario.seed,
+                       arm_seed=arm.seed)
+    run = simulate_scenario(robot, scenario.kind, duration=scenario.duration, config=config,
+                            push_magnitude=PUSH_MAGNITUDE_N)
+    log = run.log
+    intervals = episodes(log)
+    result = {"scenario": asdict(scenario), "sim_s": log.duration, "detectors": {}}
+    for kind, saved in configs.items():
+        detector = make_detector(kind, robot, **saved["params"])
+        detector._apply_calibration(Calibration.from_dict(saved["calibration"]))
+        decisions = detector.run(log)
+        metrics = score_stream(log, decisions, robot=robot)
+        ratio = np.array([d.score / d.threshold if np.isfinite(d.score) else 0.0 for d in decisions])
+        positives = [float(ratio[a:b].max()) for a, b in intervals]
+        negatives = _free_window_maxima(log, ratio)
+        result["detectors"][kind] = {
+            "contact_free_s": metrics.contact_free_s, "false_alarm_onsets": metrics.false_alarm_onsets,
+            "outcomes": [asdict(o) for o in metrics.outcomes], "positives": positives, "negatives": negatives}
+    return result
+
+
+def _free_window_maxima(log, ratio: np.ndarray) -> list[float]:
+    """Max score/threshold over consecutive contact-free windows of WINDOW_S (away from any contact)."""
+    from .metrics import episodes
+
+    step = float(np.median(np.diff(log.t)))
+    width = max(1, int(round(WINDOW_S / step)))
+    free = ~log.contact.copy()
+    for a, b in episodes(log):  # keep 1 s clear after a contact (the residual decays)
+        free[a:min(len(free), b + int(round(1.0 / step)))] = False
+    maxima = []
+    for start in range(0, len(log) - width, width):
+        if free[start:start + width].all():
+            maxima.append(float(ratio[start:start + width].max()))
+    return maxima
+
+
+# -- aggregation ------------------------------------------------------------------------------------------
+def _auc(positives: list[float], negatives: list[float]) -> float | None:
+    """P(score of a contact window > score of a contact-free window) (Mann–Whitney; ties count half)."""
+    if not positives or not negatives:
+        return None
+    pos = np.asarray(positives)[:, None]
+    neg = np.asarray(negatives)[None, :]
+    return float(np.mean((pos > neg) + 0.5 * (pos == neg)))
+
+
+def _roc(positives: list[float], negatives: list[float]) -> tuple[list[float], list[float]]:
+    thresholds = np.unique(np.concatenate([positives, negatives, [np.inf, -np.inf]]))[::-1]
+    pos, neg = np.asarray(positives), np.asarray(negatives)
+    tpr = [float(np.mean(pos > t)) if pos.size else 0.0 for t in thresholds]
+    fpr = [float(np.mean(neg > t)) if neg.size else 0.0 for t in thresholds]
+    return fpr, tpr
+
+
+def detector_metrics(results: list[dict], kind: str) -> dict:
+    """The metrics of DESIGN §2 for one detector over all scenario results."""
+    free_s = sum(r["detectors"][kind]["contact_free_s"] for r in results)
+    onsets = sum(r["detectors"][kind]["false_alarm_onsets"] for r in results)
+    outcomes = [o for r in results for o in r["detectors"][kind]["outcomes"]]
+    detected = [o for o in outcomes if o["detected"]]
+    delays = np.array([o["delay_s"] for o in detected])
+    isolation = [o["link_estimated"] == o["link_true"] for o in detected]
+    force_errors = [o["force_rel_err"] for o in detected if o["force_rel_err"] is not None]
+    positives = [p for r in results for p in r["detectors"][kind]["positives"]]
+    negatives = [n for r in results for n in r["detectors"][kind]["negatives"]]
+    # the smallest force above which at least 90 % of contacts are detected
+    min_force = None
+    for force in sorted({o["force_true_n"] for o in outcomes}):
+        above = [o["detected"] for o in outcomes if o["force_true_n"] >= force]
+        if above and np.mean(above) >= 0.9:
+            min_force = float(force)
+            break
+
+    def clean(value):
+        return None if value is None or (isinstance(value, float) and not math.isfinite(value)) else value
+
+    return {
+        "false_alarms_per_hour": onsets / (free_s / 3600.0) if free_s > 0 else None,
+        "detection_rate": clean(float(np.mean([o["detected"] for o in outcomes]))) if outcomes else None,
+        "median_delay_s": float(np.median(delays)) if delays.size else None,
+        "p95_delay_s": float(np.percentile(delays, 95)) if delays.size else None,
+        "isolation_rate": float(np.mean(isolation)) if isolation else None,
+        "force_rel_err_median": float(np.median(force_errors)) if force_errors else None,
+        "min_detectable_force_n": min_force,
+        "auc": _auc(positives, negatives),
+    }
+
+
+def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, ...] | None = None,
+              jobs: int = 1, progress: Callable[[int, int], None] | None = None) -> dict:
+    """Run a suite; returns ``{"metrics": <metrics.json>, "results": [per-scenario results]}``."""
+    from ..detect import available_detectors
+
+    arms, scenarios = suite_tasks(suite)
+    detectors = tuple(detectors or available_detectors())
+    by_name = {arm.name: arm for arm in arms}
+    total = len(arms) + len(scenarios)
+    done = 0
+
+    def tick():
+        nonlocal done
+        done += 1
+        if progress:
+            progress(done, total)
+
+    if jobs <= 1:
+        configs = {}
+        for arm in arms:
+            configs[arm.name] = _calibrate_arm(robot, arm, detectors)
+            tick()
+        results = []
+        for scenario in scenarios:
+            results.append(_run_scenario(robot, by_name[scenario.arm], scenario, configs[scenario.arm]))
+            tick()
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = {arm.name: pool.submit(_calibrate_arm, robot, arm, detectors) for arm in arms}
+            configs = {}
+            for name, future in futures.items():
+                configs[name] = future.result()
+                tick()
+            pending = [pool.submit(_run_scenario, robot, by_name[s.arm], s, configs[s.arm]) for s in scenarios]
+            results = []
+            for future in pending:  # in submission order: identical to the serial run
+                results.append(future.result())
+                tick()
+    metrics = {"suite": suite, "scenarios": len(scenarios), "sim_hours": sum(r["sim_s"] for r in results) / 3600.0,
+               "detectors": {kind: detector_metrics(results, kind) for kind in detectors}}
+    return {"metrics": metrics, "results": results, "arms": [asdict(a) for a in arms]}
+
+
+def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
+    """metrics.json, roc.png, delays.png and report.md in ``out``."""
+    from .plots import plot_delays, plot_roc
+
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = evaluation["metrics"]
+    files = [out / "metrics.json"]
+    files[0].write_text(json.dumps(metrics, indent=2) + "\n")
+    results = evaluation["results"]
+    kinds = list(metrics["detectors"])
+    rocs = {k: _roc([p for r in results for p in r["detectors"][k]["positives"]],
+                    [n for r in results for n in r["detectors"][k]["negatives"]]) for k in kinds}
+    files.append(plot_roc(rocs, {k: metrics["detectors"][k]["auc"] for k in kinds}, out / "roc.png"))
+    delays = {k: [o["delay_s"] for r in results for o in r["detectors"][k]["outcomes"] if o["detected"]]
+              for k in kinds}
+    files.append(plot_delays(delays, out / "delays.png"))
+
+    def fmt(value, unit="", scale=1.0, digits=2):
+        return "—" if value is None else f"{value * scale:.{digits}f}{unit}"
+
+    lines = [f"# torquewatch evaluation: suite `{metrics['suite']}`", "",
+             f"{metrics['scenarios']} scenarios, {metrics['sim_hours'] * 60:.1f} simulated minutes. Reproduce with "
+             f"`{command}`.", "",
+             "| detector | false alarms/h | detected | median delay | p95 delay | isolation | force error | "
+             "min. detectable force | AUC |", "|---|---|---|---|---|---|---|---|---|"]
+    for kind, m in metrics["detectors"].items():
+        lines.append(f"| {kind} | {fmt(m['false_alarms_per_hour'], digits=1)} | {fmt(m['detection_rate'], ' %', 100, 0)} "
+                     f"| {fmt(m['median_delay_s'], ' ms', 1000, 0)} | {fmt(m['p95_delay_s'], ' ms', 1000, 0)} "
+                     f"| {fmt(m['isolation_rate'], ' %', 100, 0)} | {fmt(m['force_rel_err_median'], ' %', 100, 0)} "
+                     f"| {fmt(m['min_detectable_force_n'], ' N', digits=1)} | {fmt(m['auc'], digits=3)} |")
+    lines += ["", "Arms (simulated Baxter left arm against the nominal URDF model):", ""]
+    lines += [f"- `{a['name']}`: model error {a['model_error']:.0%}, unmodelled payload {a['payload_kg']} kg"
+              for a in evaluation["arms"]]
+    lines += ["", "Definitions: a contact is detected by an alarm during it; delay from contact onset to the first "
+              "alarm; an alarm onset outside every contact (and 0.3 s after it) is a false alarm, counted per hour "
+              "of contact-free time; isolation and force error from the estimate in the 0.2 s after detection; "
+              "`seed_pf` judges the arm at rest only, so contacts in motion count as missed for it. AUC: contact "
+              f"windows against {WINDOW_S} s contact-free windows, by their largest score/threshold.", "",
+              "![ROC](roc.png)", "", "![delays](delays.png)", ""]
+    files.append(out / "report.md")
+    files[-1].write_text("\n".join(lines))
+    return files
