@@ -172,7 +172,8 @@ def demo(
 @app.command()
 def simulate(
     scenario: str = typer.Option("free", help="free, hold, push or obstacle."),
-    out: Path = typer.Option(..., help="Log file to write (.npz)."),
+    out: Optional[Path] = typer.Option(None, help="Log file to write (.npz, with ground truth)."),
+    bag: Optional[Path] = typer.Option(None, help="ROS 1 bag to write instead (Baxter's topics, no ground truth)."),
     duration: float = typer.Option(30.0, help="Simulated time (s)."),
     seed: int = typer.Option(0, help="Random seed (model error, moves, contacts, noise)."),
     rate: float = typer.Option(100.0, help="Sample publication rate (Hz), up to 1000."),
@@ -185,12 +186,16 @@ def simulate(
     """Simulate a scenario and write a sample log with ground truth (t, q, qd, tau, q_cmd, contact, link, force)."""
     from rich.progress import Progress
 
-    from .io import write_log
+    from .io import write_bag, write_log
     from .model import load_robot
     from .sim import SimConfig, simulate_scenario
 
-    if out.suffix != ".npz":
+    if (out is None) == (bag is None):
+        raise InputError("out, bag: give one of --out FILE.npz or --bag FILE.bag")
+    if out is not None and out.suffix != ".npz":
         raise InputError(f"out: expected a .npz file, got {str(out)!r}")
+    if bag is not None and bag.suffix != ".bag":
+        raise InputError(f"bag: expected a .bag file, got {str(bag)!r}")
     if not duration > 0:
         raise InputError(f"duration: expected > 0 s, got {duration}")
     model = load_robot(robot)
@@ -201,26 +206,29 @@ def simulate(
                                 progress=lambda t, end: progress.update(task, completed=t / end))
     meta = {"robot": model.name, "scenario": scenario, "seed": seed, "rate_hz": rate, "torque_noise": noise,
             "model_error": model_error, "payload_kg": payload}
-    write_log(out, run.log, meta=meta)
-    summary = {**meta, "file": str(out), "samples": len(run.log), "duration_s": run.log.duration,
+    if out is not None:
+        write_log(out, run.log, meta=meta)
+    else:
+        write_bag(bag, run.log, joint_names=model.joint_names)
+    target = out if out is not None else bag
+    summary = {**meta, "file": str(target), "samples": len(run.log), "duration_s": run.log.duration,
                "contact_samples": int(run.log.contact.sum()), "contact_onset_t": run.contact_onset_t}
     if as_json:
         _print_json(summary)
     else:
         err_console.print(f"wrote {len(run.log)} samples ({run.log.duration:.1f} s, {summary['contact_samples']} "
-                          f"with contact) to {out}")
+                          f"with contact) to {target}")
 
 
 def _load_log(path: Path, model):
-    from .io import match_joints, read_log
+    from .io import load_samples
 
-    log, meta = read_log(path)
-    return match_joints(log, model.joint_names), meta
+    return load_samples(path, model.joint_names)
 
 
 @app.command()
 def calibrate(
-    log_file: Path = typer.Argument(..., help="Collision-free log (.npz) of the robot in use."),
+    log_file: Path = typer.Argument(..., help="Collision-free log (.npz or ROS 1 .bag) of the robot in use."),
     out: Path = typer.Option(..., help="Detector configuration to write (.json)."),
     detector: str = typer.Option("momentum_observer", help="Detector: seed_pf, residual or momentum_observer."),
     false_alarms_per_hour: float = typer.Option(0.1, help="Target false-alarm rate (1/h)."),
@@ -233,7 +241,7 @@ def calibrate(
     from .model import load_robot
 
     model = load_robot(robot)
-    log, _ = _load_log(log_file, model)
+    log = _load_log(log_file, model)
     det = make_detector(detector, model)
     calibration = det.calibrate(log, false_alarms_per_hour=false_alarms_per_hour, identify=identify)
     det.save(out)
@@ -247,7 +255,7 @@ def calibrate(
 
 @app.command()
 def replay(
-    log_file: Path = typer.Argument(..., help="Log to replay (.npz)."),
+    log_file: Path = typer.Argument(..., help="Log to replay (.npz, or a ROS 1 .bag with /robot/joint_states)."),
     detector: Optional[str] = typer.Option(None, help="Detector with default parameters (default: momentum_observer)."),
     config: Optional[Path] = typer.Option(None, help="Calibrated detector configuration (from `calibrate`)."),
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
@@ -262,7 +270,7 @@ def replay(
     if detector is not None and config is not None:
         raise InputError("detector, config: give one of them")
     model = load_robot(robot)
-    log, _ = _load_log(log_file, model)
+    log = _load_log(log_file, model)
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
     decisions = det.run(log)
     detections = []

@@ -173,27 +173,29 @@ def _random_push(robot: Robot, rng: np.random.Generator, t_start: float, *, dura
 
 
 def _obstacle_in_path(robot: Robot, start: np.ndarray, targets: np.ndarray, *, half_size: float = 0.03,
-                      clearance: float = 0.05) -> tuple[Obstacle, int]:
-    """A box of ``half_size`` m that the middle of the forearm will reach during one of the moves, placed at
-    the first point of a path at least ``clearance`` m clear of the arm's start pose and of the pose that
-    move starts from. Returns the box and the (0-based) move that reaches it."""
-    k = max(0, robot.nq - 3)
-    seg_start, seg_end, radius = robot.link_capsules()[k]
-    mid_local = 0.5 * (seg_start + seg_end)
+                      clearance: float = 0.05) -> tuple[Obstacle, int] | None:
+    """A box of ``half_size`` m that a point of the arm (the middle of the forearm, else the end of the last
+    link) will reach during one of the moves, placed at the first point of a path at least ``clearance`` m
+    clear of the arm's start pose and of the pose that move starts from. Returns the box and the (0-based)
+    move that reaches it, or None when no move goes far enough."""
+    capsules = robot.link_capsules()
+    forearm = max(0, robot.nq - 3)
+    candidates = [(forearm, 0.5 * (capsules[forearm][0] + capsules[forearm][1]), capsules[forearm][2]),
+                  (robot.nq - 1, capsules[-1][1], capsules[-1][2])]
+    for k, local, radius in candidates:
+        def point_at(q):
+            rotation, origin = robot.link_pose(q, robot.link_names[k])
+            return origin + rotation @ local
 
-    def point_at(q):
-        rotation, origin = robot.link_pose(q, robot.link_names[k])
-        return origin + rotation @ mid_local
-
-    away = radius + half_size + clearance
-    previous = start
-    for move, target in enumerate(targets):
-        for fraction in np.linspace(0.3, 1.0, 15):
-            centre = point_at(previous + fraction * (target - previous))
-            if min(np.linalg.norm(centre - point_at(start)), np.linalg.norm(centre - point_at(previous))) > away:
-                return Obstacle(tuple(centre), (half_size, half_size, half_size)), move
-        previous = target
-    raise InputError("obstacle: no move reaches far enough to place an obstacle in its path; use another seed")
+        away = radius + half_size + clearance
+        previous = start
+        for move, target in enumerate(targets):
+            for fraction in np.linspace(0.3, 1.0, 15):
+                centre = point_at(previous + fraction * (target - previous))
+                if min(np.linalg.norm(centre - point_at(start)), np.linalg.norm(centre - point_at(previous))) > away:
+                    return Obstacle(tuple(centre), (half_size, half_size, half_size)), move
+            previous = target
+    return None
 
 
 def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, config: SimConfig | None = None,
@@ -219,8 +221,15 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
         pushes = tuple(_random_push(robot, rng, float(t), magnitude=push_magnitude)
                        for t in np.arange(2.0, duration - 1.0, 3.0))
     elif scenario == "obstacle":
-        obstacle, _ = _obstacle_in_path(robot, start, targets)
-        obstacles = (obstacle,)
+        placed = _obstacle_in_path(robot, start, targets)
+        if placed is None:  # the random moves are all short: make the first one a shoulder swing
+            swing = start.copy()
+            swing[0] += 0.5 if start[0] + 0.5 < robot.position_upper[0] else -0.5
+            targets[0] = swing
+            placed = _obstacle_in_path(robot, start, targets)
+        if placed is None:
+            raise InputError("obstacle: no move of this robot reaches far enough to place an obstacle in its path")
+        obstacles = (placed[0],)
     sim = ArmSimulator(robot, config, obstacles=obstacles, start=start)
     return run_moves(sim, targets, move_time=move_time, hold=hold, pushes=pushes, duration=duration,
                      progress=progress)
