@@ -58,12 +58,13 @@ inline bool gather(const double* src, int n_rows, int row0, int nq, double (*dst
   constexpr uint64_t kExp = 0x7FF0000000000000ull;
   if (valid == kBlock) {
     const double* base = src + static_cast<int64_t>(row0) * nq;
-    for (int l = 0; l < kBlock; ++l)
-      for (int j = 0; j < nq; ++j) {
+    for (int j = 0; j < nq; ++j) {
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {  // a strided gather per joint
         const double v = base[l * nq + j];
         exponent_all_ones |= static_cast<uint64_t>((__builtin_bit_cast(uint64_t, v) & kExp) == kExp);
         dst[j][l] = v;
       }
+    }
   } else {
     for (int j = 0; j < nq; ++j)
       for (int l = 0; l < kBlock; ++l) {
@@ -77,6 +78,13 @@ inline bool gather(const double* src, int n_rows, int row0, int nq, double (*dst
 
 inline void scatter(const double (*src)[kBlock], int n_rows, int row0, int nq, double* dst) {
   const int valid = std::min(kBlock, n_rows - row0);
+  if (valid == kBlock) {
+    double* base = dst + static_cast<int64_t>(row0) * nq;
+    for (int j = 0; j < nq; ++j) {
+      TW_SIMD for (int l = 0; l < kBlock; ++l) base[l * nq + j] = src[j][l];
+    }
+    return;
+  }
   for (int l = 0; l < valid; ++l)
     for (int j = 0; j < nq; ++j) dst[(row0 + l) * nq + j] = src[j][l];
 }
@@ -451,19 +459,25 @@ class ChainKernels {
     alignas(64) double db[kMaxJoints][kBlock];
     for (int row = 0; row < n; row += kBlock) {
       const int valid = std::min(kBlock, n - row);
-      for (int l = 0; l < valid; ++l)
+      double* block = prior + static_cast<int64_t>(row) * nq;
+      if (valid == kBlock) {
         for (int j = 0; j < nq; ++j) {
-          double& x = prior[(row + l) * nq + j];
-          const double d = sigma_q * x;
-          x = qr[j] + d;
-          qb[j][l] = x;
-          db[j][l] = d;
+          TW_SIMD for (int l = 0; l < kBlock; ++l) {
+            const double d = sigma_q * block[l * nq + j];
+            block[l * nq + j] = qr[j] + d;
+            qb[j][l] = qr[j] + d;
+            db[j][l] = d;
+          }
         }
-      for (int l = valid; l < kBlock; ++l)
-        for (int j = 0; j < nq; ++j) {
-          qb[j][l] = qr[j];
-          db[j][l] = 0.0;
-        }
+      } else {
+        for (int j = 0; j < nq; ++j)
+          for (int l = 0; l < kBlock; ++l) {
+            const double d = l < valid ? sigma_q * block[l * nq + j] : 0.0;
+            if (l < valid) block[l * nq + j] = qr[j] + d;
+            qb[j][l] = qr[j] + d;
+            db[j][l] = d;
+          }
+      }
       if (small_offsets) {
         for (int j = 0; j < nq; ++j) {
           TW_SIMD for (int l = 0; l < kBlock; ++l) {
