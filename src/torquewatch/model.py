@@ -22,8 +22,8 @@ import pinocchio as pin
 from . import kernels
 from .samples import InputError, as_joint_array, as_joint_vector
 
-__all__ = ["Robot", "load_robot", "known_robots", "perturbed_robot", "random_surface_push", "COULOMB_SMOOTHING",
-           "smooth_sign"]
+__all__ = ["Robot", "load_robot", "known_robots", "perturbed_robot", "random_surface_push", "random_targets",
+           "COULOMB_SMOOTHING", "smooth_sign"]
 
 #: Velocity scale (rad/s) below which Coulomb friction fades out: sign(q̇) ≈ tanh(q̇ / 0.01).
 COULOMB_SMOOTHING = 0.01
@@ -515,3 +515,10 @@ def random_surface_push(robot: Robot, link: int, rng: np.random.Generator, *, al
     tangent /= np.linalg.norm(tangent)
     push = -normal + np.tan(np.radians(rng.uniform(0.0, max_angle_deg))) * tangent
     return point, push / np.linalg.norm(push)
+
+
+def random_targets(robot: Robot, rng: np.random.Generator, n: int, *, start: np.ndarray,
+                   amplitude: float = 0.3) -> np.ndarray:
+    """``n`` targets (n, nq) rad, each joint uniform within ±``amplitude`` of ``start``, inside the limits."""
+    lower, upper = robot.position_lower + 0.05, robot.position_upper - 0.05
+    return np.clip(start + rng.uniform(-amplitude, amplitude, size=(n, robot.nq)), lower, upper)

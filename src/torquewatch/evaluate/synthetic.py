@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..model import Robot, perturbed_robot, random_surface_push
+from ..model import Robot, perturbed_robot, random_surface_push, random_targets
 from ..samples import InputError, SampleLog
 
 __all__ = ["ContactEvent", "Motion", "quintic", "moves_and_rests", "random_contact", "synthesize", "contact_stream",
@@ -45,11 +45,10 @@ class Motion:
 
 def moves_and_rests(robot: Robot, rng: np.random.Generator, *, n_moves: int, start: np.ndarray | None = None,
                     amplitude: float = 0.3, move_time: float = 4.0, rest_time: float = 2.0,
-                    rate_hz: float = 100.0, joints: np.ndarray | None = None) -> Motion:
+                    rate_hz: float = 100.0) -> Motion:
     """Rest, then ``n_moves`` random quintic moves (±``amplitude`` rad around ``start``), each followed by a rest."""
     start = robot.named_poses.get("neutral", robot.named_poses["mid_range"]) if start is None else np.asarray(start)
-    moving_joints = np.ones(robot.nq, bool) if joints is None else np.asarray(joints, bool)
-    lower, upper = robot.position_lower + 0.05, robot.position_upper - 0.05
+    targets = random_targets(robot, rng, n_moves, start=start, amplitude=amplitude)
     dt = 1.0 / rate_hz
     segments = []
     current = start.copy()
@@ -63,8 +62,7 @@ def moves_and_rests(robot: Robot, rng: np.random.Generator, *, n_moves: int, sta
         return t0 + n * dt
 
     t0 = rest(rest_time, current, 0)
-    for k in range(1, n_moves + 1):
-        target = np.clip(start + rng.uniform(-amplitude, amplitude, robot.nq) * moving_joints, lower, upper)
+    for k, target in enumerate(targets, start=1):
         n = int(round(move_time * rate_hz))
         local = dt * np.arange(n)
         q, qd, qdd = quintic(current, target, move_time, local)

@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from ..detect import Decision, Detector
-from ..model import Robot, random_surface_push
+from ..model import Robot, random_surface_push, random_targets
 from ..samples import InputError, SampleLog
 from .mjcf import Obstacle
 from .simulator import ArmSimulator, SimConfig
@@ -18,13 +18,6 @@ __all__ = ["MoveRun", "HoldSpec", "PushSpec", "random_targets", "run_moves", "si
            "default_hold"]
 
 SCENARIOS = ("free", "hold", "push", "obstacle")
-
-
-def random_targets(robot: Robot, rng: np.random.Generator, n: int, *, start: np.ndarray,
-                   amplitude: float = 0.3) -> np.ndarray:
-    """``n`` targets (n, nq) rad, each joint uniform within ±``amplitude`` of ``start``, inside the limits."""
-    lower, upper = robot.position_lower + 0.05, robot.position_upper - 0.05
-    return np.clip(start + rng.uniform(-amplitude, amplitude, size=(n, robot.nq)), lower, upper)
 
 
 @dataclass(frozen=True)
