@@ -288,3 +288,19 @@ def test_replay_matches_joints_by_name(tmp_path, robot):
     bad = subprocess.run([sys.executable, "-m", "torquewatch", "replay", str(tmp_path / "none.npz")],
                          capture_output=True, text=True, timeout=600)
     assert bad.returncode == 1 and "log: no such file" in bad.stderr
+
+
+def test_a_new_command_mid_move_is_smooth_and_reaches_its_target(robot):
+    sim = ArmSimulator(robot, SimConfig(seed=7, model_error=0.0))
+    start = sim.setpoint
+    sim.command(start + 0.3)
+    for _ in range(600):  # 0.6 s into the move: the setpoint is moving
+        sim.step()
+    before = sim.setpoint
+    second = start - 0.2
+    sim.command(second)
+    sim.step()
+    assert np.max(np.abs(sim.setpoint - before)) < 2e-3  # continues from where it was, no jump
+    while sim.moving:
+        sim.step()
+    np.testing.assert_allclose(sim.setpoint, second, atol=1e-12)

@@ -14,19 +14,10 @@ import numpy as np
 
 from ..model import Robot, perturbed_robot, random_surface_push, random_targets
 from ..samples import InputError, SampleLog
+from ..trajectory import quintic
 
 __all__ = ["ContactEvent", "Motion", "quintic", "moves_and_rests", "random_contact", "synthesize", "contact_stream",
            "perturbed_robot"]
-
-
-def quintic(q0: np.ndarray, q1: np.ndarray, duration: float, t: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Rest-to-rest quintic from q0 to q1 over ``duration`` s at times t (T,): q, q̇, q̈ each (T, nq)."""
-    s = np.clip(np.asarray(t, dtype=float) / duration, 0.0, 1.0)[:, None]
-    delta = (np.asarray(q1) - np.asarray(q0))[None, :]
-    position = 10 * s**3 - 15 * s**4 + 6 * s**5
-    velocity = (30 * s**2 - 60 * s**3 + 30 * s**4) / duration
-    acceleration = (60 * s - 180 * s**2 + 120 * s**3) / duration**2
-    return q0 + delta * position, delta * velocity, delta * acceleration
 
 
 @dataclass(frozen=True)

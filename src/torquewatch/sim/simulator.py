@@ -24,9 +24,10 @@ import numpy as np
 
 from ..model import Robot, perturbed_robot
 from ..samples import InputError, Sample
+from ..trajectory import quintic
 from .mjcf import Obstacle, build_mjcf, servo_gains
 
-__all__ = ["SimConfig", "Truth", "ArmSimulator", "quintic_from"]
+__all__ = ["SimConfig", "Truth", "ArmSimulator"]
 
 
 @dataclass(frozen=True)
@@ -77,17 +78,6 @@ class Truth:
     link: int
     force: np.ndarray
     point: np.ndarray
-
-
-def quintic_from(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, duration: float,
-                 t: np.ndarray) -> np.ndarray:
-    """Positions (T, nq) of the quintic from (p0, v0, a=0) to (p1, v=0, a=0) in ``duration`` s at times t (T,)."""
-    tau = np.clip(np.asarray(t, dtype=float), 0.0, duration)[:, None]
-    h = p1 - p0 - v0 * duration
-    c3 = (10 * h - 6 * v0 * duration) / duration**3
-    c4 = (-15 * h + 8 * v0 * duration) / duration**4
-    c5 = (6 * h - 3 * v0 * duration) / duration**5
-    return p0 + v0 * tau + c3 * tau**3 + c4 * tau**4 + c5 * tau**5
 
 
 @dataclass
@@ -185,7 +175,7 @@ class ArmSimulator:
         duration = max(self.config.min_move_time, 1.875 * distance / self.config.move_speed)
         n = int(math.ceil(duration / self._dt))
         times = self._dt * np.arange(1, n + 1)
-        self._setpoints = quintic_from(start, velocity, q_target, duration, times)
+        self._setpoints, _, _ = quintic(start, q_target, duration, times, v0=velocity)
         self._setpoint_index = 0
         self.q_cmd = q_target.copy()
         return duration
