@@ -272,16 +272,16 @@ def replay(
     model = load_robot(robot)
     log = _load_log(log_file, model)
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
+    from .evaluate.metrics import alarm_onsets
+
     decisions = det.run(log)
     detections = []
-    previous = False
-    for i, d in enumerate(decisions):
-        if d.collision and not previous:
-            detections.append({"stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0]), "link": d.link,
-                               "force": None if d.force is None else [float(v) for v in d.force],
-                               "score": None if not np.isfinite(d.score) else float(d.score),
-                               **({"fault": d.fault} if d.fault else {})})
-        previous = d.collision
+    for i in alarm_onsets(np.array([d.collision for d in decisions], dtype=bool)):
+        d = decisions[i]
+        detections.append({"stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0]), "link": d.link,
+                           "force": None if d.force is None else [float(v) for v in d.force],
+                           "score": None if not np.isfinite(d.score) else float(d.score),
+                           **({"fault": d.fault} if d.fault else {})})
     result = {"detector": det.kind, "samples": len(log), "duration_s": log.duration,
               "first_detection_stamp": detections[0]["stamp"] if detections else None, "detections": detections}
     if as_json:

@@ -51,25 +51,25 @@ class MomentumObserver(JointTorqueDetector):
             return np.zeros_like(sample.q)
         return (sample.q - self._q_prev) / dt
 
-    def _momentum_and_beta(self, sample: Sample, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _momentum_and_beta(self, sample: Sample, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         robot = self.robot
         mass = robot.mass_matrix(sample.q)
         coriolis = robot.coriolis_matrix(sample.q, qd)
         gravity = robot.gravity(sample.q)
         beta = sample.tau + coriolis.T @ qd - gravity - robot.joint_friction(qd)
-        return mass @ qd, beta, gravity
+        return mass @ qd, beta
 
     def _restart(self, sample: Sample) -> None:
         self._q_prev = sample.q.copy()
         qd = self._velocity(sample, None)
-        self._momentum, self._beta, _ = self._momentum_and_beta(sample, qd)
+        self._momentum, self._beta = self._momentum_and_beta(sample, qd)
         self._residual = np.zeros(self.nominal_robot.nq)
         self._over_count = 0
 
     def _estimate(self, sample: Sample, dt: float) -> tuple[np.ndarray, np.ndarray]:
         qd = self._velocity(sample, dt)
         self._q_prev = sample.q.copy()
-        momentum, beta, gravity = self._momentum_and_beta(sample, qd)
+        momentum, beta = self._momentum_and_beta(sample, qd)
         a = 1.0 - np.exp(-self._params["gain"] * dt)
         drive = (momentum - self._momentum) / dt - 0.5 * (beta + self._beta)
         self._residual = self._residual + a * (drive - self._residual)

@@ -22,6 +22,7 @@ from ..samples import InputError, Sample, SampleLog
 from .base import Decision, Detector, Parameter
 from .calibration import threshold_for_rate
 from .contact import ContactTracker
+from .filters import lowpass_gain
 
 __all__ = ["SeedParticleFilter", "reference_step"]
 
@@ -96,7 +97,7 @@ class SeedParticleFilter(Detector):
             speed = max(map(abs, sample.qd.tolist()))
         else:  # differentiate q, smoothed (encoder steps make raw differences spiky)
             raw = (sample.q - self._q_prev) / dt
-            a = 1.0 - math.exp(-2.0 * math.pi * 5.0 * dt)
+            a = lowpass_gain(5.0, dt)
             self._velocity_filtered = raw if self._velocity_filtered is None else (
                 self._velocity_filtered + a * (raw - self._velocity_filtered))
             speed = float(np.max(np.abs(self._velocity_filtered)))

@@ -9,7 +9,6 @@ processes. Results depend only on the seeds, not on how many processes ran them.
 from __future__ import annotations
 
 import json
-import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -170,13 +169,9 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
         if above and np.mean(above) >= 0.9:
             min_force = float(force)
             break
-
-    def clean(value):
-        return None if value is None or (isinstance(value, float) and not math.isfinite(value)) else value
-
     return {
         "false_alarms_per_hour": onsets / (free_s / 3600.0) if free_s > 0 else None,
-        "detection_rate": clean(float(np.mean([o["detected"] for o in outcomes]))) if outcomes else None,
+        "detection_rate": float(np.mean([o["detected"] for o in outcomes])) if outcomes else None,
         "median_delay_s": float(np.median(delays)) if delays.size else None,
         "p95_delay_s": float(np.percentile(delays, 95)) if delays.size else None,
         "isolation_rate": float(np.mean(isolation)) if isolation else None,
