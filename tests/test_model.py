@@ -98,8 +98,18 @@ def test_point_jacobian_matches_finite_differences(baxter, rng):
 
 # -- bad input ------------------------------------------------------------------------------------
 def test_unknown_robot_name():
-    with pytest.raises(tw.InputError, match="robot: unknown robot name 'baxter_right'"):
-        tw.load_robot("baxter_right")
+    with pytest.raises(tw.InputError, match="robot: unknown robot name 'baxter_middle'"):
+        tw.load_robot("baxter_middle")
+
+
+def test_baxter_right_arm_is_embedded_and_mirrors_the_left():
+    left, right = tw.load_robot("baxter_left"), tw.load_robot("baxter_right")
+    assert right.joint_names == tuple(n.replace("left_", "right_") for n in left.joint_names)
+    assert right.spring_joints == left.spring_joints == (1,)
+    np.testing.assert_allclose(right.link_masses, left.link_masses)
+    # mirror image about the x-z plane: s0 mounted at -45° instead of +45°, same gravity torques at zero
+    np.testing.assert_allclose(right.gravity(np.zeros(7))[1:], left.gravity(np.zeros(7))[1:], atol=1e-9)
+    assert right.joint_origins(np.zeros(7))[0, 1] == pytest.approx(-left.joint_origins(np.zeros(7))[0, 1])
 
 
 def test_missing_urdf_file(tmp_path):

@@ -41,7 +41,7 @@ def test_mujoco_model_has_the_robots_dynamics(name):
     mujoco.mj_fullM(sim.model, sim.data, mass)
     np.testing.assert_allclose(mass, robot.mass_matrix(q), atol=1e-9)
     np.testing.assert_allclose(sim.data.qfrc_bias, robot.inverse_dynamics(q, qd, np.zeros(robot.nq)), atol=1e-9)
-    np.testing.assert_allclose(sim.data.qfrc_passive, -robot.damping * qd, atol=1e-12)
+    np.testing.assert_allclose(sim.data.qfrc_passive, -sim.true_robot.damping * qd, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", ["baxter_left", "ur5"])
@@ -56,12 +56,17 @@ def test_gravity_compensation_holds_a_pose(name):
 
 def test_at_rest_the_measured_torque_is_gravity_within_noise(robot):
     sim = ArmSimulator(robot, SimConfig(seed=2, model_error=0.05))
+    _settle(sim, 2.0)  # the servo's integral action takes up the model error
     samples = [s for s, _ in _settle(sim, 3.0)]
     q = np.array([s.q for s in samples])
     tau = np.array([s.tau for s in samples])
-    error = tau - sim.true_robot.gravity(q)
-    assert np.all(np.abs(error.mean(axis=0)) < 0.1)
+    # the SEA effort: gravity less the parallel spring's share, plus the sensor's offset (and a slow drift)
+    spring = np.array([sim.spring_torque(qk) for qk in q])
+    error = tau - (sim.true_robot.gravity(q) - spring + sim.torque_offset)
+    # at rest the joints' static (Coulomb) friction may carry up to its own size
+    assert np.all(np.abs(error.mean(axis=0)) < 0.1 + sim.true_robot.friction)
     np.testing.assert_allclose(error.std(axis=0), 0.5, rtol=0.15)
+    assert abs(spring[:, 1]).min() > 10.0 and not spring[:, [0, 2, 3, 4, 5, 6]].any()
     # the detector's nominal model differs from the simulated arm (model error)
     assert np.abs(tau.mean(axis=0) - robot.gravity(q[0])).max() > 0.2
 
@@ -78,13 +83,14 @@ def test_encoder_quantization_and_publication_rate(robot):
 
 
 def test_a_push_shows_up_as_jacobian_transpose_force(robot):
-    sim = ArmSimulator(robot, SimConfig(seed=4, model_error=0.0, torque_noise=0.0, velocity_noise=0.0))
+    sim = ArmSimulator(robot, SimConfig(seed=4, model_error=0.0, torque_noise=0.0, velocity_noise=0.0, spring=None,
+                                        coulomb_fraction=0.0, torque_offset_std=0.0, torque_drift_std=0.0))
     _settle(sim, 0.5)
     link = 4
     point = np.array([0.0, 0.04, 0.15])
     force = np.array([10.0, -15.0, 20.0])
-    sim.push(link, point, force, duration=2.0)
-    readings = _settle(sim, 1.5)
+    sim.push(link, point, force, duration=4.0)
+    readings = _settle(sim, 3.5)  # the servo's integral action has brought the arm back
     sample, truth = readings[-1]
     assert truth.contact and truth.link == link
     np.testing.assert_allclose(truth.force, force)
@@ -116,7 +122,11 @@ def test_the_hold_stops_the_arm(robot):
     assert free_travel > 0.15
     assert held_travel < 0.05
     assert run.moves_completed == 1  # the held arm does not reach the later targets
-    assert run.log.contact[run.log.t > 4.6].all() and run.log.link[run.log.contact][0] == spec.link
+    # ground truth: contact from the first instant the grip's force exceeds 1 N, then throughout
+    onset = int(np.argmax(run.log.contact))
+    assert 4.95 <= run.log.t[onset] < 5.5 and run.log.contact[onset:].all()
+    assert np.linalg.norm(run.log.force[onset]) > 1.0 and np.linalg.norm(run.log.force[onset - 1]) <= 1.0
+    assert run.log.link[run.log.contact][0] == spec.link
 
 
 def test_obstacle_is_a_real_contact_with_ground_truth(robot, tmp_path):

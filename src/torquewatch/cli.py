@@ -175,7 +175,9 @@ def simulate(
     out: Optional[Path] = typer.Option(None, help="Log file to write (.npz, with ground truth)."),
     bag: Optional[Path] = typer.Option(None, help="ROS 1 bag to write instead (Baxter's topics, no ground truth)."),
     duration: float = typer.Option(30.0, help="Simulated time (s)."),
-    seed: int = typer.Option(0, help="Random seed (model error, moves, contacts, noise)."),
+    seed: int = typer.Option(0, help="Random seed (moves, contacts, noise)."),
+    arm_seed: int = typer.Option(0, help="Random seed of the simulated arm itself (model error, friction, spring, "
+                                 "sensor offsets): keep it to record several runs of the same arm."),
     rate: float = typer.Option(100.0, help="Sample publication rate (Hz), up to 1000."),
     noise: float = typer.Option(0.5, help="Joint torque noise (N·m, standard deviation)."),
     model_error: float = typer.Option(0.03, help="Relative error of link masses and centres of mass."),
@@ -199,12 +201,14 @@ def simulate(
     if not duration > 0:
         raise InputError(f"duration: expected > 0 s, got {duration}")
     model = load_robot(robot)
-    config = SimConfig(rate_hz=rate, torque_noise=noise, model_error=model_error, payload_kg=payload, seed=seed)
+    config = SimConfig(rate_hz=rate, torque_noise=noise, model_error=model_error, payload_kg=payload, seed=seed,
+                       arm_seed=arm_seed)
     with Progress(console=err_console, transient=True) as progress:
         task = progress.add_task(f"simulating {scenario}", total=1.0)
         run = simulate_scenario(model, scenario, duration=duration, config=config,
                                 progress=lambda t, end: progress.update(task, completed=t / end))
-    meta = {"robot": model.name, "scenario": scenario, "seed": seed, "rate_hz": rate, "torque_noise": noise,
+    meta = {"robot": model.name, "scenario": scenario, "seed": seed, "arm_seed": arm_seed, "rate_hz": rate,
+            "torque_noise": noise,
             "model_error": model_error, "payload_kg": payload}
     if out is not None:
         write_log(out, run.log, meta=meta)
@@ -228,29 +232,56 @@ def _load_log(path: Path, model):
 
 @app.command()
 def calibrate(
-    log_file: Path = typer.Argument(..., help="Collision-free log (.npz or ROS 1 .bag) of the robot in use."),
+    log_files: list[Path] = typer.Argument(..., help="Collision-free logs (.npz or ROS 1 .bag) of the robot in use: "
+                                           "one or several trials (filters restart at each)."),
     out: Path = typer.Option(..., help="Detector configuration to write (.json)."),
     detector: str = typer.Option("momentum_observer", help="Detector: seed_pf, residual or momentum_observer."),
     false_alarms_per_hour: float = typer.Option(0.1, help="Target false-alarm rate (1/h)."),
-    identify: bool = typer.Option(True, help="Identify link parameters and friction before setting thresholds."),
+    identify: bool = typer.Option(True, help="Identify link parameters, friction, sensor offsets and springs "
+                                  "before setting thresholds."),
+    spring_joint: Optional[list[str]] = typer.Option(None, help="A joint with a parallel spring (repeatable; "
+                                                     "default: the robot's, Baxter's s1; 'none' for none)."),
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
     as_json: bool = typer.Option(False, "--json", help="Print the calibration as JSON on stdout."),
 ) -> None:
-    """Calibrate a detector on a collision-free log: identified model and thresholds, saved as JSON."""
+    """Calibrate a detector on collision-free trials: identified model and thresholds, saved as JSON.
+
+    Thresholds are chosen on data the identification did not fit (cross-validation over the trials, or
+    over blocks of a single trial); the reported model error is out of sample."""
+    from rich.progress import Progress
+
     from .detect import make_detector
     from .model import load_robot
 
     model = load_robot(robot)
-    log = _load_log(log_file, model)
     det = make_detector(detector, model)
-    calibration = det.calibrate(log, false_alarms_per_hour=false_alarms_per_hour, identify=identify)
+    springs = None if not spring_joint else tuple(j for j in spring_joint if j.lower() != "none")
+    with Progress(console=err_console, transient=True) as progress:
+        task = progress.add_task("reading trials", total=len(log_files))
+        trials = []
+        for path in log_files:
+            trials.append(_load_log(path, model))
+            progress.update(task, advance=1)
+        progress.update(task, description=f"calibrating {detector} on {len(trials)} trial(s)", total=None)
+        calibration = det.calibrate(trials, false_alarms_per_hour=false_alarms_per_hour, identify=identify,
+                                    spring_joints=springs)
     det.save(out)
     if as_json:
         _print_json({"detector": detector, "config": str(out), **calibration.as_dict()})
         return
-    err_console.print(f"calibrated {detector} on {calibration.samples} samples ({calibration.duration_s:.0f} s): "
-                      f"model RMS error {calibration.rms_before_nm.max():.2f} -> {calibration.rms_after_nm.max():.2f} "
-                      f"N·m (worst joint); wrote {out}")
+    table = Table(title=f"{detector} calibrated on {calibration.trials} trial(s), {calibration.samples} samples "
+                        f"({calibration.duration_s / 60:.1f} min)")
+    for column in ("joint", "noise", "nominal RMS", "fit RMS", "held-out RMS", "offset"):
+        table.add_column(column + ("" if column == "joint" else " (N·m)"), justify="left" if column == "joint" else "right")
+    c = calibration
+    for j, name in enumerate(model.joint_names):
+        table.add_row(name, f"{c.noise_nm[j]:.3f}", f"{c.rms_before_nm[j]:.2f}", f"{c.rms_in_sample_nm[j]:.3f}",
+                      f"{c.rms_after_nm[j]:.3f}", f"{c.torque_offset[j]:+.2f}")
+    err_console.print(table)
+    if c.spring_joints:
+        err_console.print(f"parallel spring modelled on {', '.join(c.spring_joints)}")
+    err_console.print(f"thresholds for {c.false_alarms_per_hour} false alarms/h chosen on {c.folds} held-out "
+                      f"fold(s); wrote {out}")
 
 
 @app.command()
@@ -358,19 +389,13 @@ def _log_to_stderr() -> None:
 
 
 def main() -> None:
-    """Entry point: run the app; a library error becomes one line on stderr and exit code 1."""
+    """Entry point: run the app; a library error becomes one line on stderr and exit code 1, a usage error
+    typer's usage message and exit code 2."""
+    # standalone mode: usage errors (unknown command or option, missing argument, bad value) print the usage
+    # and exit 2, Ctrl-C exits 1 with "Aborted!"; library errors come out here
+    app.pretty_exceptions_enable = False
     try:
-        app(standalone_mode=False)
+        app(standalone_mode=True)
     except InputError as err:
         err_console.print(f"[bold red]error:[/] {err}", highlight=False)
         sys.exit(1)
-    except typer.Abort:
-        err_console.print("aborted")
-        sys.exit(130)
-    except Exception as err:  # click usage errors carry their own exit code
-        import click
-
-        if isinstance(err, click.ClickException):
-            err.show()
-            sys.exit(err.exit_code)
-        raise

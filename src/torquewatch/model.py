@@ -23,7 +23,7 @@ from . import kernels
 from .samples import InputError, as_joint_array, as_joint_vector
 
 __all__ = ["Robot", "load_robot", "known_robots", "perturbed_robot", "random_surface_push", "random_targets",
-           "COULOMB_SMOOTHING", "smooth_sign"]
+           "COULOMB_SMOOTHING", "smooth_sign", "spring_basis", "SPRING_BASIS_SIZE"]
 
 #: Velocity scale (rad/s) below which Coulomb friction fades out: sign(q̇) ≈ tanh(q̇ / 0.01).
 COULOMB_SMOOTHING = 0.01
@@ -34,6 +34,18 @@ DEFAULT_LINK_RADIUS = 0.05
 def smooth_sign(qd: np.ndarray) -> np.ndarray:
     """sign(q̇) smoothed over :data:`COULOMB_SMOOTHING` (so friction is defined at rest)."""
     return np.tanh(np.asarray(qd) / COULOMB_SMOOTHING)
+
+
+#: Number of basis functions of a spring-loaded joint's torque (see :func:`spring_basis`).
+SPRING_BASIS_SIZE = 4
+
+
+def spring_basis(angle: np.ndarray) -> np.ndarray:
+    """Basis of a parallel spring's joint torque as a function of its joint angle (rad): the first two
+    harmonics ``[sin θ, cos θ, sin 2θ, cos 2θ]``, shape ``angle.shape + (4,)``. A geometric extension spring
+    (torque −k (L(θ) − L₀) ∂L/∂θ) is smooth and periodic in θ; two harmonics fit it over a joint's range."""
+    angle = np.asarray(angle, dtype=float)
+    return np.stack([np.sin(angle), np.cos(angle), np.sin(2 * angle), np.cos(2 * angle)], axis=-1)
 
 _REVOLUTE = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
 
@@ -47,15 +59,23 @@ class _KnownRobot:
     description: str
     poses: tuple[tuple[str, tuple[float, ...]], ...] = ()
     link_radii: tuple[float, ...] = ()
+    spring_joints: tuple[str, ...] = ()
+
+
+def _baxter(side: str) -> _KnownRobot:
+    return _KnownRobot("embedded", f"baxter_{side}_arm.urdf", None, f"{side}_hand",
+                       f"Rethink Baxter, {side} arm (7 joints), no gripper; s1 spring-loaded",
+                       # baxter_interface Limb.move_to_neutral()
+                       (("neutral", (0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0)),),
+                       # approximate shells of the links (m), for contact geometry
+                       (0.08, 0.07, 0.07, 0.06, 0.06, 0.05, 0.045),
+                       # s1 carries a parallel gravity-assist spring that the SEA effort excludes
+                       (f"{side}_s1",))
 
 
 _KNOWN: dict[str, _KnownRobot] = {
-    "baxter_left": _KnownRobot("embedded", "baxter_left_arm.urdf", None, "left_hand",
-                               "Rethink Baxter, left arm (7 joints), no gripper",
-                               # baxter_interface Limb.move_to_neutral()
-                               (("neutral", (0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0)),),
-                               # approximate shells of the links (m), for contact geometry
-                               (0.08, 0.07, 0.07, 0.06, 0.06, 0.05, 0.045)),
+    "baxter_left": _baxter("left"),
+    "baxter_right": _baxter("right"),
     "panda": _KnownRobot("example-robot-data", "panda_description/urdf/panda.urdf", "panda_link0",
                          "panda_hand", "Franka Emika Panda (7 joints), fingers locked"),
     "ur3": _KnownRobot("example-robot-data", "ur_description/urdf/ur3_robot.urdf", "base_link", "tool0",
@@ -105,7 +125,7 @@ def load_robot(name_or_path: str | os.PathLike = "baxter_left", *, base: str | N
     ----------
     name_or_path : str or path
         A known name (``baxter_left`` — the embedded default — ``panda``, ``ur3``, ``ur5``,
-        ``ur10``; see :func:`known_robots`) or the path of a URDF file.
+        ``ur10``, ``baxter_right``; see :func:`known_robots`) or the path of a URDF file.
     base, tip : str, optional
         Links bounding the serial chain. Joints outside the base -> tip path are locked at their
         neutral position (their links become part of the rigid bodies they hang from). Default: the
@@ -136,6 +156,8 @@ def load_robot(name_or_path: str | os.PathLike = "baxter_left", *, base: str | N
             robot._add_pose(pose_name, np.array(pose))
         if _KNOWN[name].link_radii:
             robot._link_radii = np.array(_KNOWN[name].link_radii)
+        if _KNOWN[name].spring_joints:
+            robot = robot.with_spring_joints(_KNOWN[name].spring_joints)
     return robot
 
 
@@ -209,6 +231,11 @@ class Robot:
     friction : (nq,) array, Coulomb joint friction from the URDF (N·m)
     link_masses : (nq,) array, mass moved by each joint's link, fixed children merged (kg)
     gravity_vector : (3,) array, gravity in the base frame (m/s²)
+    spring_joints : tuple[int, ...], indices of joints with a parallel spring whose torque the joint-torque
+        sensor does not see (Baxter: s1); their spring torque is modelled by :func:`spring_basis`
+    spring_coefficients : (len(spring_joints), 4) array, the spring torque of each such joint
+        (N·m per basis function; zero until calibrated)
+    torque_offset : (nq,) array, constant offset of the joint-torque sensors (N·m; zero until calibrated)
     """
 
     def __init__(self, model: pin.Model, *, name: str, urdf_path: Path | None, base: str | None,
@@ -244,6 +271,11 @@ class Robot:
         self._add_pose("mid_range", 0.5 * (lower + upper))
         self._link_radii = np.full(self.nq, DEFAULT_LINK_RADIUS)
         self._segments = self._link_segments(model, tip)
+        self.spring_joints: tuple[int, ...] = ()
+        self.spring_coefficients = np.zeros((0, SPRING_BASIS_SIZE))
+        self.torque_offset = np.zeros(self.nq)
+        self.torque_offset.setflags(write=False)
+        self.spring_coefficients.setflags(write=False)
 
     def _link_segments(self, model: pin.Model, tip: str | None) -> np.ndarray:
         """(nq, 2, 3): each link's axis segment in its own frame, from its joint to the next joint
@@ -323,8 +355,44 @@ class Robot:
         return kernels.ChainKernels(rot, trans, mass, com, inertia, np.ascontiguousarray(model.armature, float),
                                     np.ascontiguousarray(model.gravity.linear, float))
 
+    def with_spring_joints(self, joints: Sequence[str | int]) -> "Robot":
+        """A new Robot whose ``joints`` (names or indices) carry a parallel spring (coefficients zero)."""
+        index = []
+        for joint in joints:
+            if isinstance(joint, (int, np.integer)):
+                if not 0 <= int(joint) < self.nq:
+                    raise InputError(f"spring_joints: joint index {joint} outside 0..{self.nq - 1}")
+                index.append(int(joint))
+            elif joint in self.joint_names:
+                index.append(self.joint_names.index(joint))
+            else:
+                raise InputError(f"spring_joints: {joint!r} is not one of {', '.join(self.joint_names)}")
+        robot = self._copy(self._model.copy(), self.name)
+        robot._set_torque_terms(tuple(sorted(set(index))), None, self.torque_offset)
+        return robot
+
+    def _set_torque_terms(self, spring_joints: tuple[int, ...], coefficients: np.ndarray | None,
+                          offset: np.ndarray) -> None:
+        coefficients = np.zeros((len(spring_joints), SPRING_BASIS_SIZE)) if coefficients is None else \
+            np.array(coefficients, dtype=float).reshape(len(spring_joints), SPRING_BASIS_SIZE)
+        offset = np.array(offset, dtype=float)
+        coefficients.setflags(write=False)
+        offset.setflags(write=False)
+        self.spring_joints, self.spring_coefficients, self.torque_offset = spring_joints, coefficients, offset
+
+    def _copy(self, model: pin.Model, name: str) -> "Robot":
+        robot = Robot(model, name=name, urdf_path=self.urdf_path, base=self.base_link, tip=self.tip_link,
+                      link_names=self.link_names)
+        for pose_name, pose in self._poses.items():
+            robot._add_pose(pose_name, pose)
+        robot._link_radii = self._link_radii.copy()
+        robot._set_torque_terms(self.spring_joints, self.spring_coefficients, self.torque_offset)
+        return robot
+
     def with_dynamic_parameters(self, parameters: np.ndarray, *, damping: np.ndarray | None = None,
-                                friction: np.ndarray | None = None, name: str | None = None) -> "Robot":
+                                friction: np.ndarray | None = None, torque_offset: np.ndarray | None = None,
+                                spring_coefficients: np.ndarray | None = None,
+                                name: str | None = None) -> "Robot":
         """A new Robot with the same kinematics and other inertial parameters.
 
         Parameters
@@ -334,6 +402,10 @@ class Robot:
             I_xz, I_yz, I_zz]`` (kg, kg·m, kg·m²; inertia about the joint origin, joint frame).
         damping, friction : (nq,) arrays, optional
             Viscous (N·m·s/rad) and Coulomb (N·m) joint friction; default: this robot's.
+        torque_offset : (nq,) array, optional
+            Joint-torque sensor offsets (N·m); default: this robot's.
+        spring_coefficients : (len(spring_joints), 4) array, optional
+            Spring torque coefficients of the spring-loaded joints (N·m); default: this robot's.
         """
         parameters = np.asarray(parameters, dtype=float)
         if parameters.shape != (self.nq, 10) or not np.all(np.isfinite(parameters)):
@@ -347,11 +419,17 @@ class Robot:
             model.damping = as_joint_vector(damping, "damping", self.nq)
         if friction is not None:
             model.friction = as_joint_vector(friction, "friction", self.nq)
-        robot = Robot(model, name=name or self.name, urdf_path=self.urdf_path, base=self.base_link,
-                      tip=self.tip_link, link_names=self.link_names)
-        for pose_name, pose in self._poses.items():
-            robot._add_pose(pose_name, pose)
-        robot._link_radii = self._link_radii.copy()
+        robot = self._copy(model, name or self.name)
+        if spring_coefficients is not None:
+            coefficients = np.asarray(spring_coefficients, dtype=float)
+            if coefficients.shape != (len(self.spring_joints), SPRING_BASIS_SIZE) or not np.all(np.isfinite(coefficients)):
+                raise InputError(f"spring_coefficients: expected finite values of shape "
+                                 f"({len(self.spring_joints)}, {SPRING_BASIS_SIZE}), got {coefficients.shape}")
+        else:
+            coefficients = self.spring_coefficients
+        offset = self.torque_offset if torque_offset is None else as_joint_vector(torque_offset, "torque_offset",
+                                                                                   self.nq)
+        robot._set_torque_terms(self.spring_joints, coefficients, offset)
         return robot
 
     def dynamic_parameters(self) -> np.ndarray:
@@ -392,6 +470,25 @@ class Robot:
         Joint friction is separate: add :meth:`joint_friction` for the torque a motor must give.
         """
         return kernels.inverse_dynamics(self.kernels, q, qd, qdd)
+
+    def spring_torque(self, q: np.ndarray) -> np.ndarray:
+        """Torque of the parallel springs on their joints (N·m, zero elsewhere): q (nq,) or (N, nq) rad -> same
+        shape. It helps the actuators carry the arm, so a joint-torque sensor that excludes it reads less."""
+        q = np.asarray(q, dtype=float)
+        result = np.zeros_like(q)
+        for row, joint in enumerate(self.spring_joints):
+            result[..., joint] = spring_basis(q[..., joint]) @ self.spring_coefficients[row]
+        return result
+
+    def extra_joint_torque(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """What the joint-torque sensors read beyond the rigid-body dynamics (N·m): friction
+        (:meth:`joint_friction`), the sensor offsets, less the parallel springs' torque
+        (:meth:`spring_torque`). Arrays (nq,) or (N, nq) in rad, rad/s."""
+        return self.joint_friction(qd) + self.torque_offset - self.spring_torque(q)
+
+    def expected_torque(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        """The joint torque the sensors should read without contact (N·m): RNEA + :meth:`extra_joint_torque`."""
+        return self.inverse_dynamics(q, qd, qdd) + self.extra_joint_torque(q, qd)
 
     def joint_friction(self, qd: np.ndarray) -> np.ndarray:
         """Friction torque the joints resist with: damping · q̇ + friction · sign(q̇) (N·m), same shape as qd.

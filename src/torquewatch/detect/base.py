@@ -19,7 +19,7 @@ import numpy as np
 from ..model import Robot
 from ..samples import InputError, Sample, SampleLog
 
-__all__ = ["Decision", "Detector", "Parameter", "Calibration", "as_log"]
+__all__ = ["Decision", "Detector", "Parameter", "Calibration"]
 
 
 class Decision(NamedTuple):
@@ -88,8 +88,8 @@ class Parameter:
 COMMON_PARAMETERS: dict[str, Parameter] = {
     "fail_safe": Parameter(True, "", "declare a collision on a sensor fault (NaN/inf, time going back, gap)",
                            kind=bool),
-    "max_gap": Parameter(0.1, "s", "a longer time between samples is a fault; the detector restarts after it",
-                         minimum=1e-4),
+    "max_gap": Parameter(0.2, "s", "a longer time between samples is a fault; the detector restarts after it "
+                         "(a real Baxter's joint states come every 10–20 ms with gaps up to ~110 ms)", minimum=1e-4),
 }
 
 
@@ -101,10 +101,16 @@ class Calibration:
     ----------
     dynamic_parameters : (nq, 10) identified link parameters (see ``Robot.with_dynamic_parameters``)
     damping, friction : (nq,) identified viscous (N·m·s/rad) and Coulomb (N·m) friction
+    torque_offset : (nq,) identified joint-torque sensor offsets (N·m)
+    spring_joints : names of the spring-loaded joints; spring_coefficients : (len, 4) their spring torque (N·m)
     thresholds : detector-specific thresholds (``threshold`` and/or ``joint_thresholds``)
     false_alarms_per_hour : the rate the thresholds were chosen for
-    samples, duration_s : size of the calibration log
-    rms_before_nm, rms_after_nm : (nq,) RMS joint-torque error of the nominal and identified models
+    samples, duration_s, trials : size of the calibration data
+    rms_before_nm : (nq,) RMS joint-torque error of the nominal model
+    rms_after_nm : (nq,) RMS joint-torque error of the identified model, out of sample (cross-validated)
+    rms_in_sample_nm : (nq,) the same on the data it was fitted to
+    noise_nm : (nq,) joint-torque sensor noise estimated from the data
+    folds : cross-validation folds the thresholds were chosen on
     """
 
     dynamic_parameters: np.ndarray
@@ -116,24 +122,36 @@ class Calibration:
     duration_s: float
     rms_before_nm: np.ndarray
     rms_after_nm: np.ndarray
+    torque_offset: np.ndarray | None = None
+    spring_joints: tuple[str, ...] = ()
+    spring_coefficients: np.ndarray | None = None
+    rms_in_sample_nm: np.ndarray | None = None
+    noise_nm: np.ndarray | None = None
+    trials: int = 1
+    folds: int = 0
+
+    _ARRAYS: ClassVar[tuple[str, ...]] = ("dynamic_parameters", "damping", "friction", "rms_before_nm",
+                                          "rms_after_nm")
+    _OPTIONAL_ARRAYS: ClassVar[tuple[str, ...]] = ("torque_offset", "spring_coefficients", "rms_in_sample_nm",
+                                                   "noise_nm")
 
     def as_dict(self) -> dict:
-        return {"dynamic_parameters": self.dynamic_parameters.tolist(), "damping": self.damping.tolist(),
-                "friction": self.friction.tolist(), "thresholds": _jsonable(self.thresholds),
+        return {**{name: _jsonable(getattr(self, name)) for name in self._ARRAYS + self._OPTIONAL_ARRAYS},
+                "spring_joints": list(self.spring_joints), "thresholds": _jsonable(self.thresholds),
                 "false_alarms_per_hour": self.false_alarms_per_hour, "samples": self.samples,
-                "duration_s": self.duration_s, "rms_before_nm": self.rms_before_nm.tolist(),
-                "rms_after_nm": self.rms_after_nm.tolist()}
+                "duration_s": self.duration_s, "trials": self.trials, "folds": self.folds}
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "Calibration":
+        """From :meth:`as_dict` (records written before offsets and springs existed load with none)."""
         try:
-            return cls(dynamic_parameters=np.array(data["dynamic_parameters"], dtype=float),
-                       damping=np.array(data["damping"], dtype=float),
-                       friction=np.array(data["friction"], dtype=float), thresholds=dict(data["thresholds"]),
+            arrays = {name: np.array(data[name], dtype=float) for name in cls._ARRAYS}
+            optional = {name: None if data.get(name) is None else np.array(data[name], dtype=float)
+                        for name in cls._OPTIONAL_ARRAYS}
+            return cls(**arrays, **optional, thresholds=dict(data["thresholds"]),
                        false_alarms_per_hour=float(data["false_alarms_per_hour"]), samples=int(data["samples"]),
-                       duration_s=float(data["duration_s"]),
-                       rms_before_nm=np.array(data["rms_before_nm"], dtype=float),
-                       rms_after_nm=np.array(data["rms_after_nm"], dtype=float))
+                       duration_s=float(data["duration_s"]), spring_joints=tuple(data.get("spring_joints", ())),
+                       trials=int(data.get("trials", 1)), folds=int(data.get("folds", 0)))
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"calibration: invalid or incomplete calibration record ({err})") from err
 
@@ -150,19 +168,10 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def as_log(samples: SampleLog | Iterable[Sample], nq: int) -> SampleLog:
-    """Accept a :class:`SampleLog` or an iterable of :class:`Sample`."""
-    if isinstance(samples, SampleLog):
-        if samples.nq != nq:
-            raise InputError(f"samples: expected {nq} joints, got {samples.nq}")
-        return samples
-    return SampleLog.from_samples(samples, nq)
-
-
 class Detector(ABC):
     """Base class of all detectors. Subclasses set ``kind``, ``PARAMETERS`` and implement
-    ``_restart`` (state from a first sample), ``_step`` (one well-formed sample) and
-    ``_choose_thresholds`` (from collision-free samples)."""
+    ``_restart`` (state from a first sample), ``_step`` (one well-formed sample),
+    ``_calibration_scores`` and ``_thresholds_from_scores`` (thresholds from collision-free samples)."""
 
     kind: ClassVar[str]
     summary: ClassVar[str]
@@ -279,45 +288,94 @@ class Detector(ABC):
         """Thresholds before calibration, from the parameters."""
 
     @abstractmethod
-    def _choose_thresholds(self, log: SampleLog, false_alarms_per_hour: float) -> dict:
-        """Thresholds for a false-alarm rate, from a collision-free log (model already identified)."""
+    def _calibration_scores(self, log: SampleLog) -> np.ndarray:
+        """The statistics the thresholds bound, for every sample of one collision-free trial (run from a
+        reset state with the current model): (T,) or (T, k), NaN where not evaluated."""
 
-    def calibrate(self, samples: SampleLog | Iterable[Sample], false_alarms_per_hour: float = 0.1, *,
-                  identify: bool = True) -> Calibration:
-        """Learn from collision-free samples: identify the dynamic model, then set thresholds.
+    @abstractmethod
+    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float,
+                                false_alarms_per_hour: float) -> dict:
+        """Thresholds for a false-alarm rate from pooled :meth:`_calibration_scores` of collision-free data."""
 
-        Parameters
-        ----------
-        samples : SampleLog or iterable of Sample
-            Collision-free data from the robot in use (rest and motion; the more poses the better).
-        false_alarms_per_hour : float
-            Target rate of false alarm onsets (1/h) in collision-free operation.
-        identify : bool
-            Identify link inertial parameters and joint friction first (regularized least squares on
-            Pinocchio's joint-torque regressor). With False, the nominal model is kept.
-        """
-        from .calibration import identify_dynamics
+    def _scores_over(self, trials: list[SampleLog]) -> np.ndarray:
+        values = [self._calibration_scores(log) for log in trials]
+        self.reset()
+        return np.concatenate(values)
 
-        if not (false_alarms_per_hour > 0 and math.isfinite(false_alarms_per_hour)):
-            raise InputError(f"false_alarms_per_hour: expected a positive rate, got {false_alarms_per_hour!r}")
-        log = as_log(samples, self.nominal_robot.nq)
-        if identify:
-            identified = identify_dynamics(self.nominal_robot, log)
-            robot, rms_before, rms_after = identified.robot, identified.rms_before_nm, identified.rms_after_nm
-        else:
-            from .calibration import model_rms_error
-
-            robot = self.nominal_robot
-            rms_before = rms_after = model_rms_error(robot, log)
+    def _use_model(self, robot: Robot) -> None:
         self._robot = robot
         self._on_model_change()
         self.reset()
-        thresholds = self._choose_thresholds(log, false_alarms_per_hour)
+
+    def calibrate(self, samples: SampleLog | Iterable[SampleLog] | Iterable[Sample],
+                  false_alarms_per_hour: float = 0.1, *, identify: bool = True,
+                  spring_joints: Iterable[str] | None = None,
+                  torque_noise: float | np.ndarray | None = None) -> Calibration:
+        """Learn from collision-free samples: identify the joint-torque model, then set thresholds.
+
+        Parameters
+        ----------
+        samples : SampleLog, a list of SampleLog (separate trials: filters restart at each), or an iterable
+            of Sample. Collision-free data from the robot in use (rest and motion; the more poses the better);
+            any sampling jitter, gaps longer than ``max_gap`` split a trial.
+        false_alarms_per_hour : float
+            Target rate of false alarm onsets (1/h) in collision-free operation.
+        identify : bool
+            Identify link inertial parameters, joint friction, sensor offsets and parallel springs first
+            (regularized least squares on Pinocchio's joint-torque regressor). With False, the nominal model
+            is kept.
+        spring_joints : names of the joints with a parallel spring (default: the robot's, Baxter: s1; ``()``
+            for none)
+        torque_noise : joint-torque noise std (N·m) to weigh the fit by (default: estimated from the data)
+
+        Thresholds are chosen on data the identification did not fit: the trials (or blocks of a single
+        trial) are split into cross-validation folds, each scored with a model identified on the others;
+        the model kept is then identified on all the data. ``rms_after_nm`` is the out-of-fold error.
+        """
+        from .calibration import as_trials, cross_validation_folds, estimate_noise, identify_dynamics, \
+            model_rms_error
+
+        if not (false_alarms_per_hour > 0 and math.isfinite(false_alarms_per_hour)):
+            raise InputError(f"false_alarms_per_hour: expected a positive rate, got {false_alarms_per_hour!r}")
+        trials = as_trials(samples, self.nominal_robot.nq)
+        nominal = self.nominal_robot if spring_joints is None else \
+            self.nominal_robot.with_spring_joints(tuple(spring_joints))
+        max_gap = self._params["max_gap"]
+        folds = cross_validation_folds(trials) if identify else [(trials, trials)]
+        held_values, held_errors = [], []
+        for fit, held in folds:
+            robot = identify_dynamics(nominal, fit, torque_noise=torque_noise, max_gap=max_gap).robot \
+                if identify else nominal
+            self._use_model(robot)
+            held_values.append(self._scores_over(held))
+            held_errors.append(model_rms_error(robot, held, max_gap=max_gap) ** 2 * sum(len(h) for h in held))
+        if identify:
+            identified = identify_dynamics(nominal, trials, torque_noise=torque_noise, max_gap=max_gap)
+            robot, rms_before, rms_in, noise = (identified.robot, identified.rms_before_nm,
+                                                identified.rms_after_nm, identified.noise_nm)
+        else:
+            robot = nominal
+            rms_before = rms_in = model_rms_error(robot, trials, max_gap=max_gap)
+            noise = estimate_noise(trials, max_gap=max_gap)
+        rms_after = np.sqrt(np.sum(held_errors, axis=0) / sum(sum(len(h) for h in held) for _, held in folds))
+        values = np.concatenate(held_values)
+        duration = sum(log.duration for log in trials)
+        held_duration = sum(log.duration for _, held in folds for log in held)
+        evaluated = np.isfinite(values).all(axis=1) if values.ndim == 2 else np.isfinite(values)
+        samples_per_hour = max(int(evaluated.sum()), 1) / (max(held_duration, 1e-9) / 3600.0)
+        self._use_model(robot)
+        if identify:  # the kept model on its own trials too: the thresholds hold there as well
+            values = np.concatenate([values, self._scores_over(trials)])
+        thresholds = self._thresholds_from_scores(values, samples_per_hour, false_alarms_per_hour)
         self._set_thresholds(thresholds)
         self._calibration = Calibration(
             dynamic_parameters=robot.dynamic_parameters(), damping=robot.damping.copy(),
-            friction=robot.friction.copy(), thresholds=thresholds, false_alarms_per_hour=false_alarms_per_hour,
-            samples=len(log), duration_s=log.duration, rms_before_nm=rms_before, rms_after_nm=rms_after)
+            friction=robot.friction.copy(), torque_offset=robot.torque_offset.copy(),
+            spring_joints=tuple(robot.joint_names[j] for j in robot.spring_joints),
+            spring_coefficients=robot.spring_coefficients.copy(), thresholds=thresholds,
+            false_alarms_per_hour=false_alarms_per_hour, samples=sum(len(log) for log in trials),
+            duration_s=duration, rms_before_nm=rms_before, rms_after_nm=rms_after, rms_in_sample_nm=rms_in,
+            noise_nm=noise, trials=len(trials), folds=len(folds) if identify else 0)
         self.reset()
         return self._calibration
 
@@ -346,8 +404,15 @@ class Detector(ABC):
         if calibration.dynamic_parameters.shape != (nq, 10):
             raise InputError(f"calibration: dynamic_parameters for {calibration.dynamic_parameters.shape[0]} "
                              f"links, the robot has {nq}")
-        self._robot = self.nominal_robot.with_dynamic_parameters(
-            calibration.dynamic_parameters, damping=calibration.damping, friction=calibration.friction)
+        nominal = self.nominal_robot
+        if calibration.spring_joints or nominal.spring_joints:
+            nominal = nominal.with_spring_joints(calibration.spring_joints)
+        springs = calibration.spring_coefficients
+        self._robot = nominal.with_dynamic_parameters(
+            calibration.dynamic_parameters, damping=calibration.damping, friction=calibration.friction,
+            torque_offset=calibration.torque_offset,
+            spring_coefficients=None if springs is None else springs.reshape(len(nominal.spring_joints), -1),
+            name=f"{nominal.name} (identified)")
         self._on_model_change()
         self._set_thresholds(calibration.thresholds)
         self._calibration = calibration

@@ -1,31 +1,41 @@
-"""Calibration: identify the arm's dynamic parameters from collision-free samples, and pick thresholds
-for a target false-alarm rate.
+"""Calibration: identify the arm's joint-torque model from collision-free trials, and pick thresholds for a
+target false-alarm rate on data the identification did not fit.
 
 Identification is maximum a posteriori least squares on Pinocchio's joint-torque regressor Y(q, q̇, q̈):
 
-    τ − armature·q̈ = Y π + D q̇ + F_c sign(q̇) + noise,    π ~ N(π_URDF, diag(s²))
+    τ − armature·q̈ = Y π + D q̇ + F_c sign(q̇) + o − Σ_s c_s·φ(q_s) + noise,    π ~ N(π_URDF, diag(s²))
 
 with 10 inertial parameters per link (mass, first moments, inertia about the joint origin), viscous
-damping D and Coulomb friction F_c per joint. The prior is physical: link masses within ~10 %, centres
-of mass within ~2 cm, and the last link may carry an unmodelled gripper or payload (~1 kg within
-0.15 m). It keeps what the data cannot see (e.g. rotational inertia in static poses) at the URDF's
-values, while the mass and centre-of-mass errors and the payload, which a constant torque bias cannot
-absorb, are fitted. Masses stay above a fifth of their URDF value (active-set re-solve).
+damping D and Coulomb friction F_c per joint, a constant sensor offset o per joint, and for each
+spring-loaded joint s (``Robot.spring_joints``; Baxter's s1) the torque of its parallel spring on the
+basis φ (:func:`torquewatch.model.spring_basis`), which the joint-torque sensor does not see. The prior
+is physical: link masses within ~10 %, centres of mass within ~2 cm, and the last link may carry an
+unmodelled gripper or payload (~1 kg within 0.15 m). It keeps what the data cannot see (e.g. rotational
+inertia in static poses) at the URDF's values. Masses stay above a fifth of their URDF value
+(active-set re-solve). Each joint's rows are weighted by its torque noise, estimated from the data
+(:func:`torquewatch.detect.filters.torque_noise`).
+
+Trials (separate logs) are kept apart: derivatives are taken within each (from its time stamps, any
+jitter, across no gap), and detectors restart at each. Thresholds and the reported model error come
+from cross-validation: the trials (or, with one trial, contiguous blocks of it) are split into folds,
+each fold is scored by a model identified on the others, and the final model is identified on all.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Iterable, Sequence
 
 import numpy as np
 import pinocchio as pin
 
-from ..model import Robot, smooth_sign
-from ..samples import InputError, SampleLog
-from .filters import offline_derivatives
+from ..model import SPRING_BASIS_SIZE, Robot, smooth_sign, spring_basis
+from ..samples import InputError, Sample, SampleLog
+from .filters import offline_derivatives, torque_noise
 
-__all__ = ["Identification", "identify_dynamics", "model_rms_error", "prior_std", "threshold_for_rate"]
+__all__ = ["Identification", "identify_dynamics", "model_rms_error", "prior_std", "threshold_for_rate",
+           "as_trials", "cross_validation_folds"]
 
 MASS_RELATIVE_STD = 0.1     # of each link mass
 COM_STD_M = 0.02            # centre-of-mass uncertainty (m)
@@ -33,11 +43,19 @@ PAYLOAD_STD_KG = 1.0        # unmodelled gripper / payload on the last link (kg)
 PAYLOAD_REACH_M = 0.15      # ... within this distance of the last link's frame (m)
 INERTIA_RELATIVE_STD = 0.3  # of each rotational inertia entry (floor 0.01 kg·m²)
 FRICTION_STD = 0.5          # damping (N·m·s/rad) and Coulomb friction (N·m)
+OFFSET_STD = 2.0            # joint-torque sensor offsets (N·m)
+TRIAL_OFFSET_STD = 0.5      # ... and how far they drift from one trial to the next (N·m)
+SPRING_STD = (30.0, 30.0, 3.0, 3.0)  # spring torque coefficients (N·m per basis function): a smooth spring,
+                                     # mostly its first harmonic (a geometric spring's torque is near-sinusoidal)
 MIN_MASS_FRACTION = 0.2     # identified masses stay above this fraction of the URDF's
+NOISE_FLOOR = 0.02          # the estimated torque noise is at least this (N·m): a weight, not a claim
+MAX_FOLDS = 5               # cross-validation folds at most
+BLOCKS_OF_ONE_TRIAL = 4     # one trial is cut into this many contiguous folds
 
 
 def prior_std(robot: Robot) -> np.ndarray:
-    """Prior standard deviations of [π (10 nq), damping (nq), Coulomb (nq)] (SI units)."""
+    """Prior standard deviations of [π (10 nq), damping (nq), Coulomb (nq), offsets (nq), springs (4 per
+    spring-loaded joint)] (SI units)."""
     params = robot.dynamic_parameters()
     std = np.empty_like(params)
     mass = params[:, 0]
@@ -47,100 +65,212 @@ def prior_std(robot: Robot) -> np.ndarray:
     std[-1, 0] = np.hypot(std[-1, 0], PAYLOAD_STD_KG)
     std[-1, 1:4] = np.hypot(std[-1, 1:4], PAYLOAD_STD_KG * PAYLOAD_REACH_M)
     std[-1, 4:] = np.hypot(std[-1, 4:], PAYLOAD_STD_KG * PAYLOAD_REACH_M ** 2)
-    return np.concatenate([std.reshape(-1), np.full(2 * robot.nq, FRICTION_STD)])
+    return np.concatenate([std.reshape(-1), np.full(2 * robot.nq, FRICTION_STD), np.full(robot.nq, OFFSET_STD),
+                           np.tile(SPRING_STD, len(robot.spring_joints))])
 
 
 @dataclass(frozen=True)
 class Identification:
+    """The identified model and its joint-torque error (N·m, (nq,) each): of the nominal model, of the
+    identified one on the data it was fitted to, and the estimated sensor noise."""
+
     robot: Robot
     rms_before_nm: np.ndarray
     rms_after_nm: np.ndarray
+    noise_nm: np.ndarray
 
 
-def _predicted(robot: Robot, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
-    return robot.inverse_dynamics(q, qd, qdd) + robot.joint_friction(qd)
+def as_trials(samples: SampleLog | Sequence[SampleLog] | Iterable[Sample], nq: int) -> list[SampleLog]:
+    """One or several collision-free trials as a list of logs (``nq`` joints each).
+
+    Accepts a :class:`SampleLog`, a list or tuple of them (separate trials: filters restart at each), or
+    an iterable of :class:`Sample` (one trial).
+    """
+    if isinstance(samples, SampleLog):
+        trials = [samples]
+    elif isinstance(samples, (list, tuple)) and samples and all(isinstance(s, SampleLog) for s in samples):
+        trials = list(samples)
+    else:
+        trials = [SampleLog.from_samples(samples, nq)]
+    for k, log in enumerate(trials):
+        if log.nq != nq:
+            raise InputError(f"samples: trial {k + 1} has {log.nq} joints, expected {nq}")
+        if len(log) > 1 and np.any(np.diff(log.t) <= 0):
+            raise InputError(f"t: time does not increase in trial {k + 1} at sample "
+                             f"{int(np.argmax(np.diff(log.t) <= 0)) + 1}")
+    return trials
 
 
-def _rows(log: SampleLog, max_samples: int) -> np.ndarray:
-    finite = np.all(np.isfinite(log.q), axis=1) & np.all(np.isfinite(log.tau), axis=1)
-    if log.qd is not None:
-        finite &= np.all(np.isfinite(log.qd), axis=1)
-    index = np.flatnonzero(finite)
-    if index.size < 50:
-        raise InputError(f"samples: need at least 50 finite collision-free samples, got {index.size}")
-    if index.size > max_samples:
-        index = index[np.linspace(0, index.size - 1, max_samples).astype(int)]
-    return index
+def cross_validation_folds(trials: list[SampleLog]) -> list[tuple[list[SampleLog], list[SampleLog]]]:
+    """(fit, held-out) pairs of trial lists: trials dealt into up to :data:`MAX_FOLDS` folds, or one trial
+    cut into :data:`BLOCKS_OF_ONE_TRIAL` contiguous blocks (each then a trial of its own)."""
+    if len(trials) == 1:
+        log = trials[0]
+        edges = np.linspace(0, len(log), BLOCKS_OF_ONE_TRIAL + 1).astype(int)
+        trials = [log.select(slice(a, b)) for a, b in zip(edges[:-1], edges[1:])]
+    n_folds = min(MAX_FOLDS, len(trials))
+    folds = []
+    for f in range(n_folds):
+        held = [log for k, log in enumerate(trials) if k % n_folds == f]
+        fit = [log for k, log in enumerate(trials) if k % n_folds != f]
+        folds.append((fit, held))
+    return folds
 
 
-def model_rms_error(robot: Robot, log: SampleLog) -> np.ndarray:
-    """RMS of τ − (RNEA + friction) per joint over the log (N·m), (nq,)."""
-    qd, qdd = offline_derivatives(log)
-    index = _rows(log, len(log))
-    error = log.tau[index] - _predicted(robot, log.q[index], qd[index], qdd[index])
+@dataclass(frozen=True)
+class _Rows:
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    tau: np.ndarray
+    trial: np.ndarray  # (T,) index of the trial each row comes from
+
+
+def _rows(trials: list[SampleLog], max_samples: int | None, *, max_gap: float) -> _Rows:
+    """Finite samples of all trials with their offline derivatives (evenly thinned to ``max_samples``)."""
+    parts = []
+    for log in trials:
+        if len(log) < 9:
+            continue
+        qd, qdd = offline_derivatives(log, window_s=0.15, max_gap=max_gap)
+        finite = (np.all(np.isfinite(log.q), axis=1) & np.all(np.isfinite(log.tau), axis=1)
+                  & np.all(np.isfinite(qd), axis=1) & np.all(np.isfinite(qdd), axis=1))
+        parts.append((log.q[finite], qd[finite], qdd[finite], log.tau[finite],
+                      np.full(int(finite.sum()), len(parts))))
+    count = sum(p[0].shape[0] for p in parts)
+    if count < 50:
+        raise InputError(f"samples: need at least 50 finite collision-free samples, got {count}")
+    q, qd, qdd, tau, trial = (np.concatenate([p[i] for p in parts]) for i in range(5))
+    if max_samples is not None and count > max_samples:
+        index = np.linspace(0, count - 1, max_samples).astype(int)
+        q, qd, qdd, tau, trial = q[index], qd[index], qdd[index], tau[index], trial[index]
+    return _Rows(q, qd, qdd, tau, trial)
+
+
+def model_rms_error(robot: Robot, trials: SampleLog | list[SampleLog], *, max_gap: float = 0.2) -> np.ndarray:
+    """RMS of τ − expected torque (RNEA + friction + offsets − springs) per joint over the trials, (nq,) N·m."""
+    rows = _rows(trials if isinstance(trials, list) else [trials], None, max_gap=max_gap)
+    error = rows.tau - robot.expected_torque(rows.q, rows.qd, rows.qdd)
     return np.sqrt(np.mean(error ** 2, axis=0))
 
 
-def identify_dynamics(robot: Robot, log: SampleLog, *, torque_noise: float = 0.5,
-                      max_samples: int = 3000) -> Identification:
-    """Identify link inertial parameters, damping and Coulomb friction (MAP least squares).
+def estimate_noise(trials: list[SampleLog], *, max_gap: float = 0.2) -> np.ndarray:
+    """Joint-torque noise (N·m, (nq,)) pooled over the trials (see :func:`filters.torque_noise`)."""
+    estimates, weights = [], []
+    for log in trials:
+        try:
+            estimates.append(torque_noise(log, max_gap=max_gap) ** 2)
+            weights.append(len(log))
+        except InputError:
+            continue
+    if not estimates:
+        raise InputError("samples: no trial long enough to estimate the torque noise")
+    return np.sqrt(np.average(np.array(estimates), axis=0, weights=weights))
+
+
+def identify_dynamics(robot: Robot, trials: SampleLog | list[SampleLog], *, torque_noise: np.ndarray | float | None = None,
+                      max_samples: int = 4000, max_gap: float = 0.2) -> Identification:
+    """Identify link inertial parameters, friction, sensor offsets and spring torques (MAP least squares).
 
     Parameters
     ----------
-    robot : Robot, the nominal model (its URDF values are the prior mean, see :func:`prior_std`)
-    log : SampleLog, collision-free samples (T, nq); velocities and accelerations are estimated offline
-    torque_noise : float, joint-torque noise standard deviation (N·m)
-    max_samples : int, at most this many samples (evenly spaced) enter the fit
+    robot : Robot, the nominal model (its URDF values are the prior mean, see :func:`prior_std`; its
+        ``spring_joints`` say which joints get a spring term)
+    trials : SampleLog or list of them, collision-free samples (T, nq) of one or several trials
+    torque_noise : joint-torque noise std (N·m, scalar or (nq,)); default: estimated from the data
+    max_samples : at most this many samples (evenly spaced over all trials) enter the fit
+    max_gap : s, derivatives are not taken across a longer gap between samples
 
     Raises
     ------
     InputError
-        Too few finite samples, non-increasing or non-uniform time.
+        Too few finite samples, time not increasing.
     """
+    trials = trials if isinstance(trials, list) else [trials]
     nq = robot.nq
-    qd_all, qdd_all = offline_derivatives(log, window_s=0.15)
-    index = _rows(log, max_samples)
-    q, qd, qdd, tau = log.q[index], qd_all[index], qdd_all[index], log.tau[index]
+    rows = _rows(trials, max_samples, max_gap=max_gap)
+    q, qd, qdd, tau = rows.q, rows.qd, rows.qdd, rows.tau
+    noise = estimate_noise(trials, max_gap=max_gap) if torque_noise is None else \
+        np.broadcast_to(np.asarray(torque_noise, dtype=float), (nq,)).copy()
+    if not np.all(np.isfinite(noise) & (noise > 0)):
+        raise InputError(f"torque_noise: expected positive values (N·m), got {noise}")
+    noise = np.maximum(noise, NOISE_FLOOR)
     model = robot.pin_model
     data = model.createData()
     n_inertial = 10 * nq
-    design = np.zeros((index.size * nq, n_inertial + 2 * nq))
-    for k in range(index.size):
-        rows = slice(k * nq, (k + 1) * nq)
-        design[rows, :n_inertial] = pin.computeJointTorqueRegressor(model, data, q[k], qd[k], qdd[k])
-        design[rows, n_inertial:n_inertial + nq] = np.diag(qd[k])
-        design[rows, n_inertial + nq:] = np.diag(smooth_sign(qd[k]))
-    target = (tau - robot.armature * qdd).reshape(-1)
-    prior_mean = np.concatenate([robot.dynamic_parameters().reshape(-1), robot.damping, robot.friction])
-    std = prior_std(robot)
-    # normal equations of ||(A π − b)/σ||² + ||(π − π₀)/s||²; masses below their bound are pinned there
-    weighted = design / torque_noise
-    normal = weighted.T @ weighted
-    rhs = weighted.T @ (target / torque_noise)
+    springs = robot.spring_joints
+    n_model = n_inertial + 3 * nq + SPRING_BASIS_SIZE * len(springs)
+    n_trials = int(rows.trial.max()) + 1 if rows.trial.max() > 0 else 0
+    n_columns = n_model + nq * n_trials  # each trial's offset drift (not kept: the model has the common offset)
+    design = np.zeros((q.shape[0], nq, n_columns))
+    for k in range(q.shape[0]):
+        design[k, :, :n_inertial] = pin.computeJointTorqueRegressor(model, data, q[k], qd[k], qdd[k])
+    diagonal = np.arange(nq)
+    design[:, diagonal, n_inertial + diagonal] = qd
+    design[:, diagonal, n_inertial + nq + diagonal] = smooth_sign(qd)
+    design[:, diagonal, n_inertial + 2 * nq + diagonal] = 1.0
+    for row, joint in enumerate(springs):
+        first = n_inertial + 3 * nq + SPRING_BASIS_SIZE * row
+        design[:, joint, first:first + SPRING_BASIS_SIZE] = -spring_basis(q[:, joint])
+    for k in range(n_trials):
+        mine = np.flatnonzero(rows.trial == k)[:, None]
+        design[mine, diagonal[None, :], (n_model + k * nq + diagonal)[None, :]] = 1.0
+    target = tau - robot.armature * qdd
+    prior_mean = np.concatenate([robot.dynamic_parameters().reshape(-1), robot.damping, robot.friction,
+                                 robot.torque_offset, robot.spring_coefficients.reshape(-1),
+                                 np.zeros(nq * n_trials)])
+    std = np.concatenate([prior_std(robot), np.full(nq * n_trials, TRIAL_OFFSET_STD)])
     min_mass = MIN_MASS_FRACTION * prior_mean[0:n_inertial:10]
-    pinned = np.zeros(nq, bool)
-    for _ in range(nq + 1):
-        precision = 1.0 / std ** 2
-        centre = prior_mean.copy()
-        precision[0:n_inertial:10][pinned] = 1e12
-        centre[0:n_inertial:10][pinned] = min_mass[pinned]
-        solution = np.linalg.solve(normal + np.diag(precision), rhs + precision * centre)
-        low = (solution[0:n_inertial:10] < min_mass) & ~pinned
-        if not low.any():
-            break
-        pinned |= low
+    flat_design = design.reshape(-1, n_columns)
+
+    def solve(weight: np.ndarray) -> np.ndarray:
+        # normal equations of ||(A π − b)/w||² + ||(π − π₀)/s||²; masses below their bound are pinned there
+        weighted = (design / weight[None, :, None]).reshape(-1, n_columns)
+        normal = weighted.T @ weighted
+        rhs = weighted.T @ (target / weight).reshape(-1)
+        pinned = np.zeros(nq, bool)
+        for _ in range(nq + 1):
+            precision = 1.0 / std ** 2
+            centre = prior_mean.copy()
+            precision[0:n_inertial:10][pinned] = 1e12
+            centre[0:n_inertial:10][pinned] = min_mass[pinned]
+            solution = np.linalg.solve(normal + np.diag(precision), rhs + precision * centre)
+            low = (solution[0:n_inertial:10] < min_mass) & ~pinned
+            if not low.any():
+                break
+            pinned |= low
+        return solution
+
+    # two passes: what the model cannot explain (e.g. a payload picked up during a trial) counts as noise
+    # in the second, and correlated residuals count as fewer samples (an AR(1) effective sample size), so
+    # the prior keeps its say where the data are not what the model describes or say less than their count
+    solution = solve(noise)
+    residual = (flat_design @ solution).reshape(target.shape) - target
+    misfit = np.sqrt(np.mean(residual ** 2, axis=0))
+    solution = solve(np.hypot(noise, misfit) * np.sqrt(_correlation_factor(residual)))
     parameters = solution[:n_inertial].reshape(nq, 10)
-    damping = solution[n_inertial:n_inertial + nq]
-    friction = solution[n_inertial + nq:]
-    identified = robot.with_dynamic_parameters(parameters, damping=damping, friction=friction,
-                                               name=f"{robot.name} (identified)")
-    before = np.sqrt(np.mean((tau - _predicted(robot, q, qd, qdd)) ** 2, axis=0))
-    after = np.sqrt(np.mean((tau - _predicted(identified, q, qd, qdd)) ** 2, axis=0))
-    return Identification(identified, before, after)
+    identified = robot.with_dynamic_parameters(
+        parameters, damping=solution[n_inertial:n_inertial + nq], friction=solution[n_inertial + nq:n_inertial + 2 * nq],
+        torque_offset=solution[n_inertial + 2 * nq:n_inertial + 3 * nq],
+        spring_coefficients=solution[n_inertial + 3 * nq:n_model].reshape(len(springs), SPRING_BASIS_SIZE),
+        name=robot.name if robot.name.endswith("(identified)") else f"{robot.name} (identified)")
+    before = np.sqrt(np.mean((tau - robot.expected_torque(q, qd, qdd)) ** 2, axis=0))
+    after = np.sqrt(np.mean((tau - identified.expected_torque(q, qd, qdd)) ** 2, axis=0))
+    return Identification(identified, before, after, noise)
+
+
+def _correlation_factor(residual: np.ndarray) -> np.ndarray:
+    """(1 + ρ) / (1 − ρ) per joint, ρ the lag-1 autocorrelation of the residual rows (T, nq): how many
+    samples count as one in an AR(1) sequence (1 for white noise)."""
+    centred = residual - residual.mean(axis=0)
+    variance = np.sum(centred ** 2, axis=0)
+    rho = np.sum(centred[1:] * centred[:-1], axis=0) / np.maximum(variance, 1e-300)
+    rho = np.clip(rho, 0.0, 0.999)
+    return (1.0 + rho) / (1.0 - rho)
 
 
 def threshold_for_rate(values: np.ndarray, *, false_alarms_per_hour: float, samples_per_hour: float,
-                       tail_fraction: float = 0.05, margin: float = 0.1) -> float:
+                       tail_fraction: float = 0.05, margin: float = 0.2) -> float:
     """A threshold that collision-free ``values`` exceed at about ``false_alarms_per_hour`` onsets per hour.
 
     The exceedance probability per sample is extrapolated from an exponential fit to the top

@@ -82,18 +82,20 @@ class JointTorqueDetector(Detector):
         """Per-joint noise scale (N·m) for the contact fit: the thresholds are a fixed multiple of it."""
         return self._joint_thresholds / 6.0
 
-    def _choose_thresholds(self, log: SampleLog, false_alarms_per_hour: float) -> dict:
+    def _calibration_scores(self, log: SampleLog) -> np.ndarray:
         self.reset()
-        estimates = []
-        for sample in log.samples():
+        values = np.full((len(log), self.nominal_robot.nq), np.nan)
+        for i, sample in enumerate(log.samples()):
             decision = self.update(sample)
             if decision.evaluated and decision.external_torque is not None:
-                estimates.append(np.abs(decision.external_torque))
-        self.reset()
-        if not estimates:
+                values[i] = np.abs(decision.external_torque)
+        return values
+
+    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float,
+                                false_alarms_per_hour: float) -> dict:
+        values = values[np.isfinite(values).all(axis=1)]
+        if not values.size:
             raise InputError("samples: no sample could be evaluated")
-        values = np.array(estimates)
-        samples_per_hour = values.shape[0] / (max(log.duration, 1e-9) / 3600.0)
         per_joint_rate = false_alarms_per_hour / self.nominal_robot.nq  # Bonferroni over joints
         joint = [threshold_for_rate(values[:, j], false_alarms_per_hour=per_joint_rate,
                                     samples_per_hour=samples_per_hour) for j in range(values.shape[1])]

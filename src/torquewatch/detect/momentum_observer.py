@@ -1,6 +1,7 @@
 """``momentum_observer``: the generalized-momentum observer (De Luca 2003; Haddadin et al. 2017).
 
-With p = M(q) q̇ and M q̈ + C q̇ + g + D q̇ + F_c sign(q̇) = τ + τ_ext (so ṗ = τ + τ_ext + Cᵀq̇ − g − Dq̇ − F_c sign q̇):
+With p = M(q) q̇ and M q̈ + C q̇ + g + D q̇ + F_c sign(q̇) = τ + τ_ext (so ṗ = τ + τ_ext + Cᵀq̇ − g − Dq̇ − F_c sign q̇;
+the calibrated sensor offsets and parallel springs, ``Robot.extra_joint_torque``, enter with the friction):
 
     r = K_O [ p − p₀ − ∫ (τ + Cᵀ q̇ − g − D q̇ − F_c sign(q̇) + r) dt ],    ṙ = K_O (τ_ext − r)
 
@@ -56,7 +57,7 @@ class MomentumObserver(JointTorqueDetector):
         mass = robot.mass_matrix(sample.q)
         coriolis = robot.coriolis_matrix(sample.q, qd)
         gravity = robot.gravity(sample.q)
-        beta = sample.tau + coriolis.T @ qd - gravity - robot.joint_friction(qd)
+        beta = sample.tau + coriolis.T @ qd - gravity - robot.extra_joint_torque(sample.q, qd)
         return mass @ qd, beta
 
     def _restart(self, sample: Sample) -> None:

@@ -1,4 +1,5 @@
-"""``residual``: the direct joint-torque residual r = τ − (RNEA(q, q̇_f, q̈_f) + friction(q̇_f)).
+"""``residual``: the direct joint-torque residual r = τ − (RNEA(q, q̇_f, q̈_f) + extra(q, q̇_f)), where extra is
+friction, sensor offsets and the parallel springs (``Robot.extra_joint_torque``).
 
 Velocity and acceleration are low-passed finite differences (``cutoff_hz``); the measured torque is
 low-passed the same way. The external torque estimate is τ̂_ext = −r (τ = model − τ_ext). Simple and
@@ -41,5 +42,5 @@ class TorqueResidual(JointTorqueDetector):
         a = lowpass_gain(self._params["cutoff_hz"], dt)
         self._tau_filtered = self._tau_filtered + a * (sample.tau - self._tau_filtered)
         qd, qdd = self._derivatives.qd, self._derivatives.qdd
-        predicted = self.robot.inverse_dynamics(sample.q, qd, qdd) + self.robot.joint_friction(qd)
+        predicted = self.robot.expected_torque(sample.q, qd, qdd)
         return predicted - self._tau_filtered, predicted

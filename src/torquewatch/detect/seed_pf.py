@@ -2,7 +2,8 @@
 
 Each update (DESIGN §3):
   x⁽ⁿ⁾ = q_ref + ε,  ε ~ N(0, σ_q² I) truncated at ±3σ_q   (q_ref = measured q, or q_cmd)
-  τ̂⁽ⁿ⁾ = g(x⁽ⁿ⁾)                                          (gravity only: valid at rest)
+  τ̂⁽ⁿ⁾ = g(x⁽ⁿ⁾) + offset − spring(q)                     (gravity only: valid at rest; calibrated sensor
+                                                           offsets and parallel springs at the measured q)
   log p⁽ⁿ⁾ = Σᵢ log N(τᵢ − τ̂ᵢ⁽ⁿ⁾; 0, σ_τ²)
   η = (1/N) Σₙ p⁽ⁿ⁾ (log-sum-exp);  score = −log η;  collision when score > threshold (η below e^−threshold)
   systematic resampling of the particles by p (the posterior over the true joint angles)
@@ -50,6 +51,12 @@ class SeedParticleFilter(Detector):
 
     def _default_thresholds(self) -> dict:
         return {"threshold": self._params["threshold"]}
+
+    def _static_extra(self, q: np.ndarray) -> np.ndarray:
+        robot = self.robot
+        if not robot.spring_joints and not robot.torque_offset.any():
+            return np.zeros(robot.nq)
+        return robot.torque_offset - robot.spring_torque(q)
 
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])
@@ -118,14 +125,17 @@ class SeedParticleFilter(Detector):
         if not self._at_rest(sample, dt):
             return Decision(t=sample.t, collision=False, score=math.nan, threshold=self.threshold, evaluated=False)
         q_ref = sample.q if self._params["prior"] == "measured" else sample.q_cmd
+        # the calibrated sensor offsets and parallel springs (at rest: no friction), at the measured angles
+        extra = self._static_extra(sample.q)
         log_eta = self.robot.kernels.seed_pf_step(
-            q_ref, sample.tau, self._params["sigma_q"], self._params["sigma_tau"], self._params["seed"],
+            q_ref, sample.tau - extra, self._params["sigma_q"], self._params["sigma_tau"], self._params["seed"],
             self._step_index, self._particles, self._loglik, self._prior, self._mean, self._predicted)
         self._step_index += 1
+        self._predicted += extra
         score = -log_eta
         collision = score > self.threshold
         link = force = point = None
-        external = self._predicted - sample.tau  # τ_ext = g(x̂) − τ at rest
+        external = self._predicted - sample.tau  # τ_ext = g(x̂) + extra − τ at rest
         if collision:
             significant = np.abs(external) > 3.0 * self._params["sigma_tau"]
             first = int(np.flatnonzero(significant)[-1]) if significant.any() else 0
@@ -138,13 +148,13 @@ class SeedParticleFilter(Detector):
                         link=link, force=force, external_torque=external, predicted_tau=self._predicted.copy(),
                         contact_point=point)
 
-    def _choose_thresholds(self, log: SampleLog, false_alarms_per_hour: float) -> dict:
-        decisions = self.run(log)
-        scores = np.array([d.score for d in decisions])
-        evaluated = np.isfinite(scores)
-        hours = max(log.duration, 1e-9) / 3600.0
-        samples_per_hour = max(int(evaluated.sum()), 1) / hours
-        return {"threshold": threshold_for_rate(scores, false_alarms_per_hour=false_alarms_per_hour,
+    def _calibration_scores(self, log: SampleLog) -> np.ndarray:
+        self.reset()
+        return np.array([self.update(sample).score for sample in log.samples()])
+
+    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float,
+                                false_alarms_per_hour: float) -> dict:
+        return {"threshold": threshold_for_rate(values, false_alarms_per_hour=false_alarms_per_hour,
                                                 samples_per_hour=samples_per_hour)}
 
 

@@ -17,7 +17,8 @@ import numpy as np
 
 from ..samples import InputError, SampleLog
 
-__all__ = ["JOINT_STATES", "JOINT_COMMAND", "BAXTER_JOINT_ORDER", "typestore", "write_bag", "read_bag"]
+__all__ = ["JOINT_STATES", "JOINT_COMMAND", "BAXTER_JOINT_ORDER", "command_topic", "typestore", "write_bag",
+           "read_bag"]
 
 JOINT_STATES = "/robot/joint_states"
 JOINT_COMMAND = "/robot/limb/left/joint_command"
@@ -26,6 +27,13 @@ POSITION_MODE = 1
 BAXTER_JOINT_ORDER = ("head_nod", "head_pan", "left_e0", "left_e1", "left_s0", "left_s1", "left_w0", "left_w1",
                       "left_w2", "right_e0", "right_e1", "right_s0", "right_s1", "right_w0", "right_w1", "right_w2",
                       "torso_t0")
+
+
+def command_topic(joint_names: tuple[str, ...]) -> str:
+    """Baxter's joint-command topic of the arm whose joints are ``joint_names`` (``right_*``: the right limb);
+    other robots use the left limb's topic name."""
+    arms = {name.split("_", 1)[0] for name in joint_names}
+    return "/robot/limb/right/joint_command" if arms == {"right"} else JOINT_COMMAND
 
 
 def typestore():
@@ -67,7 +75,7 @@ def write_bag(path: str | Path, log: SampleLog, *, joint_names: tuple[str, ...],
     try:
         with Writer(path) as writer:
             states = writer.add_connection(JOINT_STATES, JointState.__msgtype__, typestore=store)
-            commands = writer.add_connection(JOINT_COMMAND, JointCommand.__msgtype__, typestore=store) \
+            commands = writer.add_connection(command_topic(joint_names), JointCommand.__msgtype__, typestore=store) \
                 if log.q_cmd is not None else None
             for i in range(len(log)):
                 stamp_s = t0 + float(log.t[i])

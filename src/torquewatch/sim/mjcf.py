@@ -1,7 +1,9 @@
 """MJCF for the simulated arm, built from a :class:`torquewatch.Robot` (the URDF's chain, with its model
 error applied): bodies with the URDF placements and inertias, hinge joints with the URDF's damping,
 ranges and effort limits, capsule collision geometry along each link, and Baxter-like joint position
-servos (PD about the setpoint, gravity compensated through the actuators).
+servos: a position actuator (PD about the setpoint) and a motor actuator per joint that carries the
+controller's feed-forward (gravity compensation from the *nominal* model, integral action), set by the
+simulator at every step. The joint's ``actuatorfrcrange`` clamps their sum to the effort limit.
 """
 
 from __future__ import annotations
@@ -86,13 +88,13 @@ def build_mjcf(robot: Robot, gains: ServoGains, *, obstacles: tuple[Obstacle, ..
         i_c = inertia.inertia
         name = robot.link_names[k]
         lines.append(f'{indent}<body name={quoteattr(name)} pos="{_vec(placement.translation)}" '
-                     f'quat="{_quat(placement.rotation)}" gravcomp="1">')
+                     f'quat="{_quat(placement.rotation)}">')
         lower, upper = robot.position_lower[k], robot.position_upper[k]
         limits = f'range="{lower:.12g} {upper:.12g}" ' if np.isfinite(lower) and np.isfinite(upper) else ""
         effort = robot.effort_limit[k]
         lines.append(f'{indent}  <joint name={quoteattr(robot.joint_names[k])} type="hinge" axis="{_vec(axis)}" '
                      f'{limits}damping="{robot.damping[k]:.12g}" armature="{robot.armature[k]:.12g}" '
-                     f'frictionloss="{robot.friction[k]:.12g}" actuatorgravcomp="true" '
+                     f'frictionloss="{robot.friction[k]:.12g}" '
                      f'actuatorfrcrange="{-effort:.12g} {effort:.12g}"/>')
         lines.append(f'{indent}  <inertial pos="{_vec(inertia.lever)}" mass="{inertia.mass:.12g}" '
                      f'fullinertia="{_vec([i_c[0, 0], i_c[1, 1], i_c[2, 2], i_c[0, 1], i_c[0, 2], i_c[1, 2]])}"/>')
@@ -117,6 +119,8 @@ def build_mjcf(robot: Robot, gains: ServoGains, *, obstacles: tuple[Obstacle, ..
     for k, joint_name in enumerate(robot.joint_names):
         lines.append(f'    <position name={quoteattr(joint_name + "_servo")} joint={quoteattr(joint_name)} '
                      f'kp="{gains.kp[k]:.12g}" kv="{gains.kv[k]:.12g}"/>')
+    for joint_name in robot.joint_names:
+        lines.append(f'    <motor name={quoteattr(joint_name + "_feedforward")} joint={quoteattr(joint_name)} gear="1"/>')
     lines.append("  </actuator>")
     lines.append("</mujoco>")
     return "\n".join(lines)

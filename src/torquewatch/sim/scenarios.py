@@ -18,12 +18,15 @@ __all__ = ["MoveRun", "HoldSpec", "PushSpec", "random_targets", "run_moves", "si
            "default_hold"]
 
 SCENARIOS = ("free", "hold", "push", "obstacle")
+#: A hold "after move k" grips this long (s) before move k + 1 is commanded: the arm has settled (the servo's
+#: integral action may still creep by a fraction of a millimetre, which a stiff grip would already feel).
+HOLD_LEAD_S = 0.05
 
 
 @dataclass(frozen=True)
 class HoldSpec:
     """A hand grips link ``link`` at ``point`` (link frame, m) from ``t_start`` s (or after move
-    ``after_move``: half a second before the next move is commanded) and holds it in place."""
+    ``after_move``: :data:`HOLD_LEAD_S` before the next move is commanded) and holds it in place."""
 
     link: int
     point: np.ndarray
@@ -89,7 +92,7 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
         elif hold.after_move is not None:
             if not 1 <= hold.after_move < n_moves:
                 raise InputError(f"hold: after_move must be between 1 and {n_moves - 1}")
-            hold_t = command_times[hold.after_move] - 0.5
+            hold_t = command_times[hold.after_move] - HOLD_LEAD_S
     pending_pushes = sorted(pushes, key=lambda p: p.t_start)
     rows = {name: [] for name in ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point", "move")}
     decisions: list[Decision] | None = [] if detector is not None else None

@@ -6,12 +6,21 @@ the state (``mjData``, the setpoint trajectory, active contacts, noise generator
 
 Control (Baxter's position mode): a command is a target pose; the controller plans a quintic from its
 current setpoint (and setpoint velocity) to the target, with a duration set by ``move_speed``, and a
-joint servo (PD about the setpoint, gravity compensated, torques clamped to the URDF's effort limits)
-tracks it. Halting is commanding the current measured position, as Baxter's SDK does.
+joint servo tracks it: PD about the setpoint, integral action, and a feed-forward gravity compensation
+computed from the *nominal* model (the URDF, as a real controller only knows its model) less the
+controller's internal model of the parallel springs; the total is clamped to the URDF's effort limits.
+Halting is commanding the current measured position, as Baxter's SDK does.
+
+The arm (what the detectors do not know): the nominal model with ``model_error`` on link masses and
+centres of mass, an optional payload, viscous and Coulomb joint friction that differ from the URDF's,
+and on the robot's spring-loaded joints (Baxter: s1) a geometric extension spring in parallel with the
+actuator (:class:`GeometricSpring`; its stiffness differs from the controller's model by up to
+``spring_error``).
 
 Sensors (``/robot/joint_states``): published at ``rate_hz`` (default 100 Hz); joint angles quantized by
 the encoder resolution, velocities with noise, and the measured joint torque at the actuator output
-(the servo's torque, as on Baxter's series-elastic actuators) with noise.
+(the servo's torque, as on Baxter's series-elastic actuators: the parallel spring's torque is not in
+it) with white noise, a constant per-joint offset and a slow drift.
 """
 
 from __future__ import annotations
@@ -27,7 +36,44 @@ from ..samples import InputError, Sample
 from ..trajectory import quintic
 from .mjcf import Obstacle, build_mjcf, servo_gains
 
-__all__ = ["SimConfig", "Truth", "ArmSimulator"]
+__all__ = ["SimConfig", "Truth", "ArmSimulator", "GeometricSpring", "BAXTER_S1_SPRING", "CONTACT_ON_N"]
+
+#: Ground truth counts a contact from the first instant its force exceeds this (N).
+CONTACT_ON_N = 1.0
+
+
+@dataclass(frozen=True)
+class GeometricSpring:
+    """An extension spring between a point at ``lever_a`` m from a joint axis on the parent link and a point at
+    ``lever_b`` m on the child link; ``angle_offset`` rad is the joint angle at which the two points line up
+    on the same side. Its length is L(θ) = √(a² + b² − 2ab cos(θ − θ₀)) and its torque on the joint
+    τ(θ) = −k (L − L₀) ∂L/∂θ = −k (L − L₀) a b sin(θ − θ₀) / L (N·m), with stiffness k (N/m) and free
+    length L₀ (m)."""
+
+    stiffness: float
+    lever_a: float
+    lever_b: float
+    free_length: float
+    angle_offset: float
+
+    def torque(self, angle: float) -> float:
+        """τ(θ) (N·m) at the joint angle θ (rad)."""
+        psi = float(angle) - self.angle_offset
+        a, b = self.lever_a, self.lever_b
+        length = math.sqrt(a * a + b * b - 2.0 * a * b * math.cos(psi))
+        return -self.stiffness * (length - self.free_length) * a * b * math.sin(psi) / length
+
+    def scaled(self, factor: float) -> "GeometricSpring":
+        return GeometricSpring(self.stiffness * factor, self.lever_a, self.lever_b, self.free_length,
+                               self.angle_offset)
+
+
+#: Baxter's s1 spring. Rethink does not publish its constants: these are assumed (levers 6 and 25 cm, free
+#: length 12 cm), with stiffness and angle offset chosen so that the spring carries what the real recordings
+#: in shared/real show the URDF's gravity model to be off by on s1 (about 13 N·m at s1 = −1.0 rad and 20 N·m
+#: at −0.73 rad): about half of s1's gravity load, 24 N·m at the neutral pose.
+BAXTER_S1_SPRING = GeometricSpring(stiffness=4265.0, lever_a=0.06, lever_b=0.25, free_length=0.12,
+                                   angle_offset=-1.5305)
 
 
 @dataclass(frozen=True)
@@ -39,8 +85,16 @@ class SimConfig:
     move_speed : rad/s, peak joint speed of a planned move;  min_move_time : s
     model_error : relative perturbation of link masses and centres of mass of the simulated arm against
         the nominal model;  payload_kg : unmodelled point mass at the hand (kg)
-    seed : random seed (moves, contacts, sensor noise; and the model error unless ``arm_seed`` is given)
-    arm_seed : random seed of the model error alone (the same arm in runs with different ``seed``)
+    spring : the parallel spring on the robot's ``spring_joints`` (None: no spring);  spring_error : the
+        true spring's stiffness is the controller's model × (1 + U(±spring_error))
+    friction_error : the arm's viscous damping is the URDF's × (1 + U(±friction_error));  coulomb_fraction :
+        its Coulomb friction is this fraction of each joint's effort limit × (1 + U(±friction_error)) (N·m)
+    torque_offset_std : N·m, per-joint constant sensor offset (std);  torque_drift_std : N·m, stationary
+        std of a slow sensor drift (Ornstein–Uhlenbeck, time constant ``drift_time`` s)
+    integral_gain : 1/s, the servo's integral action (ki = integral_gain × kp; 0: none)
+    seed : random seed (moves, contacts, sensor noise; and the arm unless ``arm_seed`` is given)
+    arm_seed : random seed of the arm alone (model error, friction, spring, sensor offsets: the same arm in
+        runs with different ``seed``)
     """
 
     physics_hz: float = 1000.0
@@ -52,6 +106,14 @@ class SimConfig:
     min_move_time: float = 1.0
     model_error: float = 0.03
     payload_kg: float = 0.0
+    spring: GeometricSpring | None = BAXTER_S1_SPRING
+    spring_error: float = 0.1
+    friction_error: float = 0.5
+    coulomb_fraction: float = 0.01
+    torque_offset_std: float = 0.3
+    torque_drift_std: float = 0.05
+    drift_time: float = 60.0
+    integral_gain: float = 2.0
     seed: int = 0
     arm_seed: int | None = None
 
@@ -61,7 +123,9 @@ class SimConfig:
         ratio = self.physics_hz / self.rate_hz
         if abs(ratio - round(ratio)) > 1e-9:
             raise InputError(f"rate: {self.rate_hz} Hz must divide the physics rate {self.physics_hz} Hz")
-        for name in ("torque_noise", "velocity_noise", "encoder_resolution", "model_error", "payload_kg"):
+        for name in ("torque_noise", "velocity_noise", "encoder_resolution", "model_error", "payload_kg",
+                     "spring_error", "friction_error", "coulomb_fraction", "torque_offset_std", "torque_drift_std",
+                     "integral_gain"):
             value = getattr(self, name)
             if not (value >= 0 and math.isfinite(value)):
                 raise InputError(f"{name}: expected a finite value >= 0, got {value}")
@@ -71,8 +135,9 @@ class SimConfig:
 
 @dataclass(frozen=True)
 class Truth:
-    """Ground truth at a sample: a contact acts (bool), its link index (-1: none), the total contact
-    force on the arm (3,) N and the point it acts at (3,) m, world frame."""
+    """Ground truth at a sample: a contact acts (bool: from the first instant its force exceeds
+    :data:`CONTACT_ON_N`), its link index (-1: none), the total contact force on the arm (3,) N and the point
+    it acts at (3,) m, world frame."""
 
     contact: bool
     link: int
@@ -93,6 +158,7 @@ class _PointForce:
     max_force: float = math.inf
     last_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
     last_point: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    touching: bool = False  # its force has exceeded CONTACT_ON_N
 
 
 class ArmSimulator:
@@ -101,8 +167,8 @@ class ArmSimulator:
     Parameters
     ----------
     robot : Robot
-        The nominal model (what detectors know); the simulated arm is this model with
-        ``config.model_error`` and ``config.payload_kg`` applied.
+        The nominal model (what detectors and the servo's gravity compensation know); the simulated arm
+        is this model with the errors of ``config`` applied (``true_robot``, ``true_spring``).
     config : SimConfig
     obstacles : boxes in the world (real MuJoCo contacts with the links' capsules)
     start : (nq,) rad, initial pose (default: the robot's ``neutral`` or ``mid_range`` pose)
@@ -114,12 +180,29 @@ class ArmSimulator:
         self.robot = robot
         arm_seed = self.config.seed if self.config.arm_seed is None else self.config.arm_seed
         model_rng = np.random.default_rng([arm_seed, 1])
-        if self.config.model_error > 0 or self.config.payload_kg > 0:
-            self.true_robot = perturbed_robot(robot, model_rng, model_error=self.config.model_error,
-                                              payload_kg=self.config.payload_kg)
-        else:
-            self.true_robot = robot
+        cfg = self.config
+        true_robot = robot
+        if cfg.model_error > 0 or cfg.payload_kg > 0:
+            true_robot = perturbed_robot(robot, model_rng, model_error=cfg.model_error, payload_kg=cfg.payload_kg)
+        arm_rng = np.random.default_rng([arm_seed, 4])
+        damping = robot.damping * (1.0 + arm_rng.uniform(-cfg.friction_error, cfg.friction_error, robot.nq))
+        coulomb = cfg.coulomb_fraction * robot.effort_limit * (
+            1.0 + arm_rng.uniform(-cfg.friction_error, cfg.friction_error, robot.nq))
+        self.true_robot = true_robot.with_dynamic_parameters(true_robot.dynamic_parameters(), damping=damping,
+                                                             friction=coulomb, name=true_robot.name)
+        self.spring_joints = robot.spring_joints if cfg.spring is not None else ()
+        self.spring_model = cfg.spring
+        self.true_spring = None if cfg.spring is None else cfg.spring.scaled(
+            1.0 + arm_rng.uniform(-cfg.spring_error, cfg.spring_error))
+        self.torque_offset = arm_rng.normal(scale=cfg.torque_offset_std, size=robot.nq)
+        self._drift = arm_rng.normal(scale=cfg.torque_drift_std, size=robot.nq)
         self.gains = servo_gains(robot)
+        self._gravity_q = np.zeros((1, robot.nq))
+        self._gravity_out = np.zeros((1, robot.nq))
+        self._integral = np.zeros(robot.nq)
+        self._ki_dt = cfg.integral_gain * self.gains.kp / cfg.physics_hz
+        self._ki_on = bool(cfg.integral_gain > 0)
+        self._integral_limit = 0.5 * np.asarray(robot.effort_limit)
         self.obstacles = tuple(obstacles)
         self.model = mujoco.MjModel.from_xml_string(
             build_mjcf(self.true_robot, self.gains, obstacles=self.obstacles, timestep=1.0 / self.config.physics_hz))
@@ -133,7 +216,8 @@ class ArmSimulator:
         if start.shape != (robot.nq,):
             raise InputError(f"start: expected {robot.nq} joint angles, got shape {start.shape}")
         self.data.qpos[:] = start
-        self.data.ctrl[:] = start
+        self.data.ctrl[:robot.nq] = start
+        self.data.ctrl[robot.nq:] = self.feedforward_torque(start)
         mujoco.mj_forward(self.model, self.data)
         self._noise = np.random.default_rng([self.config.seed, 2])
         self._steps_per_sample = int(round(self.config.physics_hz / self.config.rate_hz))
@@ -161,6 +245,25 @@ class ArmSimulator:
     def moving(self) -> bool:
         """True while the setpoint trajectory of the last command is still running."""
         return self._setpoint_index < len(self._setpoints) - 1
+
+    def spring_torque(self, q: np.ndarray, *, true: bool = True) -> np.ndarray:
+        """Torque of the parallel springs (N·m, (nq,)) at q: the arm's own (``true``) or the controller's model."""
+        spring = self.true_spring if true else self.spring_model
+        torque = np.zeros(self.robot.nq)
+        for joint in self.spring_joints:
+            torque[joint] = spring.torque(q[joint])
+        return torque
+
+    def feedforward_torque(self, q: np.ndarray) -> np.ndarray:
+        """The servo's gravity compensation at q (N·m, (nq,)): the *nominal* model's gravity less the
+        controller's spring model, as Baxter's controller computes it (it knows its URDF, not the arm)."""
+        # the compiled kernel straight on this step's buffers (1 kHz: skip the public call's checks)
+        self._gravity_q[0] = q
+        self.robot.kernels.gravity(self._gravity_q, self._gravity_out)
+        torque = self._gravity_out[0].copy()
+        for joint in self.spring_joints:
+            torque[joint] -= float(self.spring_model.torque(q[joint]))
+        return torque
 
     # -- commands -----------------------------------------------------------------------------------
     def command(self, q_target: np.ndarray) -> float:
@@ -218,6 +321,8 @@ class ArmSimulator:
     def _apply_forces(self) -> None:
         qfrc = self.data.qfrc_applied
         qfrc[:] = 0.0
+        for joint in self.spring_joints:
+            qfrc[joint] = self.true_spring.torque(self.data.qpos[joint])
         if not self._forces:
             return
         self._forces = [f for f in self._forces if self.t < f.until]
@@ -233,6 +338,7 @@ class ArmSimulator:
             else:
                 force = source.force
             source.last_force, source.last_point = force, point
+            source.touching = source.touching or float(np.linalg.norm(force)) > CONTACT_ON_N
             mujoco.mj_applyFT(self.model, self.data, force, np.zeros(3), point, source.body, qfrc)
 
     def _truth(self) -> Truth:
@@ -241,6 +347,8 @@ class ArmSimulator:
         link = -1
         best = 0.0
         for source in self._forces:
+            if not source.touching:
+                continue
             magnitude = float(np.linalg.norm(source.last_force))
             total += source.last_force
             if magnitude >= best:
@@ -258,16 +366,27 @@ class ArmSimulator:
             mujoco.mj_contactForce(self.model, self.data, i, wrench)
             force = sign * contact.frame.reshape(3, 3).T @ wrench[:3]  # contact frame -> world, on the arm
             magnitude = float(np.linalg.norm(force))
+            if magnitude <= CONTACT_ON_N:
+                continue
             total += force
             if magnitude >= best:
                 best, link, moment_point = magnitude, k, contact.pos.copy()
-        on = bool(self._forces) or best > 0.0
+        on = best > 0.0 or any(source.touching for source in self._forces)
         return Truth(on, link if on else -1, total, moment_point if on else np.zeros(3))
 
     # -- stepping ---------------------------------------------------------------------------------------
     def step(self) -> None:
         """One physics step (1 ms by default): setpoint, contact forces, integration."""
-        self.data.ctrl[:] = self._setpoints[min(self._setpoint_index, len(self._setpoints) - 1)]
+        nq = self.robot.nq
+        setpoint = self._setpoints[min(self._setpoint_index, len(self._setpoints) - 1)]
+        q = self.data.qpos
+        integral = self._integral
+        if self._ki_on:  # integral action, bounded to half the effort limit (anti-windup); in place: 1 kHz
+            integral += self._ki_dt * (setpoint - q)
+            np.minimum(integral, self._integral_limit, out=integral)
+            np.maximum(integral, -self._integral_limit, out=integral)
+        self.data.ctrl[:nq] = setpoint
+        self.data.ctrl[nq:] = self.feedforward_torque(q) + integral
         self._setpoint_index += 1
         self._apply_forces()
         mujoco.mj_step(self.model, self.data)
@@ -287,7 +406,12 @@ class ArmSimulator:
         if cfg.encoder_resolution > 0:
             q = np.round(q / cfg.encoder_resolution) * cfg.encoder_resolution
         qd = self.data.qvel + self._noise.normal(scale=cfg.velocity_noise, size=self.robot.nq)
-        tau = self.data.qfrc_actuator + self._noise.normal(scale=cfg.torque_noise, size=self.robot.nq)
+        if cfg.torque_drift_std > 0:  # Ornstein–Uhlenbeck drift, advanced over one sample period
+            decay = math.exp(-1.0 / (cfg.rate_hz * cfg.drift_time))
+            self._drift = decay * self._drift + cfg.torque_drift_std * math.sqrt(1.0 - decay * decay) * \
+                self._noise.normal(size=self.robot.nq)
+        tau = (self.data.qfrc_actuator + self.torque_offset + self._drift
+               + self._noise.normal(scale=cfg.torque_noise, size=self.robot.nq))
         sample = Sample(t=self.t, q=q, qd=qd, tau=tau, q_cmd=self.q_cmd.copy())
         self._last_sample = sample
         return sample, self._truth()
