@@ -39,3 +39,27 @@ def test_bench_quick_json_schema():
         assert set(row) == {"kernel", "n", "us", "pinocchio_loop_us", "speedup_vs_pinocchio_loop"}
         assert row["us"] > 0 and row["pinocchio_loop_us"] > 0
         assert abs(row["speedup_vs_pinocchio_loop"] - row["pinocchio_loop_us"] / row["us"]) < 1e-6 * row["speedup_vs_pinocchio_loop"]
+
+
+import pytest
+
+
+@pytest.mark.parametrize("args,message", [
+    (("demo", "--no-such-option"), "No such option: --no-such-option"),
+    (("replay",), "Missing argument"),
+    (("calibrate", "--out", "x.json"), "Missing argument"),
+    (("simulate", "--seed", "abc"), "Invalid value for '--seed'"),
+    (("no-such-command",), "No such command"),
+])
+def test_usage_errors_print_usage_and_exit_2(args, message):
+    result = run(*args)
+    assert result.returncode == 2, result.stderr
+    assert "Usage: torquewatch" in result.stderr and message in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_missing_file_is_one_line_and_exit_1(tmp_path):
+    result = run("replay", str(tmp_path / "missing.bag"))
+    assert result.returncode == 1 and "bag: no such file" in result.stderr and "Traceback" not in result.stderr
+    result = run("calibrate", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "x.json"))
+    assert result.returncode == 1 and "log: no such file" in result.stderr and "Traceback" not in result.stderr

@@ -54,6 +54,44 @@ def test_gravity_compensation_holds_a_pose(name):
     assert np.max(np.abs(final - start)) < 1e-3
 
 
+def test_servo_compensates_gravity_with_the_nominal_model_only(robot):
+    """Baxter's controller knows its URDF (and its spring model), not the arm: the feed-forward is the nominal
+    gravity less the controller's spring, and without integral action an unmodelled payload makes the arm sag."""
+    config = SimConfig(seed=3, payload_kg=2.0, model_error=0.05)
+    sim = ArmSimulator(robot, config)
+    q = robot.named_poses["neutral"] + 0.1
+    expected = robot.gravity(q)
+    expected[1] -= config.spring.torque(q[1])
+    np.testing.assert_allclose(sim.feedforward_torque(q), expected, atol=1e-9)
+    assert np.abs(sim.feedforward_torque(q) - (sim.true_robot.gravity(q) - sim.spring_torque(q))).max() > 5.0
+
+    def sag(integral_gain):
+        arm = ArmSimulator(robot, SimConfig(seed=3, payload_kg=2.0, model_error=0.05, integral_gain=integral_gain))
+        start = arm.data.qpos.copy()
+        final = _settle(arm, 3.0)[-1][0].q
+        return np.abs(final - start).max()
+
+    assert sag(0.0) > 0.03       # PD alone: the payload's torque over the servo stiffness
+    assert sag(2.0) < 0.005      # integral action takes it up
+
+
+def test_a_payload_carrying_arm_reaches_its_targets_without_saturating(robot):
+    """With 2 kg at the hand every move settles within 0.02 rad of its target, and s1 (which its spring helps)
+    is at its effort limit in at most 1 % of samples."""
+    start = robot.named_poses["neutral"]
+    targets = random_targets(robot, np.random.default_rng(12), 8, start=start)
+    sim = ArmSimulator(robot, SimConfig(seed=12, payload_kg=2.0))
+    run = run_moves(sim, targets, move_time=4.0)
+    assert run.moves_completed == 8
+    for k, t0 in enumerate(run.move_start_t):
+        i = int(np.searchsorted(run.log.t, t0 + 3.95))
+        assert np.abs(run.log.q[i] - targets[k]).max() < 0.02
+    s1 = robot.joint_names.index("left_s1")
+    assert np.mean(np.abs(run.log.tau[:, s1]) >= 0.99 * robot.effort_limit[s1]) <= 0.01
+    # and without its spring, s1 would carry the whole load: the spring's share is large
+    assert np.abs([sim.spring_torque(q)[s1] for q in run.log.q[::50]]).min() > 10.0
+
+
 def test_at_rest_the_measured_torque_is_gravity_within_noise(robot):
     sim = ArmSimulator(robot, SimConfig(seed=2, model_error=0.05))
     _settle(sim, 2.0)  # the servo's integral action takes up the model error
@@ -182,25 +220,33 @@ def test_log_roundtrip_and_bad_files(robot, tmp_path):
 
 # -- the main job --------------------------------------------------------------------------------------------
 SUMMARY_KEYS = {"name", "moves_commanded", "moves_completed", "collision_detected", "detected_during_move", "halted",
-                "contact_onset_t", "detection_t"}
+                "contact_onset_t", "detection_t", "true_force_n", "estimated_force_n", "true_link", "estimated_link"}
 
 
-@pytest.mark.parametrize("detector", ["momentum_observer", "seed_pf"])
-def test_demo_end_to_end(detector, tmp_path):
+@pytest.mark.parametrize("detector,seed,payload", [("momentum_observer", 0, 0.0), ("seed_pf", 0, 0.0),
+                                                   ("momentum_observer", 1, 2.0), ("residual", 2, 2.0),
+                                                   ("seed_pf", 3, 2.0)])
+def test_demo_end_to_end(detector, seed, payload, tmp_path):
     from torquewatch.evaluate.demo import expected_outcome, run_demo
 
-    result = run_demo(detector=detector, seed=0, out=tmp_path)
+    result = run_demo(detector=detector, seed=seed, payload_kg=payload, out=tmp_path, render=False)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary == result.summary
-    assert set(summary) == {"detector", "seed", "runs"} and summary["detector"] == detector
+    assert set(summary) == {"detector", "seed", "payload_kg", "model_error", "runs"}
+    assert summary["detector"] == detector and summary["payload_kg"] == payload
     runs = {r["name"]: r for r in summary["runs"]}
     assert list(runs) == ["free", "hold_after_move_3"]
     assert all(set(r) == SUMMARY_KEYS for r in runs.values())
     free, hold = runs["free"], runs["hold_after_move_3"]
     assert free == {"name": "free", "moves_commanded": 10, "moves_completed": 10, "collision_detected": False,
-                    "detected_during_move": None, "halted": False, "contact_onset_t": None, "detection_t": None}
+                    "detected_during_move": None, "halted": False, "contact_onset_t": None, "detection_t": None,
+                    "true_force_n": None, "estimated_force_n": None, "true_link": None, "estimated_link": None}
     assert hold["collision_detected"] and hold["detected_during_move"] == 4 and hold["halted"]
     assert hold["moves_completed"] == 3 and hold["contact_onset_t"] < hold["detection_t"]
+    # the contact starts when the grip's force first exceeds 1 N, once move 4 pulls against it
+    assert 13.0 - 0.05 <= hold["contact_onset_t"] < 13.5
+    assert hold["true_force_n"] > 1.0 and hold["true_link"] == "left_upper_forearm"
+    assert hold["estimated_force_n"] > 0.0 and hold["estimated_link"] in tw.load_robot("baxter_left").link_names
     assert expected_outcome(summary) == []
     # halting means commanding the measured position: the command stops at the arm
     run = result.runs["hold_after_move_3"]

@@ -20,6 +20,10 @@ err_console = Console(stderr=True)
 out_console = Console()
 
 
+def _number(value: float | None, digits: int = 1) -> str:
+    return "—" if value is None else f"{value:.{digits}f}"
+
+
 def _print_json(payload: dict) -> None:
     sys.stdout.write(json.dumps(payload, indent=2) + "\n")
 
@@ -109,6 +113,8 @@ def demo(
     seed: int = typer.Option(0, help="Random seed (model error, moves, noise)."),
     out: Path = typer.Option(Path("demo-output"), help="Folder for summary.json, plots and logs."),
     no_calibrate: bool = typer.Option(False, "--no-calibrate", help="Skip the calibration run."),
+    payload: float = typer.Option(0.0, help="Payload at the hand (kg), unknown to the detector until calibrated."),
+    model_error: float = typer.Option(0.03, help="Relative error of the arm's link masses and centres of mass."),
     as_json: bool = typer.Option(False, "--json", help="Print summary.json on stdout."),
 ) -> None:
     """The seed's experiment in simulation: calibrate, 10 free moves, then a hand holds the arm after move 3."""
@@ -133,7 +139,8 @@ def demo(
         else:
             err_console.print(f"calibrating {detector} on a separate collision-free run of the simulated arm, "
                               "as you would on your own robot")
-        result = run_demo(detector=detector, seed=seed, calibrate=not no_calibrate, out=out, progress=report)
+        result = run_demo(detector=detector, seed=seed, calibrate=not no_calibrate, out=out, progress=report,
+                          payload_kg=payload, model_error=model_error)
         for task in tasks.values():
             progress.update(task, completed=1.0)
     if result.calibration is not None:
@@ -148,8 +155,9 @@ def demo(
     else:
         from rich import box
 
-        table = Table(title=f"torquewatch demo: {detector}, seed {seed}", box=box.SIMPLE_HEAD, pad_edge=False)
-        for column in ("run", "moves", "alarm", "halted", "onset s", "alarm s", "delay s"):
+        table = Table(title=f"torquewatch demo: {detector}, seed {seed} (times in s, forces in N)",
+                      box=box.SIMPLE_HEAD, pad_edge=False)
+        for column in ("run", "moves", "alarm", "halt", "onset", "alarm t", "delay", "F true", "F est"):
             table.add_column(column, justify="left" if column == "run" else "right", no_wrap=True,
                              min_width=len(column))
         for run in summary["runs"]:
@@ -157,9 +165,10 @@ def demo(
             delay = f"{found - onset:.2f}" if onset is not None and found is not None else "—"
             alarm = (f"move {run['detected_during_move']}" if run["detected_during_move"] else "yes") \
                 if run["collision_detected"] else "no"
-            table.add_row(run["name"], f"{run['moves_completed']}/{run['moves_commanded']}", alarm,
-                          "yes" if run["halted"] else "no", f"{onset:.2f}" if onset is not None else "—",
-                          f"{found:.2f}" if found is not None else "—", delay)
+            table.add_row(run["name"].replace("_after_move_", " after "),
+                          f"{run['moves_completed']}/{run['moves_commanded']}", alarm,
+                          "yes" if run["halted"] else "no", _number(onset, 2), _number(found, 2), delay,
+                          _number(run["true_force_n"]), _number(run["estimated_force_n"]))
         out_console.print(table)
         out_console.print(f"wrote {len(result.files)} files to {out}/ (summary.json, plots, logs, detector.json)")
     if problems:
@@ -395,7 +404,7 @@ def main() -> None:
     # and exit 2, Ctrl-C exits 1 with "Aborted!"; library errors come out here
     app.pretty_exceptions_enable = False
     try:
-        app(standalone_mode=True)
+        app(standalone_mode=True, prog_name="torquewatch")
     except InputError as err:
         err_console.print(f"[bold red]error:[/] {err}", highlight=False)
         sys.exit(1)

@@ -40,10 +40,23 @@ class DemoResult:
     files: list[Path]
 
 
-def _run_summary(name: str, run: MoveRun) -> dict:
+def _run_summary(name: str, run: MoveRun, robot) -> dict:
+    """One run's entry of summary.json; at the alarm, the true contact (link, |F| N) and the detector's estimate."""
+    true_force = true_link = estimated_force = estimated_link = None
+    decision = run.alarm_decision
+    if decision is not None:
+        index = int(np.searchsorted(run.log.t, decision.t))
+        if run.log.contact[index]:
+            true_force = float(np.linalg.norm(run.log.force[index]))
+            true_link = robot.link_names[int(run.log.link[index])]
+        if decision.force is not None:
+            estimated_force = float(np.linalg.norm(decision.force))
+        estimated_link = decision.link
     return {"name": name, "moves_commanded": run.moves_commanded, "moves_completed": run.moves_completed,
             "collision_detected": run.detection_t is not None, "detected_during_move": run.detected_during_move,
-            "halted": run.halted, "contact_onset_t": run.contact_onset_t, "detection_t": run.detection_t}
+            "halted": run.halted, "contact_onset_t": run.contact_onset_t, "detection_t": run.detection_t,
+            "true_force_n": true_force, "estimated_force_n": estimated_force, "true_link": true_link,
+            "estimated_link": estimated_link}
 
 
 def expected_outcome(summary: dict) -> list[str]:
@@ -66,10 +79,14 @@ def expected_outcome(summary: dict) -> list[str]:
 
 def run_demo(*, detector: str = DEFAULT_DETECTOR, seed: int = 0, calibrate: bool = True,
              robot: str = "baxter_left", out: Path | None = None, config: SimConfig | None = None,
+             payload_kg: float = 0.0, model_error: float = 0.03,
              progress: Callable[[str, float], None] | None = None, render: bool = True) -> DemoResult:
-    """Run the experiment; write ``summary.json``, plots, logs and the detector configuration to ``out``."""
+    """Run the experiment; write ``summary.json``, plots, logs and the detector configuration to ``out``.
+
+    The simulated arm (``seed``; or ``config``) carries ``payload_kg`` kg at the hand and ``model_error`` on its
+    link masses and centres of mass, both unknown to the detector until it is calibrated."""
     model = load_robot(robot)
-    config = config or SimConfig(seed=seed)
+    config = config or SimConfig(seed=seed, payload_kg=payload_kg, model_error=model_error)
     start = model.named_poses.get("neutral", model.named_poses["mid_range"])
     targets = random_targets(model, np.random.default_rng([seed, 10]), N_MOVES, start=start, amplitude=AMPLITUDE)
     det = make_detector(detector, model)
@@ -93,7 +110,8 @@ def run_demo(*, detector: str = DEFAULT_DETECTOR, seed: int = 0, calibrate: bool
         sim = ArmSimulator(model, config, start=start)
         runs[name] = run_moves(sim, targets, move_time=MOVE_TIME, detector=det, halt_on_alarm=True, hold=hold,
                                progress=stage(f"run {name}"))
-    summary = {"detector": detector, "seed": seed, "runs": [_run_summary(n, r) for n, r in runs.items()]}
+    summary = {"detector": detector, "seed": seed, "payload_kg": config.payload_kg, "model_error": config.model_error,
+               "runs": [_run_summary(n, r, model) for n, r in runs.items()]}
     files: list[Path] = []
     if out is not None:
         files = _write_outputs(Path(out), summary, runs, det, calibration, sim, model, render=render)

@@ -1,0 +1,242 @@
+"""Calibration and detection on data the detectors' own model did not generate: the MuJoCo arm (model error,
+payload, friction, s1 spring, sensor offsets and drift) and the real Baxter recordings in ../shared/real.
+
+Each test here is meant to fail on a specific mistake: τ_ext with the wrong sign, save/load dropping the
+calibration, thresholds off by 10×, the s1 spring left out of the identification.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import torquewatch as tw
+from torquewatch.evaluate.metrics import alarm_onsets, contact_intervals
+from torquewatch.model import random_surface_push
+from torquewatch.sim import ArmSimulator, PushSpec, SimConfig, run_moves, simulate_scenario
+
+DETECTORS = ["seed_pf", "residual", "momentum_observer"]
+ARM = dict(arm_seed=7, model_error=0.03, payload_kg=0.5)  # one simulated arm throughout
+# moves are commanded at 3, 10 and 17 s and settle within 3 s; pushes last 2.5 s at rest (a hand that presses and
+# holds: the servo's integral action takes ~1.5 s to bring the pushed arm still again, and seed_pf judges only a
+# still arm), 0.6 s in motion
+REST_PUSHES = (0.3, 6.8, 13.8, 20.5)
+MOTION_PUSHES = (3.2, 10.2, 17.2)
+REST_PUSH_S, MOTION_PUSH_S = 2.5, 0.6
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return tw.load_robot("baxter_left")
+
+
+@pytest.fixture(scope="module")
+def calibration_log(robot):
+    return simulate_scenario(robot, "free", duration=60.0, config=SimConfig(seed=1, **ARM)).log
+
+
+@pytest.fixture(scope="module")
+def calibrated(robot, calibration_log):
+    detectors = {}
+    for kind in DETECTORS:
+        detector = tw.make_detector(kind, robot)
+        detector.calibrate(calibration_log)
+        detectors[kind] = detector
+    return detectors
+
+
+@pytest.fixture(scope="module")
+def push_run(robot):
+    """Three moves with 25 N pushes on links 3–7, at rest and in motion; the same arm as the calibration."""
+    rng = np.random.default_rng(44)
+    start = robot.named_poses["neutral"]
+    targets = tw.model.random_targets(robot, rng, 3, start=start, amplitude=0.3)
+    pushes = []
+    for t in REST_PUSHES + MOTION_PUSHES:
+        link = int(rng.integers(2, robot.nq))
+        point, direction = random_surface_push(robot, link, rng, along=(0.2, 0.9))
+        pushes.append(PushSpec(link, point, 25.0 * direction, t, _push_duration(t), link_frame=True))
+    sim = ArmSimulator(robot, SimConfig(seed=2, **ARM), start=start)
+    return run_moves(sim, targets, move_time=7.0, rest_before=3.0, pushes=tuple(pushes), duration=24.0).log
+
+
+def _push_duration(t0):
+    return REST_PUSH_S if t0 in REST_PUSHES else MOTION_PUSH_S
+
+
+def _injected_external_torque(robot, log, i):
+    """J_cᵀ F at sample i from the simulator's ground truth (force and point, world frame)."""
+    link = robot.link_names[int(log.link[i])]
+    rotation, origin = robot.link_pose(log.q[i], link)
+    local = rotation.T @ (log.point[i] - origin)
+    return robot.point_jacobian(log.q[i], link, local).T @ log.force[i]
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_external_torque_is_the_injected_jacobian_transpose_force(robot, calibrated, push_run, kind):
+    """τ_ext = J_cᵀ F for a MuJoCo push (sign and size), late in each push, for every detector."""
+    detector = calibrated[kind]
+    decisions = detector.run(push_run)
+    starts = REST_PUSHES if kind == "seed_pf" else REST_PUSHES + MOTION_PUSHES
+    cosines, ratios = [], []
+    for t0 in starts:
+        late = t0 + (1.8 if kind == "seed_pf" else 0.3)  # seed_pf: once the pushed arm is still again
+        for i in np.flatnonzero((push_run.t > late) & (push_run.t < t0 + _push_duration(t0) - 0.02)):
+            d = decisions[i]
+            if not (d.evaluated and push_run.contact[i]):
+                continue
+            injected = _injected_external_torque(robot, push_run, i)
+            cosines.append(d.external_torque @ injected / (np.linalg.norm(d.external_torque) * np.linalg.norm(injected)))
+            ratios.append(np.linalg.norm(d.external_torque) / np.linalg.norm(injected))
+    assert len(cosines) >= 30
+    assert np.median(cosines) > 0.9
+    assert 0.7 < np.median(ratios) < 1.3
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_calibrated_detectors_find_mujoco_pushes_and_keep_quiet_without(robot, calibrated, push_run, kind):
+    """On the MuJoCo arm with model error, payload, spring, friction and offsets: a held-out collision-free
+    run raises no alarm, and the 25 N pushes are found within 0.2 s (seed_pf: those at rest, once the pushed
+    arm is still again)."""
+    detector = calibrated[kind]
+    free = simulate_scenario(robot, "free", duration=40.0, config=SimConfig(seed=3, **ARM)).log
+    assert not any(d.collision for d in detector.run(free))
+    decisions = detector.run(push_run)
+    alarms = np.array([d.collision for d in decisions])
+    starts = REST_PUSHES if kind == "seed_pf" else REST_PUSHES + MOTION_PUSHES
+    found = 0
+    for t0 in starts:
+        window = (push_run.t >= t0) & (push_run.t <= t0 + (2.4 if kind == "seed_pf" else 0.2))
+        found += bool(alarms[window].any())
+    assert found >= len(starts) - (1 if kind != "seed_pf" else 0)
+    # every alarm onset lies in a push (or within 0.3 s after it)
+    intervals = [(push_run.t[a], push_run.t[b - 1]) for a, b in contact_intervals(push_run.contact)]
+    for i in alarm_onsets(alarms):
+        assert any(a <= push_run.t[i] <= b + 0.3 for a, b in intervals), f"false alarm at {push_run.t[i]:.2f} s"
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_save_and_load_keep_every_decision(robot, calibrated, push_run, tmp_path, kind):
+    """A saved and reloaded detector decides exactly as the one saved, sample for sample (seed_pf at rest too)."""
+    detector = calibrated[kind]
+    detector.save(tmp_path / "detector.json")
+    loaded = tw.load_detector(tmp_path / "detector.json", robot)
+    original, reloaded = detector.run(push_run), loaded.run(push_run)
+    uncalibrated = tw.make_detector(kind, robot).run(push_run)
+
+    def trace(decisions):
+        return (np.array([d.collision for d in decisions]), np.array([d.score for d in decisions]),
+                np.array([np.nan * np.ones(robot.nq) if d.external_torque is None else d.external_torque
+                          for d in decisions]))
+
+    evaluated = np.array([d.evaluated for d in original])
+    assert evaluated.sum() > 300
+    for a, b in zip(trace(original), trace(reloaded)):
+        np.testing.assert_array_equal(a, b)
+    # and the calibration matters: without it the decisions differ
+    assert not np.allclose(trace(original)[1][evaluated], trace(uncalibrated)[1][evaluated], equal_nan=True)
+    assert loaded.calibration.as_dict() == detector.calibration.as_dict()
+
+
+def test_calibration_models_a_spring_loaded_payload_carrying_arm(robot):
+    """Out-of-sample model error within 30 % of the sensor noise on every joint (spring, friction, offsets,
+    1.5 kg payload, 3 % mass error), the noise estimated from the data, and the s1 spring recovered."""
+    config = dict(arm_seed=11, model_error=0.03, payload_kg=1.5)
+    trials = [simulate_scenario(robot, "free", duration=40.0, amplitude=0.6, config=SimConfig(seed=s, **config)).log
+              for s in (1, 2, 3)]
+    detector = tw.make_detector("momentum_observer", robot)
+    calibration = detector.calibrate(trials)
+    assert calibration.trials == 3 and calibration.folds == 3
+    np.testing.assert_allclose(calibration.noise_nm, 0.5, rtol=0.1)
+    assert np.all(calibration.rms_after_nm <= 1.3 * calibration.noise_nm), calibration.rms_after_nm
+    assert calibration.rms_before_nm[1] > 10.0  # the uncalibrated model misses the spring
+    assert calibration.spring_joints == ("left_s1",)
+    # the identified spring is the simulated one over the angles visited (not absorbed elsewhere)
+    sim = ArmSimulator(robot, SimConfig(seed=1, **config))
+    angles = np.linspace(min(t.q[:, 1].min() for t in trials), max(t.q[:, 1].max() for t in trials), 50)
+    q = np.tile(robot.named_poses["neutral"], (50, 1))
+    q[:, 1] = angles
+    true_spring = np.array([sim.true_spring.torque(a) for a in angles])
+    identified = detector.robot.spring_torque(q)[:, 1]
+    assert np.sqrt(np.mean((identified - true_spring) ** 2)) < 0.15 * np.abs(true_spring).mean()
+    # the constant sensor offsets are recovered too (to within the friction the arm holds at rest), except on
+    # s1, where the spring's constant part and the offset are one and the same to the data
+    others = [j for j in range(robot.nq) if j not in robot.spring_joints]
+    np.testing.assert_allclose(detector.robot.torque_offset[others], sim.torque_offset[others], atol=0.35)
+
+
+def test_calibration_takes_any_sampling_jitter_and_gaps(robot):
+    """Samples every 10–20 ms with gaps up to 110 ms (as on a real Baxter): calibrate works from the time
+    stamps, the detector reports no gap fault and no alarm on another such log."""
+    rng = np.random.default_rng(5)
+
+    def jittered(seed):
+        log = simulate_scenario(robot, "free", duration=40.0, config=SimConfig(seed=seed, **ARM)).log
+        keep = [0]
+        while True:
+            step = 11 if rng.random() < 0.01 else int(rng.integers(1, 3))
+            if keep[-1] + step >= len(log):
+                break
+            keep.append(keep[-1] + step)
+        return log.select(np.array(keep))
+
+    calibration_log, test_log = jittered(1), jittered(4)
+    gaps = np.diff(calibration_log.t)
+    assert gaps.min() < 0.0101 and gaps.max() > 0.105
+    for kind in ("residual", "momentum_observer"):
+        detector = tw.make_detector(kind, robot)
+        calibration = detector.calibrate(calibration_log)
+        assert np.all(calibration.rms_after_nm < 1.0)
+        decisions = detector.run(test_log)
+        assert not any(d.fault for d in decisions)
+        assert not any(d.collision for d in decisions)
+
+
+def test_calibration_rejects_what_it_cannot_use(robot):
+    log = simulate_scenario(robot, "free", duration=5.0, config=SimConfig(seed=1, **ARM)).log
+    detector = tw.make_detector("residual", robot)
+    with pytest.raises(tw.InputError, match="false_alarms_per_hour"):
+        detector.calibrate(log, false_alarms_per_hour=0.0)
+    with pytest.raises(tw.InputError, match="spring_joints: 'left_s9'"):
+        detector.calibrate(log, spring_joints=["left_s9"])
+    backwards = log.select(np.arange(len(log))[::-1])
+    with pytest.raises(tw.InputError, match="t: time does not increase in trial 1"):
+        detector.calibrate(backwards)
+    with pytest.raises(tw.InputError, match="trial 2 has 6 joints"):
+        detector.calibrate([log, tw.SampleLog(t=log.t, q=log.q[:, :6], tau=log.tau[:, :6])])
+
+
+# -- the real Baxter recordings (../shared/real, not in the repository) -------------------------------------
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real" / "baxter_pnp"
+real_data = pytest.mark.skipif(not REAL.is_dir(), reason=f"real Baxter recordings not found at {REAL}")
+
+
+@pytest.fixture(scope="module")
+def real_trials():
+    from torquewatch.io import load_samples
+
+    files = sorted(REAL.glob("*.bag"))
+    assert len(files) >= 10
+    return {side: [load_samples(f, tw.load_robot(f"baxter_{side}").joint_names) for f in files]
+            for side in ("left", "right")}
+
+
+@real_data
+@pytest.mark.parametrize("side", ["left", "right"])
+@pytest.mark.parametrize("kind", ["momentum_observer", "residual"])
+def test_real_trials_calibrate_on_some_and_replay_the_others_quietly(real_trials, side, kind):
+    """The real arm's torques are off the URDF by ~13 N·m on s1 (its spring): uncalibrated, every trial alarms
+    at once; calibrated on every other trial, the held-out trials raise no alarm and no fault."""
+    robot = tw.load_robot(f"baxter_{side}")
+    trials = real_trials[side]
+    uncalibrated = tw.make_detector(kind, robot)
+    first = next(d for d in uncalibrated.run(trials[0]) if d.collision)
+    assert first.t - trials[0].t[0] < 0.1
+    detector = tw.make_detector(kind, robot)
+    calibration = detector.calibrate(trials[0::2])
+    assert calibration.trials == len(trials[0::2]) and calibration.rms_before_nm[1] > 10.0
+    assert calibration.rms_after_nm[1] < 3.0
+    for log in trials[1::2]:
+        decisions = detector.run(log)
+        assert not any(d.fault for d in decisions)
+        assert not any(d.collision for d in decisions)
