@@ -312,12 +312,15 @@ def replay(
     model = load_robot(robot)
     log = _load_log(log_file, model)
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
-    from .evaluate.metrics import alarm_onsets
+    from .monitor import Monitor
 
-    decisions = det.run(log)
+    monitor = Monitor(det, halt=False)
     detections = []
-    for i in alarm_onsets(np.array([d.collision for d in decisions], dtype=bool)):
-        d = decisions[i]
+    for i, sample in enumerate(log.samples()):
+        step = monitor.step(sample)
+        if not step.onset:
+            continue
+        d = step.decision
         detections.append({"stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0]), "link": d.link,
                            "force": None if d.force is None else [float(v) for v in d.force],
                            "score": None if not np.isfinite(d.score) else float(d.score),

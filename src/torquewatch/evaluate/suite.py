@@ -90,6 +90,7 @@ def _calibrate_arm(robot_name: str, arm: Arm, detectors: tuple[str, ...]) -> dic
 
 def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[str, dict]) -> dict:
     from ..detect import Calibration, make_detector
+    from ..monitor import Monitor
     from ..model import load_robot
     from ..sim import SimConfig, simulate_scenario
     from .metrics import episodes, score_stream
@@ -106,7 +107,10 @@ def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[s
     for kind, saved in configs.items():
         detector = make_detector(kind, robot, **saved["params"])
         detector._apply_calibration(Calibration.from_dict(saved["calibration"]))
-        decisions = detector.run(log)
+        monitor = Monitor(detector, halt=False, keep_decisions=True)  # the scenario ran without halting
+        for sample in log.samples():
+            monitor.step(sample)
+        decisions = monitor.decisions
         metrics = score_stream(log, decisions, robot=robot)
         ratio = np.array([d.score / d.threshold if np.isfinite(d.score) else 0.0 for d in decisions])
         positives = [float(ratio[a:b].max()) for a, b in intervals]

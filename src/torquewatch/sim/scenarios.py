@@ -9,6 +9,7 @@ from typing import Callable
 import numpy as np
 
 from ..detect import Decision, Detector
+from ..monitor import Monitor
 from ..model import Robot, random_surface_push, random_targets
 from ..samples import InputError, SampleLog
 from .mjcf import Obstacle
@@ -79,8 +80,8 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
               pushes: tuple[PushSpec, ...] = (), after_halt: float = 1.0, arrival_tolerance: float = 0.02,
               duration: float | None = None, progress: Callable[[float, float], None] | None = None) -> MoveRun:
     """Command ``targets`` one every ``move_time`` s after ``rest_before`` s of rest, then rest one more
-    ``move_time``; run ``detector`` on every sample and, with ``halt_on_alarm``, halt the arm at its first
-    alarm (no further commands; the run ends ``after_halt`` s later)."""
+    ``move_time``; run ``detector`` on every sample (through a :class:`torquewatch.monitor.Monitor`) and, with
+    ``halt_on_alarm``, halt the arm at its first alarm (no further commands; the run ends ``after_halt`` s later)."""
     targets = np.atleast_2d(np.asarray(targets, dtype=float))
     n_moves = targets.shape[0]
     command_times = [rest_before + k * move_time for k in range(n_moves)]
@@ -95,9 +96,7 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
             hold_t = command_times[hold.after_move] - HOLD_LEAD_S
     pending_pushes = sorted(pushes, key=lambda p: p.t_start)
     rows = {name: [] for name in ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point", "move")}
-    decisions: list[Decision] | None = [] if detector is not None else None
-    if detector is not None:
-        detector.reset()
+    monitor = Monitor(detector, halt=halt_on_alarm, keep_decisions=True) if detector is not None else None
     next_move = 0
     completed = 0
     was_moving = False
@@ -139,14 +138,13 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
         rows["move"].append(next_move)
         if truth.contact and events["contact_onset_t"] is None:
             events["contact_onset_t"] = sample.t
-        if detector is not None:
-            decision = detector.update(sample)
-            decisions.append(decision)
-            if decision.collision and events["detection_t"] is None:
+        if monitor is not None:
+            step = monitor.step(sample)
+            if step.new_alarm:
                 events.update(detection_t=sample.t, detected_during_move=next_move if next_move > 0 else None,
-                              alarm_qpos=sim.data.qpos.copy(), alarm_decision=decision)
-                if halt_on_alarm:
-                    sim.halt()
+                              alarm_qpos=sim.data.qpos.copy(), alarm_decision=step.decision)
+                if step.halt_position is not None:
+                    sim.halt(step.halt_position)
                     events["halted"] = True
                     halt_t = sample.t
         if progress:
@@ -156,7 +154,7 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
                     link=np.array(rows["link"]), force=np.array(rows["force"]), point=np.array(rows["point"]),
                     joint_names=sim.robot.joint_names)
     return MoveRun(log=log, move_index=np.array(rows["move"]), moves_commanded=n_moves, moves_completed=completed,
-                   decisions=decisions, move_start_t=move_start_t, **events)
+                   decisions=None if monitor is None else monitor.decisions, move_start_t=move_start_t, **events)
 
 
 def _random_push(robot: Robot, rng: np.random.Generator, t_start: float, *, duration: float = 0.3,

@@ -283,9 +283,10 @@ class ArmSimulator:
         self.q_cmd = q_target.copy()
         return duration
 
-    def halt(self) -> None:
-        """Command the current measured position (Baxter SDK's stop): the arm stays where it is."""
-        q = self._last_sample.q if self._last_sample is not None else self.data.qpos.copy()
+    def halt(self, position: np.ndarray | None = None) -> None:
+        """Command ``position`` (rad, (nq,); default the last measured one: Baxter SDK's stop) and hold it."""
+        q = position if position is not None else (
+            self._last_sample.q if self._last_sample is not None else self.data.qpos.copy())
         self._setpoints = np.asarray(q, dtype=float)[None, :].copy()
         self._setpoint_index = 0
         self.q_cmd = self._setpoints[0].copy()
