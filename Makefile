@@ -5,12 +5,12 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.torquewatch-installed
 
-.PHONY: demo test test-slow bench clean
+.PHONY: demo test test-slow bench clean ros-path
 
 demo: $(STAMP)
 	$(BIN)/torquewatch demo --out demo-output
 
-test: $(STAMP)
+test: $(STAMP) ros-path
 	$(BIN)/python -m pytest
 
 test-slow: $(STAMP)
@@ -18,6 +18,11 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/torquewatch bench
+
+# Debian's ROS 1 Python packages (rospy, message classes), when installed (scripts/install-system-deps.sh
+# --ros), are made importable in the venv after its own packages
+ros-path: $(STAMP)
+	@$(BIN)/python scripts/ros-path.py
 
 $(STAMP): pyproject.toml CMakeLists.txt src/torquewatch/_kernels.cpp scripts/install-system-deps.sh
 	bash scripts/install-system-deps.sh $(PYTHON)

@@ -391,6 +391,71 @@ def evaluate(
     out_console.print(f"wrote metrics.json, report.md and plots to {out}/")
 
 
+@app.command("ros")
+def ros_node(
+    detector: Optional[str] = typer.Option(None, help="Detector with default parameters (default: momentum_observer)."),
+    config: Optional[Path] = typer.Option(None, help="Calibrated detector configuration (from `calibrate`)."),
+    arm: str = typer.Option("left", help="Baxter's arm: left or right (topics /robot/limb/<arm>/...)."),
+    robot: Optional[str] = typer.Option(None, help="Robot model (default: baxter_<arm>)."),
+    moves: int = typer.Option(0, help="Also drive the seed's experiment: N random moves ±0.3 rad around neutral."),
+    seed: int = typer.Option(0, help="Random seed of the driven moves (as `demo`)."),
+    no_halt: bool = typer.Option(False, "--no-halt", help="Only monitor: never command the arm."),
+    record: Optional[Path] = typer.Option(None, help="ROS 1 bag to write what the node receives and decides."),
+    duration: Optional[float] = typer.Option(None, help="Stop after this many seconds."),
+    wait: float = typer.Option(10.0, help="Seconds to wait for joint states carrying the arm's joints."),
+    as_json: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout when the node stops."),
+) -> None:
+    """The live ROS 1 monitor: detect on every joint state, publish the decision, halt Baxter on an alarm."""
+    from .detect import DEFAULT_DETECTOR, load_detector, make_detector
+    from .io.ros_live import run_monitor_node
+    from .model import load_robot
+
+    if arm not in ("left", "right"):
+        raise InputError(f"arm: expected left or right, got {arm!r}")
+    if detector is not None and config is not None:
+        raise InputError("detector, config: give one of them")
+    if record is not None and record.suffix != ".bag":
+        raise InputError(f"record: expected a .bag file, got {str(record)!r}")
+    model = load_robot(robot or f"baxter_{arm}")
+    det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
+    _log_to_stderr()
+    summary, node = run_monitor_node(model, det, arm=arm, halt=not no_halt, moves=moves, seed=seed, record=record,
+                                     duration=duration, wait_s=wait)
+    interrupted = node.stop_reason in ("SIGINT", "SIGTERM")
+    if as_json:
+        _print_json(summary)
+    else:
+        err_console.print(f"{summary['samples']} samples; collision: {summary['collision_detected']}; latency "
+                          f"median {_number(summary['latency_ms']['median'], 2)} ms, "
+                          f"p99 {_number(summary['latency_ms']['p99'], 2)} ms")
+    if record is not None:
+        err_console.print(f"recorded {record}")
+    if interrupted:
+        err_console.print(f"interrupted ({node.stop_reason})")
+        raise typer.Exit(130)
+
+
+@app.command("ros-sim")
+def ros_sim(
+    scenario: str = typer.Option("free", help="free, hold_after_move_3 or push."),
+    seed: int = typer.Option(0, help="Random seed (noise, pushes)."),
+    arm_seed: int = typer.Option(0, help="Random seed of the simulated arm itself (as `simulate`)."),
+    arm: str = typer.Option("left", help="Which of Baxter's arms to simulate."),
+    summary: Optional[Path] = typer.Option(None, help="JSON summary written on exit (SIGINT/SIGTERM)."),
+) -> None:
+    """The simulated Baxter behind its ROS topics, in real time, until SIGINT/SIGTERM."""
+    from .io.ros_live import run_sim_node
+    from .model import load_robot
+
+    if arm not in ("left", "right"):
+        raise InputError(f"arm: expected left or right, got {arm!r}")
+    _log_to_stderr()
+    result = run_sim_node(load_robot(f"baxter_{arm}"), summary_path=summary, scenario=scenario, seed=seed,
+                          arm_seed=arm_seed)
+    err_console.print(f"ros-sim {scenario}: {result['targets_reached']} targets reached"
+                      + (f"; wrote {summary}" if summary else ""))
+
+
 def _log_to_stderr() -> None:
     import logging
 
@@ -398,6 +463,8 @@ def _log_to_stderr() -> None:
 
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(console=err_console,
                                                                                         show_path=False)])
+    for noisy in ("rospy", "rosout", "rosgraph"):  # rospy's own start-up chatter
+        logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
 def main() -> None:

@@ -19,9 +19,8 @@ __all__ = ["MoveRun", "HoldSpec", "PushSpec", "random_targets", "run_moves", "si
            "default_hold"]
 
 SCENARIOS = ("free", "hold", "push", "obstacle")
-#: A hold "after move k" grips this long (s) before move k + 1 is commanded: the arm has settled (the servo's
-#: integral action may still creep by a fraction of a millimetre, which a stiff grip would already feel).
-HOLD_LEAD_S = 0.05
+#: A hold "after move k" grips this long (s) before move k + 1 is commanded.
+HOLD_LEAD_S = 0.5
 
 
 @dataclass(frozen=True)

@@ -156,6 +156,7 @@ class _PointForce:
     stiffness: float = 0.0
     damping: float = 0.0
     max_force: float = math.inf
+    slack: float = 0.0
     last_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
     last_point: np.ndarray = field(default_factory=lambda: np.zeros(3))
     touching: bool = False  # its force has exceeded CONTACT_ON_N
@@ -302,13 +303,15 @@ class ArmSimulator:
         return self.data.xpos[body] + self.data.xmat[body].reshape(3, 3) @ point_local
 
     def start_hold(self, link: int, point_local: np.ndarray, *, stiffness: float = 6000.0, damping: float = 80.0,
-                   max_force: float = 400.0) -> None:
+                   max_force: float = 400.0, slack: float = 0.004) -> None:
         """A hand grips ``point_local`` (link frame, m) of link ``link`` and holds it where it is now: a
-        spring-damper (N/m, N·s/m) to that world point, saturating at ``max_force`` N."""
+        spring-damper (N/m, N·s/m) to that world point, saturating at ``max_force`` N, that gives ``slack`` m
+        before it pulls (fingers and skin: the servo's integral action still creeps the settled arm by a few
+        millimetres, which a hand does not resist)."""
         body = self._bodies[link]
         anchor = self._point_world(body, np.asarray(point_local, dtype=float))
         self._forces.append(_PointForce(body, link, np.asarray(point_local, dtype=float), anchor=anchor,
-                                        stiffness=stiffness, damping=damping, max_force=max_force))
+                                        stiffness=stiffness, damping=damping, max_force=max_force, slack=slack))
 
     def release(self) -> None:
         """End every hold and push."""
@@ -332,7 +335,13 @@ class ArmSimulator:
             if source.anchor is not None:
                 mujoco.mj_jac(self.model, self.data, self._jacp, None, point, source.body)
                 velocity = self._jacp @ self.data.qvel
-                force = -source.stiffness * (point - source.anchor) - source.damping * velocity
+                offset = point - source.anchor
+                distance = float(np.linalg.norm(offset))
+                if distance <= source.slack:
+                    force = np.zeros(3)
+                else:
+                    force = -source.stiffness * (distance - source.slack) * offset / distance \
+                        - source.damping * velocity
                 magnitude = np.linalg.norm(force)
                 if magnitude > source.max_force:
                     force *= source.max_force / magnitude

@@ -1,0 +1,151 @@
+"""Live ROS 1, end to end against a real ROS master: roscore on a free loopback port, the simulated Baxter
+behind its topics (`torquewatch ros-sim`), and the monitor node (`torquewatch ros`).
+
+Needs Debian's ROS 1 packages (`bash scripts/install-system-deps.sh --ros`, then `make ros-path`); elsewhere
+these tests skip naming what is missing. In CI (CI=true), where `.ci/run` installs them, a missing package
+fails instead of skipping.
+"""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from torquewatch.io.ros_live import ros_available
+
+PROBLEM = ros_available() or (None if shutil.which("roscore") else "ros: roscore not found (install ros-core)")
+if PROBLEM and os.environ.get("CI", "").lower() == "true":
+    raise RuntimeError(f"CI must run the live-ROS tests: {PROBLEM}")
+pytestmark = pytest.mark.skipif(PROBLEM is not None, reason=PROBLEM or "")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ros_env(tmp_path_factory):
+    home = tmp_path_factory.mktemp("ros_home")
+    port = _free_port()
+    env = {**os.environ, "ROS_MASTER_URI": f"http://127.0.0.1:{port}", "ROS_HOME": str(home),
+           "ROS_IP": "127.0.0.1", "COLUMNS": "120"}
+    core = subprocess.Popen(["roscore", "-p", str(port)], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 30
+    while True:
+        probe = subprocess.run([sys.executable, "-c", "import rosgraph, sys; sys.exit(not rosgraph.is_master_online())"],
+                               env=env, capture_output=True)
+        if probe.returncode == 0:
+            break
+        if time.monotonic() > deadline:
+            os.killpg(core.pid, signal.SIGTERM)
+            pytest.fail("roscore did not come up within 30 s")
+        time.sleep(0.5)
+    yield env
+    os.killpg(core.pid, signal.SIGINT)
+    try:
+        core.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        os.killpg(core.pid, signal.SIGKILL)
+
+
+def _torquewatch(*args):
+    return [sys.executable, "-m", "torquewatch", *args]
+
+
+class _Sim:
+    def __init__(self, env, scenario, summary: Path):
+        self.summary = summary
+        self.process = subprocess.Popen(_torquewatch("ros-sim", "--scenario", scenario, "--summary", str(summary)),
+                                        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        time.sleep(2.0)  # registered with the master and publishing
+
+    def stop(self) -> dict:
+        self.process.send_signal(signal.SIGINT)
+        _, err = self.process.communicate(timeout=30)
+        assert self.process.returncode == 0, err
+        return json.loads(self.summary.read_text())
+
+
+def _monitor(env, *args, timeout=180):
+    result = subprocess.run(_torquewatch("ros", *args, "--json"), env=env, capture_output=True, text=True,
+                            timeout=timeout)
+    return result
+
+
+def test_free_run_calibrate_then_the_hold_is_caught_and_the_arm_halted(ros_env, tmp_path):
+    """The seed's experiment live: record a free run (--no-halt), calibrate on the bag, then the hand holds the
+    arm after its third target: the alarm comes during move 4, the arm is still within 0.5 s, target 4 is
+    never reached, and the node's receive → publish latency stays under 5 ms (p99)."""
+    sim = _Sim(ros_env, "free", tmp_path / "sim_free.json")
+    free = _monitor(ros_env, "--moves", "8", "--seed", "1", "--no-halt", "--record", str(tmp_path / "free.bag"))
+    sim_free = sim.stop()
+    assert free.returncode == 0, free.stderr
+    free_summary = json.loads(free.stdout)
+    assert free_summary["moves_commanded"] == 8 and free_summary["moves_completed"] == 8
+    assert free_summary["halted"] is False
+    assert sim_free["targets_reached"] == 8 and sim_free["contact_onset_stamp"] is None
+    # the recording is a readable bag with Baxter's topics and the node's decisions
+    from rosbags.rosbag1 import Reader
+
+    with Reader(tmp_path / "free.bag") as reader:
+        topics = {c.topic for c in reader.connections}
+        assert {"/robot/joint_states", "/torquewatch/collision", "/torquewatch/external_torque"} <= topics
+        assert reader.message_count > 3 * 2500
+    calibrate = subprocess.run(_torquewatch("calibrate", str(tmp_path / "free.bag"), "--out",
+                                            str(tmp_path / "live.json")), env=ros_env, capture_output=True,
+                               text=True, timeout=300)
+    assert calibrate.returncode == 0, calibrate.stderr
+
+    sim = _Sim(ros_env, "hold_after_move_3", tmp_path / "sim_hold.json")
+    hold = _monitor(ros_env, "--moves", "10", "--seed", "1", "--config", str(tmp_path / "live.json"))
+    sim_hold = sim.stop()
+    assert hold.returncode == 0, hold.stderr
+    summary = json.loads(hold.stdout)
+    assert set(summary) >= {"detector", "moves_commanded", "moves_completed", "collision_detected",
+                            "detected_during_move", "halted", "detection_stamp", "latency_ms"}
+    assert summary["collision_detected"] and summary["detected_during_move"] == 4 and summary["halted"]
+    assert summary["moves_completed"] == 3
+    assert sim_hold["targets_reached"] == 3  # target 4 never reached
+    assert sim_hold["contact_onset_stamp"] is not None
+    assert sim_hold["contact_onset_stamp"] <= summary["detection_stamp"] + 0.02
+    assert sim_hold["still_from_stamp"] is not None
+    assert sim_hold["still_from_stamp"] - summary["detection_stamp"] <= 0.5
+    assert summary["latency_ms"]["p99"] <= 5.0
+
+
+def test_a_stall_is_reported_and_fails_safe(ros_env, tmp_path):
+    """Joint states stop for longer than max_gap: the watchdog reports the stall as a collision (fail-safe)."""
+    sim = _Sim(ros_env, "free", tmp_path / "sim.json")
+    node = subprocess.Popen(_torquewatch("ros", "--duration", "6", "--json"), env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    sim.process.send_signal(signal.SIGSTOP)
+    time.sleep(1.0)
+    sim.process.send_signal(signal.SIGCONT)
+    out, err = node.communicate(timeout=60)
+    sim.stop()
+    assert node.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["collision_detected"] and summary["stalls"] == 1
+    assert "stall: no joint state" in err
+
+
+def test_no_master_or_no_arm_is_one_line_and_non_zero(ros_env, tmp_path):
+    env = {**ros_env, "ROS_MASTER_URI": f"http://127.0.0.1:{_free_port()}"}
+    result = subprocess.run(_torquewatch("ros"), env=env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1 and "cannot reach the ROS master" in result.stderr
+    assert "Traceback" not in result.stderr
+    result = subprocess.run(_torquewatch("ros", "--wait", "2"), env=ros_env, capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 1 and "no message on /robot/joint_states carried the arm's joints" in result.stderr
+    assert "Traceback" not in result.stderr
