@@ -6,6 +6,7 @@ import pytest
 import torquewatch as tw
 from torquewatch.io import load_samples, read_bag, write_bag
 from torquewatch.io.bags import BAXTER_JOINT_ORDER, JOINT_STATES, typestore
+from torquewatch.samples import UnreadableFileError
 from torquewatch.sim import ArmSimulator, PushSpec, SimConfig, random_targets, run_moves
 
 
@@ -55,13 +56,17 @@ def test_bag_errors(robot, pushed, tmp_path):
     with pytest.raises(tw.InputError, match="bag: no such file"):
         read_bag(tmp_path / "missing.bag", robot.joint_names)
     (tmp_path / "junk.bag").write_bytes(b"#ROSBAG V2.0\nnot really")
-    with pytest.raises(tw.InputError, match="not a readable ROS 1 bag"):
+    with pytest.raises(UnreadableFileError, match="not a readable bag"):
         read_bag(tmp_path / "junk.bag", robot.joint_names)
+    (tmp_path / "noise.bag").write_bytes(np.random.default_rng(0).bytes(5000))
+    with pytest.raises(UnreadableFileError, match="not a ROS 1 bag"):
+        read_bag(tmp_path / "noise.bag", robot.joint_names)
     path = write_bag(tmp_path / "run.bag", pushed, joint_names=robot.joint_names)
     with pytest.raises(tw.InputError, match="has no topic /robot/joint_states_left"):
         read_bag(path, robot.joint_names, states_topic="/robot/joint_states_left")
     ur5 = tw.load_robot("ur5")
-    with pytest.raises(tw.InputError, match="joint_names: /robot/joint_states lacks shoulder_pan_joint"):
+    with pytest.raises(tw.InputError, match="no message on /robot/joint_states .* carries all of the robot's joints "
+                                            r"\(missing elbow_joint, .*shoulder_pan_joint"):
         read_bag(path, ur5.joint_names)
 
 
@@ -91,3 +96,173 @@ def test_cli_simulate_bag_and_replay(tmp_path):
     assert replay["first_detection_stamp"] > 1.6e9  # the messages' header time
     both = cli("simulate", "--out", str(tmp_path / "a.npz"), "--bag", str(tmp_path / "a.bag"))
     assert both.returncode == 1 and "give one of --out FILE.npz or --bag FILE.bag" in both.stderr
+
+
+def _write_states(path, store, topic, rows, *, ros2=False, storage=None):
+    """A bag with ``rows`` of (stamp s, names, position, velocity, effort) on ``topic``."""
+    if ros2:
+        from rosbags.rosbag2 import Writer
+
+        writer = Writer(path, version=9, storage_plugin=storage)
+    else:
+        from rosbags.rosbag1 import Writer
+
+        writer = Writer(path)
+    JointState = store.types["sensor_msgs/msg/JointState"]
+    Header = store.types["std_msgs/msg/Header"]
+    Time = store.types["builtin_interfaces/msg/Time"]
+    with writer:
+        connection = writer.add_connection(topic, JointState.__msgtype__, typestore=store)
+        for i, (stamp, names, position, velocity, effort) in enumerate(rows):
+            sec = int(stamp)
+            message = JointState(header=Header(stamp=Time(sec=sec, nanosec=int(round((stamp - sec) * 1e9))),
+                                               frame_id="") if ros2 else
+                                 Header(seq=i, stamp=Time(sec=sec, nanosec=int(round((stamp - sec) * 1e9))),
+                                        frame_id=""),
+                                 name=list(names), position=np.asarray(position, float),
+                                 velocity=np.asarray(velocity, float), effort=np.asarray(effort, float))
+            raw = store.serialize_cdr(message, JointState.__msgtype__) if ros2 else \
+                store.serialize_ros1(message, JointState.__msgtype__)
+            writer.write(connection, int(round(stamp * 1e9)), raw)
+    return path
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_ros2_bags_replay_and_calibrate_any_robot(tmp_path, storage):
+    """A Panda's ROS 2 bag (/joint_states, names in another order): replay and calibrate like a ROS 1 bag."""
+    import json
+    import subprocess
+    import sys
+
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.typesys import Stores, get_typestore
+    from torquewatch.sim import simulate_scenario
+
+    panda = tw.load_robot("panda")
+    log = simulate_scenario(panda, "free", duration=30.0, config=SimConfig(seed=1, arm_seed=0)).log
+    names = tuple(reversed(panda.joint_names)) + ("panda_finger_joint1",)
+    order = [panda.joint_names.index(n) for n in names[:-1]]
+    rows = [(1.7e9 + log.t[i], names, [*log.q[i, order], 0.04], [*log.qd[i, order], 0.0], [*log.tau[i, order], 0.0])
+            for i in range(len(log))]
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    plugin = StoragePlugin.SQLITE3 if storage == "sqlite3" else StoragePlugin.MCAP
+    # a first JointState topic that lacks the arm's joints: the one that carries them all is chosen
+    bag = tmp_path / f"panda_{storage}"
+    from rosbags.rosbag2 import Writer
+
+    JointState = store.types["sensor_msgs/msg/JointState"]
+    Header = store.types["std_msgs/msg/Header"]
+    Time = store.types["builtin_interfaces/msg/Time"]
+    with Writer(bag, version=9, storage_plugin=plugin) as writer:
+        gripper = writer.add_connection("/gripper/joint_states", JointState.__msgtype__, typestore=store)
+        states = writer.add_connection("/joint_states", JointState.__msgtype__, typestore=store)
+        for stamp, n, p, v, e in rows:
+            sec = int(stamp)
+            header = Header(stamp=Time(sec=sec, nanosec=int(round((stamp - sec) * 1e9))), frame_id="")
+            writer.write(gripper, int(stamp * 1e9), store.serialize_cdr(JointState(
+                header=header, name=["panda_finger_joint1"], position=np.array([0.04]), velocity=np.zeros(1),
+                effort=np.zeros(1)), JointState.__msgtype__))
+            writer.write(states, int(stamp * 1e9), store.serialize_cdr(JointState(
+                header=header, name=list(n), position=np.asarray(p), velocity=np.asarray(v), effort=np.asarray(e)),
+                JointState.__msgtype__))
+    read = load_samples(bag, panda.joint_names)
+    assert len(read) == len(log) and read.q_cmd is None
+    np.testing.assert_allclose(read.q, log.q)
+    np.testing.assert_allclose(read.tau, log.tau)
+    np.testing.assert_allclose(read.t - read.t[0], log.t - log.t[0], atol=1e-6)
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "torquewatch", *args], capture_output=True, text=True,
+                              timeout=600)
+
+    calibrated = cli("calibrate", str(bag), "--robot", "panda", "--out", str(tmp_path / "panda.json"))
+    assert calibrated.returncode == 0, calibrated.stderr
+    replay = cli("replay", str(bag), "--robot", "panda", "--config", str(tmp_path / "panda.json"), "--json")
+    assert replay.returncode == 0, replay.stderr
+    assert json.loads(replay.stdout)["samples"] == len(log)
+    wrong = cli("replay", str(bag), "--robot", "panda", "--topic", "/gripper/joint_states")
+    assert wrong.returncode == 1 and "missing panda_joint1" in wrong.stderr
+
+
+def test_truncated_ros1_bag_replays_its_intact_chunks(robot, pushed, tmp_path):
+    import subprocess
+    import sys
+
+    path = write_bag(tmp_path / "run.bag", pushed, joint_names=robot.joint_names)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[:int(0.6 * len(data))])  # the index (at the end) and the last chunks are gone
+    log = read_bag(cut, robot.joint_names)
+    assert 0.3 * len(pushed) < len(log) < 0.65 * len(pushed)
+    np.testing.assert_array_equal(log.q, pushed.q[:len(log)])
+    np.testing.assert_array_equal(log.q_cmd, pushed.q_cmd[:len(log)])
+    result = subprocess.run([sys.executable, "-m", "torquewatch", "replay", str(cut), "--json"], capture_output=True,
+                            text=True, timeout=600, env={**__import__("os").environ, "COLUMNS": "200"})
+    assert result.returncode == 0, result.stderr
+    assert "is truncated" in result.stderr and "intact chunk" in result.stderr
+    garbage = tmp_path / "garbage.bag"
+    garbage.write_bytes(b"\x00\x01garbage" * 100)
+    result = subprocess.run([sys.executable, "-m", "torquewatch", "replay", str(garbage)], capture_output=True,
+                            text=True, timeout=600)
+    assert result.returncode == 2 and "not a ROS 1 bag" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_messages_without_the_arm_are_skipped_velocities_estimated_commands_unknown(robot, tmp_path, caplog):
+    """Some messages lack the arm's joints (skipped, counted), some lack velocities (estimated for those samples
+    only), and no command is known before the first one (NaN in the log, None in the samples)."""
+    store = typestore()
+    names = BAXTER_JOINT_ORDER
+    index = [names.index(n) for n in robot.joint_names]
+    rows = []
+    for k in range(300):
+        t = 100.0 + 0.01 * k
+        position = np.zeros(len(names))
+        position[index] = robot.named_poses["neutral"] + 0.1 * np.sin(t)
+        velocity = np.zeros(len(names))
+        velocity[index] = 0.1 * np.cos(t)
+        effort = np.ones(len(names))
+        if k % 10 == 5:  # the head only
+            rows.append((t, ("head_pan",), [0.0], [0.0], [0.0]))
+            continue
+        rows.append((t, names, position, velocity if k % 7 else [], effort))
+    path = _write_states(tmp_path / "mixed.bag", store, JOINT_STATES, rows)
+    import logging
+
+    with caplog.at_level(logging.WARNING):
+        log = read_bag(path, robot.joint_names)
+    assert len(log) == 270
+    assert "skipped 30 message(s)" in caplog.text
+    truth = 0.1 * np.cos(log.t)
+    np.testing.assert_allclose(log.qd, np.tile(truth[:, None], robot.nq), atol=2e-3)
+    assert log.q_cmd is None
+    head_only = _write_states(tmp_path / "head.bag", store, JOINT_STATES, [r for r in rows if len(r[1]) == 1])
+    with pytest.raises(tw.InputError, match="missing left_e0, left_e1"):
+        read_bag(head_only, robot.joint_names)
+
+
+def test_unknown_command_before_the_first_one(robot, pushed, tmp_path):
+    from rosbags.rosbag1 import Writer
+
+    path = write_bag(tmp_path / "run.bag", pushed, joint_names=robot.joint_names)
+    log = read_bag(path, robot.joint_names)
+    # drop the first 50 commands: those samples have no command yet
+    store = typestore()
+    trimmed = tmp_path / "late.bag"
+    from rosbags.rosbag1 import Reader
+
+    with Reader(path) as reader, Writer(trimmed) as writer:
+        connections = {c.topic: writer.add_connection(c.topic, c.msgtype, typestore=store) for c in reader.connections}
+        seen = 0
+        for connection, timestamp, raw in reader.messages():
+            if connection.topic != JOINT_STATES:
+                seen += 1
+                if seen <= 50:
+                    continue
+            writer.write(connections[connection.topic], timestamp, raw)
+    late = read_bag(trimmed, robot.joint_names)
+    assert np.isnan(late.q_cmd[:50]).all() and not np.isnan(late.q_cmd[50:]).any()
+    assert late.sample(10).q_cmd is None and late.sample(60).q_cmd is not None
+    np.testing.assert_array_equal(late.q_cmd[50:], log.q_cmd[50:])
+    # seed_pf with the seed's commanded prior does not judge a sample whose command is unknown
+    decisions = tw.make_detector("seed_pf", robot, prior="commanded").run(late)
+    assert not any(d.evaluated for d in decisions[:50]) and not any(d.fault for d in decisions)

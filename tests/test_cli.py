@@ -63,3 +63,62 @@ def test_missing_file_is_one_line_and_exit_1(tmp_path):
     assert result.returncode == 1 and "bag: no such file" in result.stderr and "Traceback" not in result.stderr
     result = run("calibrate", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "x.json"))
     assert result.returncode == 1 and "log: no such file" in result.stderr and "Traceback" not in result.stderr
+
+
+def _interrupt_after(args, seconds, sig, *, after_line=None):
+    """Run the CLI, send ``sig`` ``seconds`` after it started (or after it printed ``after_line`` on stderr)."""
+    import os
+    import signal
+    import threading
+    import time
+
+    process = subprocess.Popen([sys.executable, "-m", "torquewatch", *args], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, env={**os.environ, "COLUMNS": "200"},
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    lines = []
+    seen = threading.Event()
+
+    def read():
+        for line in process.stderr:
+            lines.append(line)
+            if after_line and after_line in line:
+                seen.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    if after_line:
+        assert seen.wait(timeout=300), "".join(lines)
+    time.sleep(seconds)
+    process.send_signal(getattr(signal, sig))
+    out = process.stdout.read()
+    process.wait(timeout=120)
+    reader.join(timeout=10)
+    return process.returncode, out, "".join(lines)
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_an_interrupted_simulation_keeps_its_samples(tmp_path, sig):
+    from torquewatch.io import read_bag, read_log
+
+    import torquewatch as tw
+
+    code, _, err = _interrupt_after(["simulate", "--duration", "600", "--out", str(tmp_path / "run.npz")], 8.0, sig)
+    assert code == 130 and "interrupted at t =" in err and "Traceback" not in err
+    log, meta = read_log(tmp_path / "run.npz")
+    assert 10.0 < log.duration < 600.0 and meta["scenario"] == "free"
+    code, _, err = _interrupt_after(["simulate", "--duration", "600", "--bag", str(tmp_path / "run.bag")], 8.0, sig)
+    assert code == 130 and "interrupted" in err
+    bag = read_bag(tmp_path / "run.bag", tw.load_robot("baxter_left").joint_names)
+    assert bag.duration > 10.0
+
+
+def test_an_interrupted_evaluation_keeps_the_finished_scenarios(tmp_path):
+    import json
+
+    # the quick suite with one detector: calibration, then twelve scenarios of 1–3 s each
+    code, _, err = _interrupt_after(["evaluate", "--suite", "quick", "--out", str(tmp_path / "ev"), "--jobs", "1",
+                                     "--detector", "residual"], 4.0, "SIGINT", after_line="running 12 scenarios")
+    assert code == 130 and "interrupted" in err and "Traceback" not in err, err
+    metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert metrics["interrupted"] and 0 < metrics["scenarios"] < metrics["scenarios_planned"]
+    assert "Interrupted" in (tmp_path / "ev" / "report.md").read_text()

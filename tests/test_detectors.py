@@ -163,10 +163,17 @@ def test_seed_pf_commanded_prior_waits_for_the_move(robot):
     assert any(d.collision for d in late)
 
 
-def test_seed_pf_needs_q_cmd_with_commanded_prior(robot):
-    detector = tw.make_detector("seed_pf", robot, prior="commanded")
-    with pytest.raises(tw.InputError, match="q_cmd: required"):
-        detector.update(tw.Sample(t=0.0, q=np.zeros(7), tau=np.zeros(7)))
+def test_seed_pf_does_not_judge_without_a_command_with_commanded_prior(robot):
+    """prior='commanded' without a known command (e.g. before the first one in a bag): not evaluated, no alarm;
+    once commanded (and settled) it judges again."""
+    detector = tw.make_detector("seed_pf", robot, prior="commanded", settle_time=0.0, command_settle_time=0.0)
+    q = robot.named_poses["neutral"]
+    tau = robot.gravity(q)
+    for k in range(5):
+        d = detector.update(tw.Sample(t=0.01 * k, q=q, qd=np.zeros(7), tau=tau))
+        assert not d.evaluated and not d.collision and d.fault is None
+    d = [detector.update(tw.Sample(t=0.1 + 0.01 * k, q=q, qd=np.zeros(7), tau=tau, q_cmd=q)) for k in range(5)][-1]
+    assert d.evaluated and not d.collision
 
 
 def test_residual_works_without_measured_velocity(robot):

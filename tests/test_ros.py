@@ -149,3 +149,19 @@ def test_no_master_or_no_arm_is_one_line_and_non_zero(ros_env, tmp_path):
                             timeout=60)
     assert result.returncode == 1 and "no message on /robot/joint_states carried the arm's joints" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_an_interrupted_recording_is_a_readable_bag(ros_env, tmp_path):
+    from torquewatch.io import load_samples
+    from torquewatch.model import load_robot
+
+    sim = _Sim(ros_env, "free", tmp_path / "sim.json")
+    node = subprocess.Popen(_torquewatch("ros", "--no-halt", "--record", str(tmp_path / "cut.bag")), env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    node.send_signal(signal.SIGINT)
+    _, err = node.communicate(timeout=60)
+    sim.stop()
+    assert node.returncode == 130 and "interrupted (SIGINT)" in err, err
+    log = load_samples(tmp_path / "cut.bag", load_robot("baxter_left").joint_names)
+    assert log.duration > 1.0

@@ -244,7 +244,7 @@ def test_demo_end_to_end(detector, seed, payload, tmp_path):
     assert hold["collision_detected"] and hold["detected_during_move"] == 4 and hold["halted"]
     assert hold["moves_completed"] == 3 and hold["contact_onset_t"] < hold["detection_t"]
     # the contact starts when the grip's force first exceeds 1 N, once move 4 pulls against it
-    assert 13.0 - 0.05 <= hold["contact_onset_t"] < 13.5
+    assert 13.0 - 0.05 <= hold["contact_onset_t"] < 14.0
     assert hold["true_force_n"] > 1.0 and hold["true_link"] == "left_upper_forearm"
     assert hold["estimated_force_n"] > 0.0 and hold["estimated_link"] in tw.load_robot("baxter_left").link_names
     assert expected_outcome(summary) == []

@@ -20,6 +20,27 @@ err_console = Console(stderr=True)
 out_console = Console()
 
 
+class _TerminateAsInterrupt:
+    """While active, SIGINT and SIGTERM raise KeyboardInterrupt, so long runs end the same way for both (SIGINT
+    explicitly: a process started in the background by a shell inherits it ignored)."""
+
+    def __enter__(self):
+        import signal
+
+        def handler(signum, frame):
+            raise KeyboardInterrupt
+
+        self._previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        return False
+
+
 def _number(value: float | None, digits: int = 1) -> str:
     return "—" if value is None else f"{value:.{digits}f}"
 
@@ -212,9 +233,9 @@ def simulate(
     model = load_robot(robot)
     config = SimConfig(rate_hz=rate, torque_noise=noise, model_error=model_error, payload_kg=payload, seed=seed,
                        arm_seed=arm_seed)
-    with Progress(console=err_console, transient=True) as progress:
+    with Progress(console=err_console, transient=True) as progress, _TerminateAsInterrupt():
         task = progress.add_task(f"simulating {scenario}", total=1.0)
-        run = simulate_scenario(model, scenario, duration=duration, config=config,
+        run = simulate_scenario(model, scenario, duration=duration, config=config, keep_on_interrupt=True,
                                 progress=lambda t, end: progress.update(task, completed=t / end))
     meta = {"robot": model.name, "scenario": scenario, "seed": seed, "arm_seed": arm_seed, "rate_hz": rate,
             "torque_noise": noise,
@@ -225,24 +246,28 @@ def simulate(
         write_bag(bag, run.log, joint_names=model.joint_names)
     target = out if out is not None else bag
     summary = {**meta, "file": str(target), "samples": len(run.log), "duration_s": run.log.duration,
-               "contact_samples": int(run.log.contact.sum()), "contact_onset_t": run.contact_onset_t}
+               "contact_samples": int(run.log.contact.sum()), "contact_onset_t": run.contact_onset_t,
+               "interrupted": run.interrupted}
     if as_json:
         _print_json(summary)
     else:
         err_console.print(f"wrote {len(run.log)} samples ({run.log.duration:.1f} s, {summary['contact_samples']} "
                           f"with contact) to {target}")
+    if run.interrupted:
+        err_console.print(f"interrupted at t = {run.log.duration:.2f} s: {target} holds the samples so far")
+        raise typer.Exit(130)
 
 
-def _load_log(path: Path, model):
+def _load_log(path: Path, model, topic: str | None = None):
     from .io import load_samples
 
-    return load_samples(path, model.joint_names)
+    return load_samples(path, model.joint_names, topic=topic)
 
 
 @app.command()
 def calibrate(
-    log_files: list[Path] = typer.Argument(..., help="Collision-free logs (.npz or ROS 1 .bag) of the robot in use: "
-                                           "one or several trials (filters restart at each)."),
+    log_files: list[Path] = typer.Argument(..., help="Collision-free logs (.npz, ROS 1 .bag or ROS 2 bag folder) of "
+                                           "the robot in use: one or several trials (filters restart at each)."),
     out: Path = typer.Option(..., help="Detector configuration to write (.json)."),
     detector: str = typer.Option("momentum_observer", help="Detector: seed_pf, residual or momentum_observer."),
     false_alarms_per_hour: float = typer.Option(0.1, help="Target false-alarm rate (1/h)."),
@@ -251,6 +276,8 @@ def calibrate(
     spring_joint: Optional[list[str]] = typer.Option(None, help="A joint with a parallel spring (repeatable; "
                                                      "default: the robot's, Baxter's s1; 'none' for none)."),
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    topic: Optional[str] = typer.Option(None, help="Joint-state topic of the bags (default: the first "
+                                        "sensor_msgs/JointState topic carrying all the robot's joints)."),
     as_json: bool = typer.Option(False, "--json", help="Print the calibration as JSON on stdout."),
 ) -> None:
     """Calibrate a detector on collision-free trials: identified model and thresholds, saved as JSON.
@@ -264,12 +291,13 @@ def calibrate(
 
     model = load_robot(robot)
     det = make_detector(detector, model)
+    _log_to_stderr()
     springs = None if not spring_joint else tuple(j for j in spring_joint if j.lower() != "none")
     with Progress(console=err_console, transient=True) as progress:
         task = progress.add_task("reading trials", total=len(log_files))
         trials = []
         for path in log_files:
-            trials.append(_load_log(path, model))
+            trials.append(_load_log(path, model, topic))
             progress.update(task, advance=1)
         progress.update(task, description=f"calibrating {detector} on {len(trials)} trial(s)", total=None)
         calibration = det.calibrate(trials, false_alarms_per_hour=false_alarms_per_hour, identify=identify,
@@ -295,10 +323,12 @@ def calibrate(
 
 @app.command()
 def replay(
-    log_file: Path = typer.Argument(..., help="Log to replay (.npz, or a ROS 1 .bag with /robot/joint_states)."),
+    log_file: Path = typer.Argument(..., help="Log to replay: .npz, a ROS 1 .bag or a ROS 2 bag folder."),
     detector: Optional[str] = typer.Option(None, help="Detector with default parameters (default: momentum_observer)."),
     config: Optional[Path] = typer.Option(None, help="Calibrated detector configuration (from `calibrate`)."),
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    topic: Optional[str] = typer.Option(None, help="Joint-state topic of a bag (default: the first "
+                                        "sensor_msgs/JointState topic carrying all the robot's joints)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
 ) -> None:
     """Run a detector over a recorded log; one detection per alarm onset."""
@@ -310,7 +340,8 @@ def replay(
     if detector is not None and config is not None:
         raise InputError("detector, config: give one of them")
     model = load_robot(robot)
-    log = _load_log(log_file, model)
+    _log_to_stderr()
+    log = _load_log(log_file, model, topic)
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
     from .monitor import Monitor
 
@@ -344,7 +375,11 @@ def replay(
 def evaluate(
     suite: str = typer.Option("quick", help="Scenario suite: quick (minutes), full (simulated hours) or smoke."),
     out: Path = typer.Option(..., help="Folder for metrics.json, plots and report.md."),
-    jobs: int = typer.Option(0, help="Local worker processes (0: one per core)."),
+    jobs: int = typer.Option(0, help="Workers: local processes, or the CPUs of a local Ray instance (0: one per core)."),
+    executor: str = typer.Option("local", help="local (processes on this machine) or ray (a Ray cluster)."),
+    address: Optional[str] = typer.Option(None, help="With --executor ray: the cluster's address (default: start "
+                                          "a local Ray instance for the run)."),
+    hours: Optional[float] = typer.Option(None, help="With --suite full: hours of collision-free motion (default 10)."),
     detector: Optional[list[str]] = typer.Option(None, help="Evaluate only these detectors (repeatable)."),
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
     as_json: bool = typer.Option(False, "--json", help="Print metrics.json on stdout."),
@@ -357,20 +392,44 @@ def evaluate(
     from .detect import detector_class
     from .evaluate.suite import run_suite, suite_tasks, write_report
 
-    suite_tasks(suite)
+    from .evaluate.executors import make_runner
+
+    suite_tasks(suite, hours=hours)
+    make_runner(executor, jobs=1, address=address)  # bad options fail before any work
     for kind in detector or ():
         detector_class(kind)
     workers = jobs if jobs > 0 else (os.cpu_count() or 1)
-    with Progress(console=err_console, transient=True) as progress:
-        task = progress.add_task(f"suite {suite}", total=1.0)
-        evaluation = run_suite(suite, robot=robot, detectors=tuple(detector) if detector else None, jobs=workers,
-                               progress=lambda done, total: progress.update(task, completed=done / total))
-    command = f"torquewatch evaluate --suite {suite} --out {out}" + "".join(f" --detector {d}" for d in detector or ())
+    try:
+        with Progress(console=err_console, transient=True) as progress, _TerminateAsInterrupt():
+            task = progress.add_task(f"suite {suite}", total=1.0)
+            n_arms = len(suite_tasks(suite, hours=hours)[0])
+
+            def report(done: int, total: int) -> None:
+                progress.update(task, completed=done / total)
+                if done == n_arms:
+                    err_console.print(f"calibrated {n_arms} arm(s); running {total - n_arms} scenarios on "
+                                      f"{executor} ({workers} worker(s))")
+
+            evaluation = run_suite(suite, robot=robot, detectors=tuple(detector) if detector else None,
+                                   jobs=workers, executor=executor, address=address, hours=hours, progress=report)
+    except KeyboardInterrupt:
+        err_console.print("interrupted before any scenario finished: nothing written")
+        raise typer.Exit(130) from None
+    command = (f"torquewatch evaluate --suite {suite} --out {out}" + (f" --hours {hours:g}" if hours else "")
+               + "".join(f" --detector {d}" for d in detector or ()))
     write_report(out, evaluation, command=command)
     metrics = evaluation["metrics"]
     if as_json:
         _print_json(metrics)
-        return
+    else:
+        _print_evaluation_table(metrics, suite, out)
+    if metrics.get("interrupted"):
+        err_console.print(f"interrupted: the report covers the {metrics['scenarios']} of "
+                          f"{metrics['scenarios_planned']} scenarios that finished")
+        raise typer.Exit(130)
+
+
+def _print_evaluation_table(metrics: dict, suite: str, out: Path) -> None:
     from rich import box
 
     table = Table(title=f"suite {suite}: {metrics['scenarios']} scenarios, {metrics['sim_hours'] * 60:.1f} sim. min",
@@ -477,4 +536,4 @@ def main() -> None:
         app(standalone_mode=True, prog_name="torquewatch")
     except InputError as err:
         err_console.print(f"[bold red]error:[/] {err}", highlight=False)
-        sys.exit(1)
+        sys.exit(err.exit_code)

@@ -13,11 +13,20 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["InputError", "Sample", "SampleLog", "as_joint_array", "as_joint_vector"]
+__all__ = ["InputError", "UnreadableFileError", "Sample", "SampleLog", "as_joint_array", "as_joint_vector"]
 
 
 class InputError(ValueError):
-    """Bad input to a torquewatch function: the message names the field (or file) at fault."""
+    """Bad input to a torquewatch function: the message names the field (or file) at fault.
+    On the command line it exits with ``exit_code`` (1)."""
+
+    exit_code = 1
+
+
+class UnreadableFileError(InputError):
+    """A file that is not what it should be (a garbage bag or log): exit code 2 on the command line."""
+
+    exit_code = 2
 
 
 def as_joint_array(value: Any, field: str, nq: int, *, allow_single: bool = True,
@@ -127,7 +136,7 @@ class SampleLog:
     Attributes
     ----------
     t : (T,) s;  q : (T, nq) rad;  qd : (T, nq) rad/s or None;  tau : (T, nq) N·m;
-    q_cmd : (T, nq) rad or None
+    q_cmd : (T, nq) rad or None (a NaN row: no command known at that sample; its Sample has q_cmd None)
     contact : (T,) bool or None — ground truth: a contact acts on the arm
     link : (T,) int or None — index of the contact link (-1 when none)
     force : (T, 3) N or None — contact force, world frame
@@ -193,9 +202,11 @@ class SampleLog:
 
     def sample(self, i: int) -> Sample:
         """Sample ``i`` (arrays are views)."""
+        q_cmd = None if self.q_cmd is None else self.q_cmd[i]
+        if q_cmd is not None and np.isnan(q_cmd).any():  # no command known yet (e.g. before the first one)
+            q_cmd = None
         return Sample(t=float(self.t[i]), q=self.q[i], tau=self.tau[i],
-                      qd=None if self.qd is None else self.qd[i],
-                      q_cmd=None if self.q_cmd is None else self.q_cmd[i])
+                      qd=None if self.qd is None else self.qd[i], q_cmd=q_cmd)
 
     def samples(self):
         """Iterate over the samples in order."""

@@ -16,7 +16,7 @@ from typing import Any, ClassVar, Iterable, Mapping, NamedTuple
 
 import numpy as np
 
-from ..model import Robot
+from ..model import SPRING_BASIS_SIZE, Robot
 from ..samples import InputError, Sample, SampleLog
 
 __all__ = ["Decision", "Detector", "Parameter", "Calibration"]
@@ -411,7 +411,8 @@ class Detector(ABC):
         self._robot = nominal.with_dynamic_parameters(
             calibration.dynamic_parameters, damping=calibration.damping, friction=calibration.friction,
             torque_offset=calibration.torque_offset,
-            spring_coefficients=None if springs is None else springs.reshape(len(nominal.spring_joints), -1),
+            spring_coefficients=None if springs is None else springs.reshape(len(nominal.spring_joints),
+                                                                               SPRING_BASIS_SIZE),
             name=f"{nominal.name} (identified)")
         self._on_model_change()
         self._set_thresholds(calibration.thresholds)

@@ -88,9 +88,6 @@ class SeedParticleFilter(Detector):
         """Posterior mean of the joint angles at the last evaluated update, (nq,) rad."""
         return self._mean.copy()
 
-    def _check_fields(self, sample: Sample) -> None:
-        if self._params["prior"] == "commanded" and sample.q_cmd is None:
-            raise InputError("q_cmd: required by seed_pf with prior='commanded'")
 
     def _restart(self, sample: Sample) -> None:
         self._still_since = None
@@ -122,7 +119,9 @@ class SeedParticleFilter(Detector):
         return rest
 
     def _step(self, sample: Sample, dt: float) -> Decision:
-        if not self._at_rest(sample, dt):
+        # with prior='commanded' a sample without a known command (e.g. before the first one) is not judged
+        unknown_command = self._params["prior"] == "commanded" and sample.q_cmd is None
+        if unknown_command or not self._at_rest(sample, dt):
             return Decision(t=sample.t, collision=False, score=math.nan, threshold=self.threshold, evaluated=False)
         q_ref = sample.q if self._params["prior"] == "measured" else sample.q_cmd
         # the calibrated sensor offsets and parallel springs (at rest: no friction), at the measured angles

@@ -9,7 +9,6 @@ processes. Results depend only on the seeds, not on how many processes ran them.
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -52,21 +51,43 @@ def _suite(arms: list[Arm], per_arm: list[tuple[str, float, int]]) -> tuple[list
     return arms, scenarios
 
 
+FREE_CHUNK_S = 600.0  # the long collision-free runs of `full` are tasks of this length
+
+
+def _full(hours: float) -> tuple[list[Arm], list[Scenario]]:
+    """Five arms (0–8 % model error, payloads up to 1 kg); ``hours`` of collision-free motion spread over them in
+    :data:`FREE_CHUNK_S` tasks, plus pushes, force sweeps, holds and obstacles."""
+    arms = [Arm(f"baxter_{int(100 * e)}pct_{p:g}kg_{s}", e, p, s)
+            for s, (e, p) in enumerate([(0.0, 0.0), (0.03, 0.0), (0.05, 0.3), (0.08, 0.5), (0.03, 1.0)])]
+    chunks = int(np.ceil(hours * 3600.0 / FREE_CHUNK_S))
+    arms_, scenarios = _suite(arms, [("push", 120.0, 4), ("sweep", 75.0, 2), ("hold", 25.0, 2), ("obstacle", 15.0, 2)])
+    free = [Scenario(arms[c % len(arms)].name, "free", 900_000 + c, FREE_CHUNK_S) for c in range(chunks)]
+    return arms_, free + scenarios
+
+
 SUITES = {
     "smoke": _suite([Arm("baxter_3pct", 0.03, 0.0, 0)], [("push", 10.0, 1), ("hold", 12.0, 1)]),
+    # two model-error levels, the second with a gripper's payload; pushes, force sweeps, holds, obstacles
     "quick": _suite([Arm("baxter_3pct", 0.03, 0.0, 0), Arm("baxter_5pct_gripper", 0.05, 0.3, 1)],
-                    [("free", 60.0, 1), ("push", 45.0, 2), ("hold", 25.0, 1), ("obstacle", 15.0, 1)]),
-    "full": _suite([Arm(f"baxter_{int(100 * e)}pct_{p:g}kg_{s}", e, p, s)
-                    for s, (e, p) in enumerate([(0.0, 0.0), (0.03, 0.0), (0.05, 0.3), (0.08, 0.5), (0.03, 1.0)])],
-                   [("free", 300.0, 2), ("push", 120.0, 6), ("hold", 25.0, 4), ("obstacle", 15.0, 4)]),
+                    [("free", 60.0, 1), ("push", 45.0, 2), ("sweep", 75.0, 1), ("hold", 25.0, 1),
+                     ("obstacle", 15.0, 1)]),
 }
+FULL_HOURS = 10.0  # 0 false alarms in 10 h bounds the rate at 0.3/h (95 %)
 
 
-def suite_tasks(suite: str) -> tuple[list[Arm], list[Scenario]]:
+def suite_tasks(suite: str, *, hours: float | None = None) -> tuple[list[Arm], list[Scenario]]:
+    """The arms and scenarios of ``suite`` (smoke, quick, full); ``hours`` of collision-free motion for full."""
+    if hours is not None and suite != "full":
+        raise InputError("hours: only with --suite full")
+    if suite == "full":
+        hours = FULL_HOURS if hours is None else hours
+        if not hours > 0:
+            raise InputError(f"hours: expected > 0, got {hours}")
+        return _full(hours)
     try:
         return SUITES[suite]
     except KeyError:
-        raise InputError(f"suite: expected one of {', '.join(SUITES)}, got {suite!r}") from None
+        raise InputError(f"suite: expected one of smoke, quick, full, got {suite!r}") from None
 
 
 # -- tasks (module-level functions: they run in worker processes) ----------------------------------------
@@ -115,10 +136,19 @@ def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[s
         ratio = np.array([d.score / d.threshold if np.isfinite(d.score) else 0.0 for d in decisions])
         positives = [float(ratio[a:b].max()) for a, b in intervals]
         negatives = _free_window_maxima(log, ratio)
+        outcomes = [asdict(o) for o in metrics.outcomes]
+        for outcome in outcomes:  # a sweep's pushes are constant: their level is the force
+            outcome["force_level_n"] = _nearest_level(outcome["force_true_n"]) if scenario.kind == "sweep" else None
         result["detectors"][kind] = {
             "contact_free_s": metrics.contact_free_s, "false_alarm_onsets": metrics.false_alarm_onsets,
-            "outcomes": [asdict(o) for o in metrics.outcomes], "positives": positives, "negatives": negatives}
+            "outcomes": outcomes, "positives": positives, "negatives": negatives}
     return result
+
+
+def _nearest_level(force: float) -> float:
+    from ..sim.scenarios import SWEEP_FORCES_N
+
+    return min(SWEEP_FORCES_N, key=lambda level: abs(np.log(max(force, 1e-3) / level)))
 
 
 def _free_window_maxima(log, ratio: np.ndarray) -> list[float]:
@@ -138,6 +168,28 @@ def _free_window_maxima(log, ratio: np.ndarray) -> list[float]:
 
 
 # -- aggregation ------------------------------------------------------------------------------------------
+def _rounded(value):
+    """Floats to 10 significant digits: worker processes may differ in the last bits (BLAS threads), the
+    metrics must not."""
+    if isinstance(value, float):
+        return float(f"{value:.10g}")
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
+    return value
+
+
+def _rate(flags: list[bool]) -> float | None:
+    return float(np.mean(flags)) if flags else None
+
+
+def _poisson_upper95(events: int) -> float:
+    """One-sided 95 % upper confidence bound of a Poisson mean after ``events`` events (0 -> 3.0)."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(0.95, 2 * (events + 1)) / 2.0)
+
 def _auc(positives: list[float], negatives: list[float]) -> float | None:
     """P(score of a contact window > score of a contact-free window) (Mann–Whitney; ties count half)."""
     if not positives or not negatives:
@@ -173,8 +225,31 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
         if above and np.mean(above) >= 0.9:
             min_force = float(force)
             break
+    from ..sim.scenarios import SWEEP_FORCES_N
+
+    swept = [o for o in outcomes if o.get("force_level_n") is not None]
+    by_force = {f"{level:g}": _rate([o["detected"] for o in swept if o["force_level_n"] == level])
+                for level in SWEEP_FORCES_N}
+    by_link: dict[str, dict[str, float | None]] = {}
+    min_by_link: dict[str, float | None] = {}
+    for link in sorted({o["link_true"] for o in swept}):
+        rates = {f"{level:g}": _rate([o["detected"] for o in swept
+                                      if o["force_level_n"] == level and o["link_true"] == link])
+                 for level in SWEEP_FORCES_N}
+        by_link[str(link)] = rates
+        # the smallest level from which on every level of this link is detected at least 90 % of the time
+        levels = [level for level in SWEEP_FORCES_N if rates[f"{level:g}"] is not None]
+        min_by_link[str(link)] = next((level for i, level in enumerate(levels)
+                                       if all(rates[f"{l:g}"] >= 0.9 for l in levels[i:])), None)
+    hours = free_s / 3600.0
     return {
-        "false_alarms_per_hour": onsets / (free_s / 3600.0) if free_s > 0 else None,
+        "false_alarms_per_hour": onsets / hours if free_s > 0 else None,
+        "false_alarms_per_hour_upper95": _poisson_upper95(onsets) / hours if free_s > 0 else None,
+        "false_alarm_onsets": int(onsets),
+        "contact_free_hours": hours,
+        "detection_by_force": by_force,
+        "detection_by_force_and_link": by_link,
+        "min_detectable_force_by_link_n": min_by_link,
         "detection_rate": float(np.mean([o["detected"] for o in outcomes])) if outcomes else None,
         "median_delay_s": float(np.median(delays)) if delays.size else None,
         "p95_delay_s": float(np.percentile(delays, 95)) if delays.size else None,
@@ -186,11 +261,21 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
 
 
 def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, ...] | None = None,
-              jobs: int = 1, progress: Callable[[int, int], None] | None = None) -> dict:
-    """Run a suite; returns ``{"metrics": <metrics.json>, "results": [per-scenario results]}``."""
-    from ..detect import available_detectors
+              jobs: int = 1, executor: str = "local", address: str | None = None, hours: float | None = None,
+              progress: Callable[[int, int], None] | None = None) -> dict:
+    """Run a suite; returns ``{"metrics": <metrics.json>, "results": [per-scenario results], "wall_s"}``.
 
-    arms, scenarios = suite_tasks(suite)
+    ``executor``: ``local`` (this process with ``jobs`` = 1, else local processes) or ``ray`` (the cluster at
+    ``address``, or a local Ray instance with ``jobs`` CPUs); the metrics are the same for any executor and
+    number of workers. Ctrl-C (KeyboardInterrupt) cancels the scenarios not yet run and keeps those that
+    finished: the metrics then cover them and carry ``"interrupted": true`` (KeyboardInterrupt again when
+    none had finished)."""
+    import time
+
+    from ..detect import available_detectors
+    from .executors import Interrupted, make_runner
+
+    arms, scenarios = suite_tasks(suite, hours=hours)
     detectors = tuple(detectors or available_detectors())
     by_name = {arm.name: arm for arm in arms}
     total = len(arms) + len(scenarios)
@@ -202,30 +287,31 @@ def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, .
         if progress:
             progress(done, total)
 
-    if jobs <= 1:
-        configs = {}
-        for arm in arms:
-            configs[arm.name] = _calibrate_arm(robot, arm, detectors)
-            tick()
-        results = []
-        for scenario in scenarios:
-            results.append(_run_scenario(robot, by_name[scenario.arm], scenario, configs[scenario.arm]))
-            tick()
-    else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {arm.name: pool.submit(_calibrate_arm, robot, arm, detectors) for arm in arms}
-            configs = {}
-            for name, future in futures.items():
-                configs[name] = future.result()
-                tick()
-            pending = [pool.submit(_run_scenario, robot, by_name[s.arm], s, configs[s.arm]) for s in scenarios]
-            results = []
-            for future in pending:  # in submission order: identical to the serial run
-                results.append(future.result())
-                tick()
-    metrics = {"suite": suite, "scenarios": len(scenarios), "sim_hours": sum(r["sim_s"] for r in results) / 3600.0,
+    started = time.perf_counter()
+    results: list[dict] = []
+    interrupted = False
+    with make_runner(executor, jobs=jobs, address=address) as runner:
+        try:
+            calibrated = runner.map(_calibrate_arm, [(robot, arm, detectors) for arm in arms], tick)
+        except Interrupted:  # no scenario has run yet
+            raise KeyboardInterrupt from None
+        configs = {arm.name: config for arm, config in zip(arms, calibrated)}
+        try:
+            results = runner.map(_run_scenario, [(robot, by_name[s.arm], s, configs[s.arm]) for s in scenarios],
+                                 tick)
+        except Interrupted as stop:
+            interrupted = True
+            results = [result for _, result in stop.finished]
+    if interrupted and not results:
+        raise KeyboardInterrupt
+    metrics = {"suite": suite, "scenarios": len(results), "sim_hours": sum(r["sim_s"] for r in results) / 3600.0,
                "detectors": {kind: detector_metrics(results, kind) for kind in detectors}}
-    return {"metrics": metrics, "results": results, "arms": [asdict(a) for a in arms]}
+    if interrupted:
+        metrics["interrupted"] = True
+        metrics["scenarios_planned"] = len(scenarios)
+    metrics = _rounded(metrics)
+    return {"metrics": metrics, "results": results, "arms": [asdict(a) for a in arms],
+            "wall_s": time.perf_counter() - started, "executor": executor, "jobs": jobs}
 
 
 def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
@@ -251,6 +337,8 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
     lines = [f"# torquewatch evaluation: suite `{metrics['suite']}`", "",
              f"{metrics['scenarios']} scenarios, {metrics['sim_hours'] * 60:.1f} simulated minutes. Reproduce with "
              f"`{command}`.", "",
+             *([f"**Interrupted**: only {metrics['scenarios']} of the {metrics['scenarios_planned']} scenarios "
+                "finished; the figures cover those.", ""] if metrics.get("interrupted") else []),
              "| detector | false alarms/h | detected | median delay | p95 delay | isolation | force error | "
              "min. detectable force | AUC |", "|---|---|---|---|---|---|---|---|---|"]
     for kind, m in metrics["detectors"].items():

@@ -1,4 +1,4 @@
-"""Input/output at the edges: sample logs (.npz) and ROS 1 bags with Baxter's topics."""
+"""Input/output at the edges: sample logs (.npz), ROS 1 and ROS 2 bags, the live ROS 1 node."""
 
 from pathlib import Path
 
@@ -9,10 +9,11 @@ from .logs import match_joints, read_log, write_log
 __all__ = ["command_topic", "load_samples", "match_joints", "read_bag", "read_log", "write_bag", "write_log"]
 
 
-def load_samples(path: str | Path, joint_names: tuple[str, ...]) -> SampleLog:
-    """A ``.npz`` log or a ROS 1 ``.bag``, with its joints matched by name to ``joint_names``."""
+def load_samples(path: str | Path, joint_names: tuple[str, ...], *, topic: str | None = None) -> SampleLog:
+    """A ``.npz`` log, a ROS 1 ``.bag`` or a ROS 2 bag folder, with its joints matched by name to
+    ``joint_names`` (``topic``: the bag's joint-state topic, default the first that carries them all)."""
     path = Path(path)
-    if path.suffix == ".bag":
-        return read_bag(path, joint_names, command_topic=command_topic(joint_names))
+    if path.suffix == ".bag" or path.is_dir():
+        return read_bag(path, joint_names, states_topic=topic, command_topic=command_topic(joint_names))
     log, _ = read_log(path)
     return match_joints(log, joint_names)

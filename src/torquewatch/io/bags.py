@@ -1,4 +1,5 @@
-"""ROS 1 bags with Baxter's topics (via ``rosbags``; no ROS installation needed).
+"""ROS bags with Baxter's topics (via ``rosbags``; no ROS installation needed): ROS 1 bags are written and
+read, ROS 2 bags (folders with ``metadata.yaml``, MCAP or sqlite3 storage) read.
 
 - ``/robot/joint_states`` (``sensor_msgs/JointState``): every joint of the robot, not in kinematic order;
   ``effort`` is the measured torque (N·m). Matched to the robot by name.
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..samples import InputError, SampleLog
+from ..samples import InputError, SampleLog, UnreadableFileError
 
 __all__ = ["JOINT_STATES", "JOINT_COMMAND", "BAXTER_JOINT_ORDER", "command_topic", "typestore", "write_bag",
            "read_bag"]
@@ -23,6 +24,7 @@ __all__ = ["JOINT_STATES", "JOINT_COMMAND", "BAXTER_JOINT_ORDER", "command_topic
 JOINT_STATES = "/robot/joint_states"
 JOINT_COMMAND = "/robot/limb/left/joint_command"
 POSITION_MODE = 1
+CHUNK_BYTES = 256 * 1024  # bags are written in chunks of this size (a cut-off recording keeps all but the last)
 # the order in which Baxter publishes /robot/joint_states (both arms, head, torso)
 BAXTER_JOINT_ORDER = ("head_nod", "head_pan", "left_e0", "left_e1", "left_s0", "left_s1", "left_w0", "left_w1",
                       "left_w2", "right_e0", "right_e1", "right_s0", "right_s1", "right_w0", "right_w1", "right_w2",
@@ -74,6 +76,7 @@ def write_bag(path: str | Path, log: SampleLog, *, joint_names: tuple[str, ...],
     n_all = len(all_joints)
     try:
         with Writer(path) as writer:
+            writer.chunk_threshold = CHUNK_BYTES
             states = writer.add_connection(JOINT_STATES, JointState.__msgtype__, typestore=store)
             commands = writer.add_connection(command_topic(joint_names), JointCommand.__msgtype__, typestore=store) \
                 if log.q_cmd is not None else None
@@ -99,65 +102,212 @@ def write_bag(path: str | Path, log: SampleLog, *, joint_names: tuple[str, ...],
     return path
 
 
-def read_bag(path: str | Path, joint_names: tuple[str, ...], *, states_topic: str = JOINT_STATES,
+class _Message:
+    """One message as the readers below yield it: topic, message type, receive time (ns), raw bytes."""
+
+    __slots__ = ("topic", "msgtype", "timestamp", "raw")
+
+    def __init__(self, topic, msgtype, timestamp, raw):
+        self.topic, self.msgtype, self.timestamp, self.raw = topic, msgtype, timestamp, raw
+
+
+def _scan_ros1_chunks(path: Path, store) -> tuple[list[tuple[str, str]], list[_Message], str]:
+    """The intact chunks of a ROS 1 bag whose index is missing (a recording cut off): its connections and
+    messages, and where the scan stopped. Uncompressed, bz2 and lz4 chunks are read."""
+    import bz2
+    import struct
+
+    data = path.read_bytes()
+    magic = b"#ROSBAG V2.0\n"
+    if not data.startswith(magic):
+        raise UnreadableFileError(f"bag: {str(path)!r} is not a ROS 1 bag (no #ROSBAG V2.0 header)")
+
+    def records(buffer: bytes, offset: int):
+        while offset + 4 <= len(buffer):
+            (header_len,) = struct.unpack_from("<I", buffer, offset)
+            header_end = offset + 4 + header_len
+            if header_end + 4 > len(buffer):
+                return
+            (data_len,) = struct.unpack_from("<I", buffer, header_end)
+            data_end = header_end + 4 + data_len
+            if data_end > len(buffer):
+                return
+            fields, cursor = {}, offset + 4
+            while cursor < header_end:
+                (field_len,) = struct.unpack_from("<I", buffer, cursor)
+                name, _, value = buffer[cursor + 4:cursor + 4 + field_len].partition(b"=")
+                fields[name.decode()] = value
+                cursor += 4 + field_len
+            yield fields, buffer[header_end + 4:data_end], data_end
+            offset = data_end
+
+    connections: dict[int, tuple[str, str]] = {}
+    messages: list[_Message] = []
+    chunks, end = 0, len(magic)
+
+    def take(fields, payload):
+        op = fields.get("op", b"\0")[0]
+        if op == 0x07:  # connection: its own header carries type and definition
+            conn = struct.unpack("<I", fields["conn"])[0]
+            inner = {}
+            cursor = 0
+            while cursor < len(payload):
+                (field_len,) = struct.unpack_from("<I", payload, cursor)
+                name, _, value = payload[cursor + 4:cursor + 4 + field_len].partition(b"=")
+                inner[name.decode()] = value
+                cursor += 4 + field_len
+            msgtype = inner["type"].decode()
+            package, name = msgtype.split("/")
+            connections[conn] = (fields["topic"].decode(), f"{package}/msg/{name}")
+        elif op == 0x02:  # message data
+            conn = struct.unpack("<I", fields["conn"])[0]
+            sec, nsec = struct.unpack("<II", fields["time"])
+            if conn in connections:
+                topic, msgtype = connections[conn]
+                messages.append(_Message(topic, msgtype, sec * 1_000_000_000 + nsec, bytes(payload)))
+
+    for fields, payload, record_end in records(data, len(magic)):
+        op = fields.get("op", b"\0")[0]
+        if op == 0x05:  # chunk
+            compression = fields.get("compression", b"none").decode()
+            if compression == "bz2":
+                payload = bz2.decompress(payload)
+            elif compression == "lz4":
+                import lz4.frame
+
+                payload = lz4.frame.decompress(payload)
+            for inner_fields, inner_payload, _ in records(payload, 0):
+                take(inner_fields, inner_payload)
+            chunks += 1
+        else:
+            take(fields, payload)
+        end = record_end
+    stopped = f"after {chunks} intact chunk(s), at byte {end} of {len(data)}"
+    return list(connections.values()), messages, stopped
+
+
+def _messages(path: Path, store):
+    """(connections [(topic, msgtype)], message iterator factory, note) for a ROS 1 bag file or a ROS 2 bag
+    folder; a ROS 1 bag without its index (cut off) is scanned chunk by chunk, with a note of where it stops."""
+    from rosbags.highlevel import AnyReader, AnyReaderError
+
+    try:
+        reader = AnyReader([path], default_typestore=store)
+        reader.open()
+    except (AnyReaderError, Exception) as err:  # rosbags raises several types for a damaged file
+        if path.is_file():
+            connections, messages, stopped = _scan_ros1_chunks(path, store)
+            if not messages:
+                raise UnreadableFileError(f"bag: {str(path)!r} is not a readable bag ({err})") from err
+            return connections, (lambda wanted: (m for m in messages if m.topic in wanted)), \
+                lambda raw, msgtype: store.deserialize_ros1(raw, msgtype), \
+                f"bag: {str(path)!r} is truncated (no index: {err}); replayed {stopped}"
+        raise UnreadableFileError(f"bag: {str(path)!r} is not a readable bag ({err})") from err
+
+    connections = [(c.topic, c.msgtype) for c in reader.connections]
+
+    def iterate(wanted):
+        try:
+            chosen = [c for c in reader.connections if c.topic in wanted]
+            for connection, timestamp, raw in reader.messages(connections=chosen):
+                yield _Message(connection.topic, connection.msgtype, timestamp, raw)
+        finally:
+            reader.close()
+
+    return connections, iterate, reader.deserialize, None
+
+
+JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
+
+
+def read_bag(path: str | Path, joint_names: tuple[str, ...], *, states_topic: str | None = None,
              command_topic: str | None = JOINT_COMMAND) -> SampleLog:
-    """The samples of ``joint_names`` in a ROS 1 bag: t = header stamp (or the bag time when the header has
-    none), q, qd (None when the messages carry no velocity), tau = effort, q_cmd from the command topic.
+    """The samples of ``joint_names`` in a ROS 1 bag (file) or a ROS 2 bag (folder with ``metadata.yaml``,
+    MCAP or sqlite3 storage).
+
+    - The states topic is ``states_topic`` or, by default, the first ``sensor_msgs/JointState`` topic whose
+      messages carry all of ``joint_names`` (``/robot/joint_states`` first).
+    - t = the header stamp (the bag's receive time only when a header's stamp is empty); q, tau = effort;
+      qd = the measured velocity, estimated from q (central differences on the stamps) for the samples whose
+      message has none (None when no message has any).
+    - A message without all of ``joint_names`` is skipped and counted (a warning at the end).
+    - q_cmd from ``command_topic`` (position mode): each sample takes the latest command at or before its
+      time; before the first command it is unknown (NaN in the log, ``None`` in its samples), never q.
+    - A ROS 1 bag cut off before its index was written replays its intact chunks, with a warning.
 
     Raises
     ------
     InputError
-        Unreadable file, no such topic (the message lists the bag's topics), joints missing from the
-        messages, or messages of inconsistent length.
+        No such file, no such topic (the message lists the bag's topics), or no message carrying all the
+        joints (the message names those missing). :class:`UnreadableFileError` for a file that is no bag.
     """
-    from rosbags.rosbag1 import Reader, ReaderError
+    import logging
 
+    logger = logging.getLogger(__name__)
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise InputError(f"bag: no such file {str(path)!r}")
     store = typestore()
-    rows_t, rows_q, rows_qd, rows_tau, commands = [], [], [], [], []
-    try:
-        with Reader(path) as reader:
-            topics = {c.topic for c in reader.connections}
-            if states_topic not in topics:
-                raise InputError(f"bag: {str(path)!r} has no topic {states_topic} (topics: {', '.join(sorted(topics))})")
-            wanted = [c for c in reader.connections if c.topic == states_topic or c.topic == command_topic]
-            for connection, timestamp, raw in reader.messages(connections=wanted):
-                message = store.deserialize_ros1(raw, connection.msgtype)
-                if connection.topic == states_topic:
-                    stamp = message.header.stamp.sec + 1e-9 * message.header.stamp.nanosec
-                    t = stamp if stamp > 0 else timestamp * 1e-9
-                    names = list(message.name)
-                    missing = [name for name in joint_names if name not in names]
-                    if missing:
-                        raise InputError(f"joint_names: {states_topic} lacks {', '.join(missing)} "
-                                         f"(it has {', '.join(names)})")
-                    order = [names.index(name) for name in joint_names]
-                    for field in ("position", "effort"):
-                        if len(getattr(message, field)) != len(names):
-                            raise InputError(f"{field}: {len(getattr(message, field))} values for {len(names)} "
-                                             f"names in {states_topic} at t = {t:.3f} s")
-                    rows_t.append(t)
-                    rows_q.append(np.asarray(message.position)[order])
-                    rows_tau.append(np.asarray(message.effort)[order])
-                    velocity = np.asarray(message.velocity)
-                    rows_qd.append(velocity[order] if len(velocity) == len(names) else None)
-                elif message.mode == POSITION_MODE and set(joint_names) <= set(message.names):
-                    names = list(message.names)
-                    t = timestamp * 1e-9
-                    commands.append((t, np.asarray(message.command)[[names.index(n) for n in joint_names]]))
-    except ReaderError as err:
-        raise InputError(f"bag: {str(path)!r} is not a readable ROS 1 bag ({err})") from err
-    if not rows_t:
-        raise InputError(f"bag: {str(path)!r} has no message on {states_topic}")
-    qd = None if any(v is None for v in rows_qd) else np.array(rows_qd)
+    connections, iterate, deserialize, note = _messages(path, store)
+    topics = sorted({topic for topic, _ in connections})
+    state_topics = [topic for topic, msgtype in connections if msgtype == JOINT_STATE_TYPE]
+    if states_topic is not None:
+        if states_topic not in topics:
+            raise InputError(f"topic: {str(path)!r} has no topic {states_topic} (topics: {', '.join(topics)})")
+        candidates = [states_topic]
+    else:
+        if not state_topics:
+            raise InputError(f"bag: {str(path)!r} has no sensor_msgs/JointState topic (topics: {', '.join(topics)})")
+        candidates = sorted(dict.fromkeys(state_topics), key=lambda t: (t != JOINT_STATES, state_topics.index(t)))
+    rows: dict[str, list] = {topic: [] for topic in candidates}
+    skipped = {topic: 0 for topic in candidates}
+    missing_seen: dict[str, set[str]] = {topic: set() for topic in candidates}
+    commands = []
+    wanted = set(candidates) | ({command_topic} if command_topic else set())
+    for message in iterate(wanted):
+        decoded = deserialize(message.raw, message.msgtype)
+        if message.topic in rows:
+            names = list(decoded.name)
+            missing = [name for name in joint_names if name not in names]
+            if missing or len(decoded.position) != len(names) or len(decoded.effort) != len(names):
+                skipped[message.topic] += 1
+                missing_seen[message.topic].update(missing)
+                continue
+            stamp = decoded.header.stamp.sec + 1e-9 * decoded.header.stamp.nanosec
+            order = [names.index(name) for name in joint_names]
+            velocity = np.asarray(decoded.velocity)
+            rows[message.topic].append((stamp if stamp > 0 else message.timestamp * 1e-9,
+                                        np.asarray(decoded.position)[order], np.asarray(decoded.effort)[order],
+                                        velocity[order] if len(velocity) == len(names) else None))
+        elif getattr(decoded, "mode", None) == POSITION_MODE and set(joint_names) <= set(decoded.names):
+            names = list(decoded.names)
+            commands.append((message.timestamp * 1e-9, np.asarray(decoded.command)[[names.index(n) for n in joint_names]]))
+    topic = next((t for t in candidates if rows[t]), None)
+    if topic is None:
+        missing = sorted(set().union(*missing_seen.values()))
+        raise InputError(f"joint_names: no message on {', '.join(candidates)} in {str(path)!r} carries all of the "
+                         f"robot's joints" + (f" (missing {', '.join(missing)})" if missing else " (no message)"))
+    if note:
+        logger.warning(note)
+    if skipped[topic]:
+        logger.warning("bag: skipped %d message(s) on %s without all of the robot's joints (missing %s)",
+                       skipped[topic], topic, ", ".join(sorted(missing_seen[topic])) or "values")
+    picked = sorted(rows[topic], key=lambda r: r[0])
+    t = np.array([r[0] for r in picked])
+    q = np.array([r[1] for r in picked])
+    tau = np.array([r[2] for r in picked])
+    have_velocity = np.array([r[3] is not None for r in picked])
+    qd = None
+    if have_velocity.any():
+        qd = np.array([r[3] if r[3] is not None else np.full(len(joint_names), np.nan) for r in picked])
+        if not have_velocity.all():  # estimated for those samples only
+            estimate = np.gradient(q, t, axis=0) if len(t) > 1 else np.zeros_like(q)
+            qd[~have_velocity] = estimate[~have_velocity]
     q_cmd = None
     if commands:
+        commands.sort(key=lambda c: c[0])
         command_t = np.array([c[0] for c in commands])
         values = np.array([c[1] for c in commands])
-        receive_t = np.array(rows_t)
-        latest = np.searchsorted(command_t, receive_t + 1e-6, side="right") - 1
-        q_cmd = np.where((latest >= 0)[:, None], values[np.maximum(latest, 0)], np.array(rows_q))
-    return SampleLog(t=np.array(rows_t), q=np.array(rows_q), qd=qd, tau=np.array(rows_tau), q_cmd=q_cmd,
-                     joint_names=tuple(joint_names))
+        latest = np.searchsorted(command_t, t + 1e-6, side="right") - 1
+        q_cmd = np.where((latest >= 0)[:, None], values[np.maximum(latest, 0)], np.nan)
+    return SampleLog(t=t, q=q, qd=qd, tau=tau, q_cmd=q_cmd, joint_names=tuple(joint_names))

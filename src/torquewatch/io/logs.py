@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..samples import InputError, SampleLog
+from ..samples import InputError, SampleLog, UnreadableFileError
 
 __all__ = ["write_log", "read_log", "match_joints"]
 
@@ -51,7 +51,7 @@ def read_log(path: str | Path) -> tuple[SampleLog, dict]:
     except FileNotFoundError:
         raise InputError(f"log: no such file {str(path)!r}") from None
     except (OSError, ValueError, zipfile.BadZipFile) as err:
-        raise InputError(f"log: {str(path)!r} is not a readable .npz log ({err})") from err
+        raise UnreadableFileError(f"log: {str(path)!r} is not a readable .npz log ({err})") from err
     for name in ("t", "q", "tau"):
         if name not in arrays:
             raise InputError(f"log: {str(path)!r} has no array {name!r}")

@@ -18,9 +18,12 @@ from .simulator import ArmSimulator, SimConfig
 __all__ = ["MoveRun", "HoldSpec", "PushSpec", "random_targets", "run_moves", "simulate_scenario", "SCENARIOS",
            "default_hold"]
 
-SCENARIOS = ("free", "hold", "push", "obstacle")
-#: A hold "after move k" grips this long (s) before move k + 1 is commanded.
-HOLD_LEAD_S = 0.5
+SCENARIOS = ("free", "hold", "push", "obstacle", "sweep")
+#: The force levels (N) of the ``sweep`` scenario: detection by force.
+SWEEP_FORCES_N = (3.0, 5.0, 10.0, 20.0, 40.0)
+#: A hold "after move k" grips this long (s) before move k + 1 is commanded (the arm has settled: the servo's
+#: integral action may still creep it by millimetres, which the hold's slack takes up).
+HOLD_LEAD_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -58,7 +61,8 @@ def default_hold(robot: Robot) -> HoldSpec:
 @dataclass
 class MoveRun:
     """The record of a run: the log with ground truth, the move active at each sample (1-based; 0 before
-    the first command), the detector's decisions, and what happened."""
+    the first command), the detector's decisions, and what happened (``interrupted``: Ctrl-C/SIGTERM ended
+    it early; the log holds the samples so far)."""
 
     log: SampleLog
     move_index: np.ndarray
@@ -72,12 +76,14 @@ class MoveRun:
     alarm_qpos: np.ndarray | None = None
     alarm_decision: Decision | None = None
     move_start_t: list[float] = field(default_factory=list)
+    interrupted: bool = False
 
 
 def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0, rest_before: float = 1.0,
               detector: Detector | None = None, halt_on_alarm: bool = False, hold: HoldSpec | None = None,
               pushes: tuple[PushSpec, ...] = (), after_halt: float = 1.0, arrival_tolerance: float = 0.02,
-              duration: float | None = None, progress: Callable[[float, float], None] | None = None) -> MoveRun:
+              duration: float | None = None, progress: Callable[[float, float], None] | None = None,
+              keep_on_interrupt: bool = False) -> MoveRun:
     """Command ``targets`` one every ``move_time`` s after ``rest_before`` s of rest, then rest one more
     ``move_time``; run ``detector`` on every sample (through a :class:`torquewatch.monitor.Monitor`) and, with
     ``halt_on_alarm``, halt the arm at its first alarm (no further commands; the run ends ``after_halt`` s later)."""
@@ -103,64 +109,74 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
               "alarm_qpos": None, "alarm_decision": None}
     move_start_t: list[float] = []
     halt_t = None
-    while sim.t < end_t - 1e-9 and (halt_t is None or sim.t < halt_t + after_halt - 1e-9):
-        if halt_t is None and next_move < n_moves and sim.t >= command_times[next_move] - 1e-9:
-            sim.command(targets[next_move])
-            move_start_t.append(sim.t)
-            next_move += 1
-            was_moving = True
-        if hold_t is not None and sim.t >= hold_t - 1e-9:
-            sim.start_hold(hold.link, hold.point)
-            hold_t = None
-        while pending_pushes and sim.t >= pending_pushes[0].t_start - 1e-9:
-            p = pending_pushes.pop(0)
-            force = p.force
-            if p.link_frame:
-                rotation, _ = sim.true_robot.link_pose(sim.data.qpos.copy(), sim.robot.link_names[p.link])
-                force = rotation @ p.force
-            sim.push(p.link, p.point, force, p.duration)
-        sample, truth = sim.advance()
-        if was_moving and not sim.moving and halt_t is None:
-            # a move is completed when the arm reached its target (a held arm does not)
-            if np.max(np.abs(sample.q - targets[next_move - 1])) <= arrival_tolerance:
-                completed += 1
-                was_moving = False
-        rows["t"].append(sample.t)
-        rows["q"].append(sample.q)
-        rows["qd"].append(sample.qd)
-        rows["tau"].append(sample.tau)
-        rows["q_cmd"].append(sample.q_cmd)
-        rows["contact"].append(truth.contact)
-        rows["link"].append(truth.link)
-        rows["force"].append(truth.force)
-        rows["point"].append(truth.point)
-        rows["move"].append(next_move)
-        if truth.contact and events["contact_onset_t"] is None:
-            events["contact_onset_t"] = sample.t
-        if monitor is not None:
-            step = monitor.step(sample)
-            if step.new_alarm:
-                events.update(detection_t=sample.t, detected_during_move=next_move if next_move > 0 else None,
-                              alarm_qpos=sim.data.qpos.copy(), alarm_decision=step.decision)
-                if step.halt_position is not None:
-                    sim.halt(step.halt_position)
-                    events["halted"] = True
-                    halt_t = sample.t
-        if progress:
-            progress(sim.t, end_t)
+    interrupted = False
+    try:
+        while sim.t < end_t - 1e-9 and (halt_t is None or sim.t < halt_t + after_halt - 1e-9):
+            if halt_t is None and next_move < n_moves and sim.t >= command_times[next_move] - 1e-9:
+                sim.command(targets[next_move])
+                move_start_t.append(sim.t)
+                next_move += 1
+                was_moving = True
+            if hold_t is not None and sim.t >= hold_t - 1e-9:
+                sim.start_hold(hold.link, hold.point)
+                hold_t = None
+            while pending_pushes and sim.t >= pending_pushes[0].t_start - 1e-9:
+                p = pending_pushes.pop(0)
+                force = p.force
+                if p.link_frame:
+                    rotation, _ = sim.true_robot.link_pose(sim.data.qpos.copy(), sim.robot.link_names[p.link])
+                    force = rotation @ p.force
+                sim.push(p.link, p.point, force, p.duration)
+            sample, truth = sim.advance()
+            if was_moving and not sim.moving and halt_t is None:
+                # a move is completed when the arm reached its target (a held arm does not)
+                if np.max(np.abs(sample.q - targets[next_move - 1])) <= arrival_tolerance:
+                    completed += 1
+                    was_moving = False
+            rows["t"].append(sample.t)
+            rows["q"].append(sample.q)
+            rows["qd"].append(sample.qd)
+            rows["tau"].append(sample.tau)
+            rows["q_cmd"].append(sample.q_cmd)
+            rows["contact"].append(truth.contact)
+            rows["link"].append(truth.link)
+            rows["force"].append(truth.force)
+            rows["point"].append(truth.point)
+            rows["move"].append(next_move)
+            if truth.contact and events["contact_onset_t"] is None:
+                events["contact_onset_t"] = sample.t
+            if monitor is not None:
+                step = monitor.step(sample)
+                if step.new_alarm:
+                    events.update(detection_t=sample.t, detected_during_move=next_move if next_move > 0 else None,
+                                  alarm_qpos=sim.data.qpos.copy(), alarm_decision=step.decision)
+                    if step.halt_position is not None:
+                        sim.halt(step.halt_position)
+                        events["halted"] = True
+                        halt_t = sample.t
+            if progress:
+                progress(sim.t, end_t)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: keep the samples so far (rows cut to the last whole one)
+        if not keep_on_interrupt:
+            raise
+        interrupted = True
+        whole = min(len(v) for v in rows.values())
+        for values in rows.values():
+            del values[whole:]
     log = SampleLog(t=np.array(rows["t"]), q=np.array(rows["q"]), qd=np.array(rows["qd"]),
                     tau=np.array(rows["tau"]), q_cmd=np.array(rows["q_cmd"]), contact=np.array(rows["contact"]),
                     link=np.array(rows["link"]), force=np.array(rows["force"]), point=np.array(rows["point"]),
                     joint_names=sim.robot.joint_names)
     return MoveRun(log=log, move_index=np.array(rows["move"]), moves_commanded=n_moves, moves_completed=completed,
-                   decisions=None if monitor is None else monitor.decisions, move_start_t=move_start_t, **events)
+                   decisions=None if monitor is None else monitor.decisions, move_start_t=move_start_t,
+                   interrupted=interrupted, **events)
 
 
 def _random_push(robot: Robot, rng: np.random.Generator, t_start: float, *, duration: float = 0.3,
-                 magnitude: tuple[float, float] = (15.0, 40.0)) -> PushSpec:
-    """A push on a random point of the surface of links 3.. (capsules), into the surface within 30° of the
-    inward normal (link frame)."""
-    k = int(rng.integers(min(2, robot.nq - 1), robot.nq))
+                 magnitude: tuple[float, float] = (15.0, 40.0), link: int | None = None) -> PushSpec:
+    """A push on a random point of the surface of ``link`` (default: a random one of links 3..) (capsules),
+    into the surface within 30° of the inward normal (link frame)."""
+    k = int(rng.integers(min(2, robot.nq - 1), robot.nq)) if link is None else link
     point, push = random_surface_push(robot, k, rng, along=(0.2, 0.9))
     return PushSpec(k, point, rng.uniform(*magnitude) * push, t_start, duration, link_frame=True)
 
@@ -194,9 +210,11 @@ def _obstacle_in_path(robot: Robot, start: np.ndarray, targets: np.ndarray, *, h
 def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, config: SimConfig | None = None,
                       move_time: float = 4.0, amplitude: float = 0.3,
                       push_magnitude: tuple[float, float] = (15.0, 40.0),
-                      progress: Callable[[float, float], None] | None = None) -> MoveRun:
-    """Run ``scenario`` (free, hold, push, obstacle) for ``duration`` s of random moves (±``amplitude`` rad,
-    one every ``move_time`` s). ``push``: a 0.3 s push of ``push_magnitude`` N every 3 s on a random link."""
+                      progress: Callable[[float, float], None] | None = None,
+                      keep_on_interrupt: bool = False) -> MoveRun:
+    """Run ``scenario`` (free, hold, push, obstacle, sweep) for ``duration`` s of random moves (±``amplitude`` rad,
+    one every ``move_time`` s). ``push``: a 0.3 s push of ``push_magnitude`` N every 3 s on a random link;
+    ``sweep``: a 0.3 s push every 2 s, link after link and force level after level (:data:`SWEEP_FORCES_N`)."""
     if scenario not in SCENARIOS:
         raise InputError(f"scenario: expected one of {', '.join(SCENARIOS)}, got {scenario!r}")
     config = config or SimConfig()
@@ -207,7 +225,13 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
     obstacles: tuple[Obstacle, ...] = ()
     hold = None
     pushes: tuple[PushSpec, ...] = ()
-    if scenario == "hold":
+    if scenario == "sweep":  # every force level on every link, at rest and in motion (one push every 2 s)
+        sweep = []
+        for i, t in enumerate(np.arange(2.0, duration - 1.0, 2.0)):
+            force = SWEEP_FORCES_N[(i // robot.nq) % len(SWEEP_FORCES_N)]
+            sweep.append(_random_push(robot, rng, float(t), magnitude=(force, force), link=i % robot.nq))
+        pushes = tuple(sweep)
+    elif scenario == "hold":
         spec = default_hold(robot)
         hold = HoldSpec(spec.link, spec.point, after_move=max(1, n_moves // 3))
     elif scenario == "push":
@@ -225,7 +249,7 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
         obstacles = (placed[0],)
     sim = ArmSimulator(robot, config, obstacles=obstacles, start=start)
     return run_moves(sim, targets, move_time=move_time, hold=hold, pushes=pushes, duration=duration,
-                     progress=progress)
+                     progress=progress, keep_on_interrupt=keep_on_interrupt)
 
 
 def _register_benchmark() -> None:

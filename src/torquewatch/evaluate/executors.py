@@ -1,0 +1,157 @@
+"""Where evaluation tasks run: in this process, on local processes, or on a Ray cluster (DESIGN §8).
+
+Every runner maps a module-level function over argument tuples and returns the results in submission
+order, so the results depend only on the tasks' seeds, never on the runner or the number of workers.
+On Ctrl-C (KeyboardInterrupt) a runner cancels what has not finished and raises :class:`Interrupted`
+carrying the results that did finish (in submission order, with their indices).
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any, Callable, Sequence
+
+from ..samples import InputError
+
+__all__ = ["Interrupted", "Runner", "make_runner", "EXECUTORS"]
+
+EXECUTORS = ("local", "ray")
+
+
+class Interrupted(Exception):
+    """A map was interrupted; ``finished`` is the list of (index, result) of the tasks that completed."""
+
+    def __init__(self, finished: list[tuple[int, Any]]) -> None:
+        super().__init__(f"interrupted after {len(finished)} finished task(s)")
+        self.finished = finished
+
+
+class Runner:
+    """Serial runner (jobs = 1): the reference the others must reproduce."""
+
+    name = "serial"
+
+    def __enter__(self) -> "Runner":
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        return False
+
+    def map(self, function: Callable, arguments: Sequence[tuple], on_done: Callable[[], None] | None = None) -> list:
+        results = []
+        try:
+            for args in arguments:
+                results.append(function(*args))
+                if on_done:
+                    on_done()
+        except KeyboardInterrupt:
+            raise Interrupted(list(enumerate(results))) from None
+        return results
+
+
+class _ProcessRunner(Runner):
+    name = "local"
+
+    def __init__(self, jobs: int) -> None:
+        self.jobs = jobs
+
+    def __enter__(self) -> "_ProcessRunner":
+        self._pool = ProcessPoolExecutor(max_workers=self.jobs)
+        self._interrupted = False
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        self._pool.shutdown(wait=not self._interrupted, cancel_futures=self._interrupted)
+        return False
+
+    def map(self, function, arguments, on_done=None):
+        futures = [self._pool.submit(function, *args) for args in arguments]
+        results = []
+        try:
+            for future in futures:  # in submission order
+                results.append(future.result())
+                if on_done:
+                    on_done()
+        except KeyboardInterrupt:
+            self._interrupted = True
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            finished = [(i, f.result()) for i, f in enumerate(futures)
+                        if f.done() and not f.cancelled() and f.exception() is None]
+            raise Interrupted(finished) from None
+        return results
+
+
+class _RayRunner(Runner):
+    """Tasks on a Ray cluster (``address``), or on a local Ray instance started for the run with ``jobs`` CPUs.
+    A cluster's workers must be able to import torquewatch (install it there, or pass a runtime_env)."""
+
+    name = "ray"
+
+    def __init__(self, jobs: int, address: str | None) -> None:
+        try:
+            import ray
+        except ImportError as err:
+            raise InputError("executor: ray is not installed (pip install 'torquewatch[ray]', pinned ray==2.60.0)") \
+                from err
+        self._ray = ray
+        self.jobs = jobs
+        self.address = address
+
+    def __enter__(self) -> "_RayRunner":
+        ray = self._ray
+        self._started = not ray.is_initialized()
+        if self._started:
+            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+            options = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+            try:
+                if self.address:
+                    ray.init(address=self.address, **options)
+                else:
+                    ray.init(num_cpus=self.jobs, **options)
+            except (ConnectionError, RuntimeError, ValueError) as err:
+                where = self.address or "a local instance"
+                raise InputError(f"address: cannot start or reach Ray at {where}: {err}") from err
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        if self._started:
+            self._ray.shutdown()
+        return False
+
+    def map(self, function, arguments, on_done=None):
+        ray = self._ray
+        remote = ray.remote(function)
+        refs = [remote.remote(*args) for args in arguments]
+        pending = list(refs)
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                if on_done:
+                    for _ in ready:
+                        on_done()
+            return ray.get(refs)  # in submission order
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            done = set(ray.wait(refs, num_returns=len(refs), timeout=0)[0])
+            finished = []
+            for i, ref in enumerate(refs):
+                if ref in done:
+                    try:
+                        finished.append((i, ray.get(ref, timeout=0)))
+                    except Exception:  # cancelled or failed: not finished
+                        pass
+            raise Interrupted(finished) from None
+
+
+def make_runner(executor: str = "local", *, jobs: int = 1, address: str | None = None) -> Runner:
+    """A runner for ``executor`` (``local``: this process when ``jobs`` is 1, else local processes; ``ray``:
+    the cluster at ``address``, or a local Ray instance with ``jobs`` CPUs)."""
+    if executor not in EXECUTORS:
+        raise InputError(f"executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if address is not None and executor != "ray":
+        raise InputError("address: only with --executor ray")
+    if executor == "ray":
+        return _RayRunner(max(1, jobs), address)
+    return Runner() if jobs <= 1 else _ProcessRunner(jobs)
