@@ -27,7 +27,7 @@ ros-path: $(STAMP)
 $(STAMP): pyproject.toml CMakeLists.txt src/torquewatch/_kernels.cpp scripts/install-system-deps.sh
 	bash scripts/install-system-deps.sh $(PYTHON)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test,ray]'
 	touch $@
 
 clean:

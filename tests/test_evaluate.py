@@ -9,7 +9,9 @@ import pytest
 from torquewatch.evaluate.suite import detector_metrics, run_suite
 
 METRIC_KEYS = {"false_alarms_per_hour", "detection_rate", "median_delay_s", "p95_delay_s", "isolation_rate",
-               "force_rel_err_median", "min_detectable_force_n", "auc"}
+               "force_rel_err_median", "min_detectable_force_n", "auc", "false_alarms_per_hour_upper95",
+               "false_alarm_onsets", "contact_free_hours", "detection_by_force", "detection_by_force_and_link",
+               "min_detectable_force_by_link_n"}
 
 
 def test_local_processes_give_the_serial_result():
@@ -19,6 +21,7 @@ def test_local_processes_give_the_serial_result():
     assert serial["results"] == parallel["results"]
     metrics = serial["metrics"]
     assert set(metrics) == {"suite", "scenarios", "sim_hours", "detectors"}
+    assert serial["executor"] == "local" and parallel["jobs"] == 2
     assert metrics["scenarios"] == 2 and metrics["sim_hours"] > 0
     m = metrics["detectors"]["momentum_observer"]
     assert set(m) == METRIC_KEYS
@@ -26,9 +29,9 @@ def test_local_processes_give_the_serial_result():
 
 
 def test_metrics_from_hand_made_results():
-    def outcome(detected, delay, link_true, link_est, force, err):
+    def outcome(detected, delay, link_true, link_est, force, err, level=None):
         return {"onset_t": 0.0, "end_t": 0.3, "link_true": link_true, "force_true_n": force, "detected": detected,
-                "delay_s": delay, "link_estimated": link_est, "force_rel_err": err}
+                "delay_s": delay, "link_estimated": link_est, "force_rel_err": err, "force_level_n": level}
 
     results = [{"sim_s": 3600.0, "detectors": {"d": {
         "contact_free_s": 1800.0, "false_alarm_onsets": 3,
@@ -43,6 +46,52 @@ def test_metrics_from_hand_made_results():
     assert m["force_rel_err_median"] == pytest.approx(0.2)
     assert m["min_detectable_force_n"] == 10.0  # every contact of 10 N and more was detected
     assert m["auc"] == pytest.approx(15 / 16)  # 0.5 loses only to the 1.0 window
+    # 3 false alarms in 0.5 h: the one-sided 95 % Poisson bound is 7.75 events, 15.5/h
+    assert m["false_alarms_per_hour_upper95"] == pytest.approx(15.507, abs=1e-3)
+
+
+def test_detection_by_force_and_the_bound_of_no_false_alarm():
+    def swept(link, level, detected):
+        return {"onset_t": 0.0, "end_t": 0.3, "link_true": link, "force_true_n": level, "detected": detected,
+                "delay_s": 0.02 if detected else None, "link_estimated": link if detected else None,
+                "force_rel_err": 0.1 if detected else None, "force_level_n": level}
+
+    outcomes = ([swept(2, 3.0, False), swept(2, 5.0, True), swept(2, 10.0, True), swept(2, 20.0, True),
+                 swept(2, 40.0, True)] + [swept(6, 3.0, False), swept(6, 5.0, False), swept(6, 10.0, False),
+                                          swept(6, 20.0, True), swept(6, 40.0, True), swept(6, 10.0, True)])
+    results = [{"sim_s": 36000.0, "detectors": {"d": {"contact_free_s": 36000.0, "false_alarm_onsets": 0,
+                                                      "outcomes": outcomes, "positives": [1.0], "negatives": [0.1]}}}]
+    m = detector_metrics(results, "d")
+    assert m["false_alarms_per_hour"] == 0.0 and m["contact_free_hours"] == pytest.approx(10.0)
+    assert m["false_alarms_per_hour_upper95"] == pytest.approx(0.2996, abs=1e-4)  # 0 in 10 h: < 0.3/h
+    assert m["detection_by_force"] == {"3": 0.0, "5": 0.5, "10": pytest.approx(2 / 3), "20": 1.0, "40": 1.0}
+    assert m["detection_by_force_and_link"]["6"]["10"] == 0.5
+    assert m["min_detectable_force_by_link_n"] == {"2": 5.0, "6": 20.0}
+
+
+def test_ray_gives_the_local_result():
+    """The same tasks on a local Ray instance started for the run: metrics.json identical to the serial run."""
+    pytest.importorskip("ray", reason="ray is not installed (the Makefile installs the pinned extra: '.[test,ray]')")
+    serial = run_suite("smoke", jobs=1, detectors=("momentum_observer", "seed_pf"))
+    on_ray = run_suite("smoke", jobs=2, executor="ray", detectors=("momentum_observer", "seed_pf"))
+    assert json.dumps(on_ray["metrics"], sort_keys=True) == json.dumps(serial["metrics"], sort_keys=True)
+    assert on_ray["executor"] == "ray" and on_ray["metrics"]["scenarios"] == 2
+
+
+def test_sweep_pushes_every_link_at_every_force_level():
+    import numpy as np
+
+    import torquewatch as tw
+    from torquewatch.evaluate.metrics import contact_intervals
+    from torquewatch.sim import SimConfig, simulate_scenario
+
+    robot = tw.load_robot("baxter_left")
+    log = simulate_scenario(robot, "sweep", duration=75.0, config=SimConfig(seed=3)).log
+    pushes = contact_intervals(log.contact)
+    assert len(pushes) == 36
+    seen = {(int(log.link[a]), round(float(np.linalg.norm(log.force[a + 5])))) for a, _ in pushes}
+    assert {link for link, _ in seen} == set(range(7))
+    assert {force for _, force in seen} == {3, 5, 10, 20, 40}
 
 
 def test_cli_evaluate_writes_the_report(tmp_path):

@@ -129,3 +129,30 @@ def plot_delays(delays: dict[str, list[float]], path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_detection_by_force(by_link: dict[str, dict[str, dict[str, float | None]]], link_names: tuple[str, ...],
+                            path: Path) -> Path:
+    """Detection rate against push force (N, log scale), one panel per detector, one line per link."""
+    plt = _pyplot()
+    kinds = list(by_link)
+    fig, axes = plt.subplots(1, max(1, len(kinds)), figsize=(4.2 * max(1, len(kinds)), 3.4), sharey=True,
+                             squeeze=False)
+    for ax, kind in zip(axes[0], kinds):
+        for link, rates in sorted(by_link[kind].items(), key=lambda item: int(item[0])):
+            forces = [float(f) for f, r in rates.items() if r is not None]
+            values = [r for r in rates.values() if r is not None]
+            ax.plot(forces, values, marker="o", label=link_names[int(link)].replace("left_", ""))
+        ax.set_xscale("log")
+        ax.set_xticks([3, 5, 10, 20, 40], labels=["3", "5", "10", "20", "40"])
+        ax.set_xticks([], minor=True)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel("push force (N)")
+        ax.set_title(kind)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("detected")
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

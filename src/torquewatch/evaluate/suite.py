@@ -311,12 +311,14 @@ def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, .
         metrics["scenarios_planned"] = len(scenarios)
     metrics = _rounded(metrics)
     return {"metrics": metrics, "results": results, "arms": [asdict(a) for a in arms],
-            "wall_s": time.perf_counter() - started, "executor": executor, "jobs": jobs}
+            "wall_s": time.perf_counter() - started, "executor": executor, "jobs": jobs, "robot": robot}
 
 
 def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
-    """metrics.json, roc.png, delays.png and report.md in ``out``."""
-    from .plots import plot_delays, plot_roc
+    """metrics.json, roc.png, delays.png, detection_by_force.png and report.md in ``out``."""
+    from ..model import load_robot
+    from ..sim.scenarios import SWEEP_FORCES_N
+    from .plots import plot_delays, plot_detection_by_force, plot_roc
 
     out.mkdir(parents=True, exist_ok=True)
     metrics = evaluation["metrics"]
@@ -330,13 +332,19 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
     delays = {k: [o["delay_s"] for r in results for o in r["detectors"][k]["outcomes"] if o["detected"]]
               for k in kinds}
     files.append(plot_delays(delays, out / "delays.png"))
+    by_link = {k: metrics["detectors"][k]["detection_by_force_and_link"] for k in kinds}
+    if any(by_link.values()):
+        files.append(plot_detection_by_force(by_link, load_robot(evaluation.get("robot", "baxter_left")).link_names,
+                                             out / "detection_by_force.png"))
 
     def fmt(value, unit="", scale=1.0, digits=2):
         return "—" if value is None else f"{value * scale:.{digits}f}{unit}"
 
+    wall = evaluation.get("wall_s")
     lines = [f"# torquewatch evaluation: suite `{metrics['suite']}`", "",
-             f"{metrics['scenarios']} scenarios, {metrics['sim_hours'] * 60:.1f} simulated minutes. Reproduce with "
-             f"`{command}`.", "",
+             f"{metrics['scenarios']} scenarios, {metrics['sim_hours']:.2f} simulated hours"
+             + (f" in {wall / 60:.1f} min of wall time on {evaluation.get('executor', 'local')} with "
+                f"{evaluation.get('jobs', 1)} worker(s)" if wall else "") + f". Reproduce with `{command}`.", "",
              *([f"**Interrupted**: only {metrics['scenarios']} of the {metrics['scenarios_planned']} scenarios "
                 "finished; the figures cover those.", ""] if metrics.get("interrupted") else []),
              "| detector | false alarms/h | detected | median delay | p95 delay | isolation | force error | "
@@ -346,6 +354,21 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
                      f"| {fmt(m['median_delay_s'], ' ms', 1000, 0)} | {fmt(m['p95_delay_s'], ' ms', 1000, 0)} "
                      f"| {fmt(m['isolation_rate'], ' %', 100, 0)} | {fmt(m['force_rel_err_median'], ' %', 100, 0)} "
                      f"| {fmt(m['min_detectable_force_n'], ' N', digits=1)} | {fmt(m['auc'], digits=3)} |")
+    lines += ["", "False alarms over the collision-free time, with the one-sided 95 % upper bound of the rate:", "",
+              "| detector | contact-free hours | false alarms | rate (1/h) | 95 % bound (1/h) |", "|---|---|---|---|---|"]
+    for kind, m in metrics["detectors"].items():
+        lines.append(f"| {kind} | {m['contact_free_hours']:.2f} | {m['false_alarm_onsets']} "
+                     f"| {fmt(m['false_alarms_per_hour'], digits=2)} | {fmt(m['false_alarms_per_hour_upper95'], digits=2)} |")
+    levels = [f"{level:g}" for level in SWEEP_FORCES_N]
+    if any(m["detection_by_force"][level] is not None for m in metrics["detectors"].values() for level in levels):
+        lines += ["", "Detection by force (sweeps: pushes of 0.3 s on every link, at rest and in motion):", "",
+                  "| detector | " + " | ".join(f"{level} N" for level in levels) + " | min. detectable force by link (N) |",
+                  "|---|" + "---|" * len(levels) + "---|"]
+        for kind, m in metrics["detectors"].items():
+            by_link = ", ".join(f"{int(k) + 1}: {fmt(v, digits=0)}" for k, v in m["min_detectable_force_by_link_n"].items())
+            lines.append(f"| {kind} | " + " | ".join(fmt(m["detection_by_force"][level], " %", 100, 0) for level in levels)
+                         + f" | {by_link} |")
+        lines += ["", "![detection by force](detection_by_force.png)"]
     lines += ["", "Arms (simulated Baxter left arm against the nominal URDF model):", ""]
     lines += [f"- `{a['name']}`: model error {a['model_error']:.0%}, unmodelled payload {a['payload_kg']} kg"
               for a in evaluation["arms"]]
