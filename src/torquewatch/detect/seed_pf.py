@@ -52,14 +52,23 @@ class SeedParticleFilter(Detector):
     def _default_thresholds(self) -> dict:
         return {"threshold": self._params["threshold"]}
 
-    def _static_extra(self, q: np.ndarray) -> np.ndarray:
-        robot = self.robot
-        if not robot.spring_joints and not robot.torque_offset.any():
-            return np.zeros(robot.nq)
-        return robot.torque_offset - robot.spring_torque(q)
-
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])
+        robot = self.robot  # the calibrated offsets and springs, for the per-update correction below
+        self._springs = [(joint, tuple(map(float, c))) for joint, c in zip(robot.spring_joints, robot.spring_coefficients)
+                         if np.any(c)]
+        self._offset = robot.torque_offset.copy() if robot.torque_offset.any() else None
+
+    def _static_extra(self, q: np.ndarray) -> np.ndarray | None:
+        """offset − spring(q) (N·m, (nq,)), or None when the model has neither (uncalibrated). Plain math: it
+        runs at every update, on one or two joints."""
+        if self._offset is None and not self._springs:
+            return None
+        extra = np.zeros(self.robot.nq) if self._offset is None else self._offset.copy()
+        for joint, (c0, c1, c2, c3) in self._springs:
+            a = float(q[joint])
+            extra[joint] -= c0 * math.sin(a) + c1 * math.cos(a) + c2 * math.sin(2 * a) + c3 * math.cos(2 * a)
+        return extra
 
     def reset(self) -> None:
         super().reset()
@@ -127,10 +136,12 @@ class SeedParticleFilter(Detector):
         # the calibrated sensor offsets and parallel springs (at rest: no friction), at the measured angles
         extra = self._static_extra(sample.q)
         log_eta = self.robot.kernels.seed_pf_step(
-            q_ref, sample.tau - extra, self._params["sigma_q"], self._params["sigma_tau"], self._params["seed"],
-            self._step_index, self._particles, self._loglik, self._prior, self._mean, self._predicted)
+            q_ref, sample.tau if extra is None else sample.tau - extra, self._params["sigma_q"],
+            self._params["sigma_tau"], self._params["seed"], self._step_index, self._particles, self._loglik,
+            self._prior, self._mean, self._predicted)
         self._step_index += 1
-        self._predicted += extra
+        if extra is not None:
+            self._predicted += extra
         score = -log_eta
         collision = score > self.threshold
         link = force = point = None
