@@ -165,3 +165,19 @@ def test_an_interrupted_recording_is_a_readable_bag(ros_env, tmp_path):
     assert node.returncode == 130 and "interrupted (SIGINT)" in err, err
     log = load_samples(tmp_path / "cut.bag", load_robot("baxter_left").joint_names)
     assert log.duration > 1.0
+
+
+def test_reset_clears_the_alarm_and_the_detector_restarts(ros_env, tmp_path):
+    """The uncalibrated detector alarms at once on the spring-loaded arm and halts it; a reset on
+    /torquewatch/reset clears the latch, the detector restarts and (the model still wrong) alarms again."""
+    sim = _Sim(ros_env, "free", tmp_path / "sim.json")
+    node = subprocess.Popen(_torquewatch("ros", "--duration", "7", "--json"), env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.5)
+    subprocess.run(["rostopic", "pub", "-1", "/torquewatch/reset", "std_msgs/Empty", "{}"], env=ros_env,
+                   capture_output=True, timeout=30)
+    out, err = node.communicate(timeout=60)
+    sim.stop()
+    assert node.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["resets"] == 1 and summary["alarms"] == 2 and summary["halted"]

@@ -194,6 +194,8 @@ class NodeSummary:
     samples: int = 0
     skipped_messages: int = 0
     stalls: int = 0
+    alarms: int = 0
+    resets: int = 0
     fault: str | None = None
 
 
@@ -319,6 +321,7 @@ class MonitorNode:
                 self.monitor.reset()
                 self._halt_wall = None
                 self._reset_pending = False
+                self._summary.resets += 1
             sample = Sample(t=stamp, q=q, qd=qd, tau=tau, q_cmd=self._q_cmd)
             step = self.monitor.step(sample)
             decision = step.decision
@@ -361,12 +364,15 @@ class MonitorNode:
     def _on_alarm(self, step, stamp: float) -> None:
         decision = step.decision
         summary = self._summary
-        summary.collision_detected = True
-        summary.detection_stamp = float(stamp)
-        summary.fault = decision.fault
+        summary.alarms += 1
+        if not summary.collision_detected:  # the summary describes the first alarm (a reset may bring others)
+            summary.collision_detected = True
+            summary.detection_stamp = float(stamp)
+            summary.fault = decision.fault
+            if self.moves is not None:
+                summary.detected_during_move = self.moves.commanded if self.moves.commanded > 0 else None
         if self.moves is not None:
-            summary.detected_during_move = self.moves.commanded if self.moves.commanded > 0 else None
-            self.moves.stopped = self.halt  # only monitoring (--no-halt): the experiment goes on
+            self.moves.stopped = self.moves.stopped or self.halt  # only monitoring (--no-halt): it goes on
         if self.halt:
             summary.halted = True
             self._halt_wall = time.monotonic()
@@ -500,7 +506,8 @@ class MonitorNode:
         result = {"detector": s.detector, "moves_commanded": s.moves_commanded, "moves_completed": s.moves_completed,
                   "collision_detected": s.collision_detected, "detected_during_move": s.detected_during_move,
                   "halted": s.halted, "detection_stamp": s.detection_stamp, "latency_ms": s.latency_ms,
-                  "samples": s.samples, "skipped_messages": s.skipped_messages, "stalls": s.stalls}
+                  "samples": s.samples, "skipped_messages": s.skipped_messages, "stalls": s.stalls,
+                  "alarms": s.alarms, "resets": s.resets}
         if s.fault:
             result["fault"] = s.fault
         if self._recorder is not None or self.record_path is not None:
