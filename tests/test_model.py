@@ -151,3 +151,12 @@ def test_branching_tree_needs_a_tip():
     path = Path(tw.load_robot("panda").urdf_path)
     with pytest.raises(tw.InputError, match="pass tip="):
         tw.load_robot(path)
+
+
+def test_the_scalar_spring_torque_is_the_basis_times_its_coefficients():
+    from torquewatch.model import spring_basis, spring_torque_at
+
+    rng = np.random.default_rng(4)
+    for angle, coefficients in zip(rng.uniform(-3, 3, 20), rng.normal(scale=20, size=(20, 4))):
+        assert spring_torque_at(angle, tuple(coefficients)) == pytest.approx(float(spring_basis(angle) @ coefficients),
+                                                                              abs=1e-9)

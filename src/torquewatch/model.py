@@ -8,6 +8,7 @@ names, limits, and the compiled constants used by the batched kernels. Per-call 
 
 from __future__ import annotations
 
+import math
 import os
 import sysconfig
 import threading
@@ -23,7 +24,7 @@ from . import kernels
 from .samples import InputError, as_joint_array, as_joint_vector
 
 __all__ = ["Robot", "load_robot", "known_robots", "perturbed_robot", "random_surface_push", "random_targets",
-           "COULOMB_SMOOTHING", "smooth_sign", "spring_basis", "SPRING_BASIS_SIZE"]
+           "COULOMB_SMOOTHING", "smooth_sign", "spring_basis", "spring_torque_at", "SPRING_BASIS_SIZE"]
 
 #: Velocity scale (rad/s) below which Coulomb friction fades out: sign(q̇) ≈ tanh(q̇ / 0.01).
 COULOMB_SMOOTHING = 0.01
@@ -46,6 +47,13 @@ def spring_basis(angle: np.ndarray) -> np.ndarray:
     (torque −k (L(θ) − L₀) ∂L/∂θ) is smooth and periodic in θ; two harmonics fit it over a joint's range."""
     angle = np.asarray(angle, dtype=float)
     return np.stack([np.sin(angle), np.cos(angle), np.sin(2 * angle), np.cos(2 * angle)], axis=-1)
+
+
+def spring_torque_at(angle: float, coefficients: tuple[float, float, float, float]) -> float:
+    """``spring_basis(angle) @ coefficients`` for one joint angle (rad), in plain math: for per-sample loops,
+    where numpy's call overhead would dominate (N·m)."""
+    c0, c1, c2, c3 = coefficients
+    return c0 * math.sin(angle) + c1 * math.cos(angle) + c2 * math.sin(2 * angle) + c3 * math.cos(2 * angle)
 
 _REVOLUTE = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
 

@@ -342,13 +342,15 @@ class Detector(ABC):
             self.nominal_robot.with_spring_joints(tuple(spring_joints))
         max_gap = self._params["max_gap"]
         folds = cross_validation_folds(trials) if identify else [(trials, trials)]
-        held_values, held_errors = [], []
+        held_values, held_errors, held_samples = [], [], 0
         for fit, held in folds:
             robot = identify_dynamics(nominal, fit, torque_noise=torque_noise, max_gap=max_gap).robot \
                 if identify else nominal
             self._use_model(robot)
             held_values.append(self._scores_over(held))
-            held_errors.append(model_rms_error(robot, held, max_gap=max_gap) ** 2 * sum(len(h) for h in held))
+            count = sum(len(log) for log in held)
+            held_errors.append(model_rms_error(robot, held, max_gap=max_gap) ** 2 * count)
+            held_samples += count
         if identify:
             identified = identify_dynamics(nominal, trials, torque_noise=torque_noise, max_gap=max_gap)
             robot, rms_before, rms_in, noise = (identified.robot, identified.rms_before_nm,
@@ -357,7 +359,7 @@ class Detector(ABC):
             robot = nominal
             rms_before = rms_in = model_rms_error(robot, trials, max_gap=max_gap)
             noise = estimate_noise(trials, max_gap=max_gap)
-        rms_after = np.sqrt(np.sum(held_errors, axis=0) / sum(sum(len(h) for h in held) for _, held in folds))
+        rms_after = np.sqrt(np.sum(held_errors, axis=0) / held_samples)
         values = np.concatenate(held_values)
         duration = sum(log.duration for log in trials)
         held_duration = sum(log.duration for _, held in folds for log in held)

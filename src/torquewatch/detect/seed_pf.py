@@ -19,7 +19,8 @@ import math
 import numpy as np
 
 from ..bench import register_benchmark
-from ..samples import InputError, Sample, SampleLog
+from ..model import spring_torque_at
+from ..samples import Sample, SampleLog
 from .base import Decision, Detector, Parameter
 from .calibration import threshold_for_rate
 from .contact import ContactTracker
@@ -60,14 +61,13 @@ class SeedParticleFilter(Detector):
         self._offset = robot.torque_offset.copy() if robot.torque_offset.any() else None
 
     def _static_extra(self, q: np.ndarray) -> np.ndarray | None:
-        """offset − spring(q) (N·m, (nq,)), or None when the model has neither (uncalibrated). Plain math: it
-        runs at every update, on one or two joints."""
+        """offset − spring(q) (N·m, (nq,)), or None when the model has neither (uncalibrated); the spring per
+        joint in plain math (``spring_torque_at``): it runs at every update."""
         if self._offset is None and not self._springs:
             return None
         extra = np.zeros(self.robot.nq) if self._offset is None else self._offset.copy()
-        for joint, (c0, c1, c2, c3) in self._springs:
-            a = float(q[joint])
-            extra[joint] -= c0 * math.sin(a) + c1 * math.cos(a) + c2 * math.sin(2 * a) + c3 * math.cos(2 * a)
+        for joint, coefficients in self._springs:
+            extra[joint] -= spring_torque_at(float(q[joint]), coefficients)
         return extra
 
     def reset(self) -> None:

@@ -189,12 +189,12 @@ def _scan_ros1_chunks(path: Path, store) -> tuple[list[tuple[str, str]], list[_M
 def _messages(path: Path, store):
     """(connections [(topic, msgtype)], message iterator factory, note) for a ROS 1 bag file or a ROS 2 bag
     folder; a ROS 1 bag without its index (cut off) is scanned chunk by chunk, with a note of where it stops."""
-    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.highlevel import AnyReader
 
     try:
         reader = AnyReader([path], default_typestore=store)
         reader.open()
-    except (AnyReaderError, Exception) as err:  # rosbags raises several types for a damaged file
+    except Exception as err:  # rosbags raises several types (AnyReaderError, ReaderError, …) for a damaged file
         if path.is_file():
             connections, messages, stopped = _scan_ros1_chunks(path, store)
             if not messages:
