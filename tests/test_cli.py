@@ -122,3 +122,8 @@ def test_an_interrupted_evaluation_keeps_the_finished_scenarios(tmp_path):
     metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert metrics["interrupted"] and 0 < metrics["scenarios"] < metrics["scenarios_planned"]
     assert "Interrupted" in (tmp_path / "ev" / "report.md").read_text()
+
+
+def test_an_interrupted_demo_is_one_line(tmp_path):
+    code, _, err = _interrupt_after(["demo", "--out", str(tmp_path / "demo")], 2.5, "SIGINT")
+    assert code == 130 and "interrupted: the demo did not finish" in err and "Traceback" not in err

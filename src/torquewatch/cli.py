@@ -160,8 +160,14 @@ def demo(
         else:
             err_console.print(f"calibrating {detector} on a separate collision-free run of the simulated arm, "
                               "as you would on your own robot")
-        result = run_demo(detector=detector, seed=seed, calibrate=not no_calibrate, out=out, progress=report,
-                          payload_kg=payload, model_error=model_error)
+        try:
+            with _TerminateAsInterrupt():
+                result = run_demo(detector=detector, seed=seed, calibrate=not no_calibrate, out=out, progress=report,
+                                  payload_kg=payload, model_error=model_error)
+        except KeyboardInterrupt:
+            progress.stop()
+            err_console.print("interrupted: the demo did not finish (nothing was written)")
+            raise typer.Exit(130) from None
         for task in tasks.values():
             progress.update(task, completed=1.0)
     if result.calibration is not None:
