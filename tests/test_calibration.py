@@ -15,7 +15,7 @@ from torquewatch.evaluate.metrics import alarm_onsets, contact_intervals
 from torquewatch.model import random_surface_push
 from torquewatch.sim import ArmSimulator, PushSpec, SimConfig, run_moves, simulate_scenario
 
-DETECTORS = ["seed_pf", "residual", "momentum_observer"]
+DETECTORS = ["seed_pf", "residual", "momentum_observer", "dynamics_pf"]
 ARM = dict(arm_seed=7, model_error=0.03, payload_kg=0.5)  # one simulated arm throughout
 # moves are commanded at 3, 10 and 17 s and settle within 3 s; pushes last 2.5 s at rest (a hand that presses and
 # holds: the servo's integral action takes ~1.5 s to bring the pushed arm still again, and seed_pf judges only a

@@ -4,12 +4,14 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from torquewatch.evaluate.suite import detector_metrics, run_suite
 
 METRIC_KEYS = {"false_alarms_per_hour", "detection_rate", "median_delay_s", "p95_delay_s", "isolation_rate",
-               "force_rel_err_median", "min_detectable_force_n", "auc", "false_alarms_per_hour_upper95",
+               "force_rel_err_median", "force_magnitude_rel_err_median", "force_magnitude_rel_err_p90",
+               "min_detectable_force_n", "auc", "false_alarms_per_hour_upper95",
                "false_alarm_onsets", "contact_free_hours", "detection_by_force", "detection_by_force_and_link",
                "min_detectable_force_by_link_n"}
 
@@ -31,7 +33,8 @@ def test_local_processes_give_the_serial_result():
 def test_metrics_from_hand_made_results():
     def outcome(detected, delay, link_true, link_est, force, err, level=None):
         return {"onset_t": 0.0, "end_t": 0.3, "link_true": link_true, "force_true_n": force, "detected": detected,
-                "delay_s": delay, "link_estimated": link_est, "force_rel_err": err, "force_level_n": level}
+                "delay_s": delay, "link_estimated": link_est, "force_rel_err": err, "force_level_n": level,
+                "force_magnitude_rel_err": None if err is None else err / 2}
 
     results = [{"sim_s": 3600.0, "detectors": {"d": {
         "contact_free_s": 1800.0, "false_alarm_onsets": 3,
@@ -44,6 +47,8 @@ def test_metrics_from_hand_made_results():
     assert m["median_delay_s"] == pytest.approx(0.02)
     assert m["isolation_rate"] == pytest.approx(2 / 3)
     assert m["force_rel_err_median"] == pytest.approx(0.2)
+    assert m["force_magnitude_rel_err_median"] == pytest.approx(0.1)
+    assert m["force_magnitude_rel_err_p90"] == pytest.approx(np.percentile([0.05, 0.15, 0.1], 90))
     assert m["min_detectable_force_n"] == 10.0  # every contact of 10 N and more was detected
     assert m["auc"] == pytest.approx(15 / 16)  # 0.5 loses only to the 1.0 window
     # 3 false alarms in 0.5 h: the one-sided 95 % Poisson bound is 7.75 events, 15.5/h

@@ -160,3 +160,18 @@ def test_the_scalar_spring_torque_is_the_basis_times_its_coefficients():
     for angle, coefficients in zip(rng.uniform(-3, 3, 20), rng.normal(scale=20, size=(20, 4))):
         assert spring_torque_at(angle, tuple(coefficients)) == pytest.approx(float(spring_basis(angle) @ coefficients),
                                                                               abs=1e-9)
+
+
+def test_momentum_terms_equal_the_matrices_they_stand_for(baxter, rng):
+    """The observer's fast per-sample terms: p = M q̇ and Cᵀq̇ − g − extra, with springs, offsets and friction,
+    against Pinocchio's mass and Coriolis matrices and the robot's own gravity and extra torque."""
+    robot = baxter.with_dynamic_parameters(baxter.dynamic_parameters(), damping=np.full(7, 0.3),
+                                           friction=np.full(7, 0.2), torque_offset=rng.normal(size=7),
+                                           spring_coefficients=rng.normal(size=(1, 4)))
+    assert robot.spring_coefficients.any()
+    for _ in range(5):
+        q, qd = robot.random_configuration(1, rng)[0], rng.normal(size=7)
+        momentum, terms = robot.momentum_terms(q, qd)
+        np.testing.assert_allclose(momentum, robot.mass_matrix(q) @ qd, atol=1e-12)
+        expected = robot.coriolis_matrix(q, qd).T @ qd - robot.gravity(q) - robot.extra_joint_torque(q, qd)
+        np.testing.assert_allclose(terms, expected, atol=1e-9)

@@ -564,6 +564,359 @@ double resampling_offset(uint64_t seed, uint64_t step) {
   return uniform_open(step_key(seed, step) ^ kResampleStream, 0);
 }
 
+
+// ---------------------------------------------------------------------------------------------
+// Contact hypotheses (DESIGN section 4, the contact particle filter). A hypothesis is a point on a link's
+// capsule surface (link frame); its force F (N, world) is the friction-cone-constrained least-squares fit
+//   min_a || W (J_c^T D a - y) ||^2 + ridge |a|^2,  a >= 0,  F = D a,
+// where D holds the 4 edges of the friction pyramid around the inward normal and W = diag(weight). The
+// 4-variable non-negative problem is solved exactly: the optimum is the unconstrained solution on the
+// support set of smallest cost among those that are non-negative, over all 15 support sets (and a = 0).
+// A force above max_force is scaled down to it (the cost is re-evaluated). cost = the minimized objective.
+struct LinkFrames {  // the links' placements and frame Jacobians at the current q (world-aligned)
+  const double* R;   // (nq, 3, 3) link rotation, row-major
+  const double* o;   // (nq, 3) link origin (m)
+  const double* J;   // (nq, 6, nq) [linear; angular] frame Jacobian rows
+  int nq;
+};
+
+struct Capsules {  // per link, in the link frame: start (3), axis = end - start (3), radius, tangent basis u, v,
+                   // end_cap (1: the end hemisphere is contact surface)
+  const double* start;
+  const double* axis;
+  const double* radius;
+  const double* u;
+  const double* v;
+  const double* end_cap;
+};
+
+inline void rotate(const double* R, const double* x, double* out) {
+  for (int a = 0; a < 3; ++a) out[a] = R[3 * a] * x[0] + R[3 * a + 1] * x[1] + R[3 * a + 2] * x[2];
+}
+
+struct FitSettings {
+  double mu, ridge, max_force;
+};
+
+// Lane-parallel small solves: for a support set `idx` of size K, solve G_SS a = h_S on every lane by an
+// unrolled Cholesky factorization (G is positive definite: the ridge), then keep the lanes where a >= 0 and
+// the cost y'y - a'h_S beats the best so far.
+template <int K>
+inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kBlock], const double (&yy)[kBlock],
+                        const int (&idx)[K], double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
+  // LDL^T without square roots: L unit lower triangular (below the diagonal), d = D, inv_d = 1 / D
+  alignas(64) double L[K][K][kBlock], d[K][kBlock], inv_d[K][kBlock], z[K][kBlock], a[K][kBlock];
+  for (int i = 0; i < K; ++i) {
+    for (int j = 0; j < i; ++j) {
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        double sum = G[idx[i]][idx[j]][l];
+        for (int m = 0; m < j; ++m) sum -= L[i][m][l] * L[j][m][l] * d[m][l];
+        L[i][j][l] = sum * inv_d[j][l];
+      }
+    }
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      double diagonal = G[idx[i]][idx[i]][l];
+      for (int m = 0; m < i; ++m) diagonal -= L[i][m][l] * L[i][m][l] * d[m][l];
+      d[i][l] = std::max(diagonal, 1e-300);
+      inv_d[i][l] = 1.0 / d[i][l];
+    }
+  }
+  for (int i = 0; i < K; ++i) {
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      double sum = h[idx[i]][l];
+      for (int m = 0; m < i; ++m) sum -= L[i][m][l] * z[m][l];
+      z[i][l] = sum;
+    }
+  }
+  for (int i = K - 1; i >= 0; --i) {
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      double sum = z[i][l] * inv_d[i][l];
+      for (int m = i + 1; m < K; ++m) sum -= L[m][i][l] * a[m][l];
+      a[i][l] = sum;
+    }
+  }
+  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    bool feasible = true;
+    double reduction = 0.0;
+    for (int i = 0; i < K; ++i) {
+      feasible = feasible && a[i][l] >= 0.0;
+      reduction += a[i][l] * h[idx[i]][l];
+    }
+    const double cost = yy[l] - reduction;  // the objective at the subset optimum: y'y - a'h
+    const bool better = feasible && cost < best_cost[l];
+    best_cost[l] = better ? cost : best_cost[l];
+    for (int m = 0; m < 4; ++m) {
+      double value = 0.0;
+      for (int i = 0; i < K; ++i) value = idx[i] == m ? a[i][l] : value;
+      best[m][l] = better ? value : best[m][l];
+    }
+  }
+}
+
+// Fit `count` hypotheses (links, points and outward normals in the link frames) to y with weights w:
+// forces (count, 3) and costs (count,). Blocks of kBlock hypotheses are processed lane-parallel; the optimum
+// of the 4-variable non-negative problem is the cheapest non-negative solution over all 15 support sets
+// (and a = 0): the constrained optimum is one of them, and each of them is a feasible point.
+void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const double* y, const double* w,
+                        const int32_t* links, const double* points, const double* normals, int64_t count,
+                        double* force_out, double* cost_out) {
+  const int nq = lf.nq;
+  double yw[kMaxJoints], yy0 = 0.0;
+  for (int j = 0; j < nq; ++j) {
+    yw[j] = w[j] * y[j];
+    yy0 += yw[j] * yw[j];
+  }
+  const double edge_norm = 1.0 / std::sqrt(1.0 + fs.mu * fs.mu);
+  for (int64_t row = 0; row < count; row += kBlock) {
+    const int valid = static_cast<int>(std::min<int64_t>(kBlock, count - row));
+    alignas(64) double D[4][3][kBlock], B[3][kMaxJoints][kBlock];
+    for (int l = 0; l < kBlock; ++l) {
+      const int64_t i = row + std::min(l, valid - 1);
+      const int k = links[i];
+      const double* R = lf.R + 9 * k;
+      const double* J = lf.J + static_cast<int64_t>(6) * nq * k;
+      double r[3], nw[3];
+      rotate(R, points + 3 * i, r);
+      rotate(R, normals + 3 * i, nw);
+      double helper[3] = {1.0, 0.0, 0.0};
+      if (std::fabs(nw[0]) > 0.9) helper[0] = 0.0, helper[1] = 1.0;
+      double t1[3] = {nw[1] * helper[2] - nw[2] * helper[1], nw[2] * helper[0] - nw[0] * helper[2],
+                      nw[0] * helper[1] - nw[1] * helper[0]};
+      const double t1n = 1.0 / std::sqrt(t1[0] * t1[0] + t1[1] * t1[1] + t1[2] * t1[2]);
+      for (double& c : t1) c *= t1n;
+      const double t2[3] = {nw[1] * t1[2] - nw[2] * t1[1], nw[2] * t1[0] - nw[0] * t1[2],
+                            nw[0] * t1[1] - nw[1] * t1[0]};
+      for (int c = 0; c < 3; ++c) {  // friction pyramid edges: -n + mu (+-t1 or +-t2), unit length
+        D[0][c][l] = edge_norm * (-nw[c] + fs.mu * t1[c]);
+        D[1][c][l] = edge_norm * (-nw[c] - fs.mu * t1[c]);
+        D[2][c][l] = edge_norm * (-nw[c] + fs.mu * t2[c]);
+        D[3][c][l] = edge_norm * (-nw[c] - fs.mu * t2[c]);
+      }
+      for (int j = 0; j < nq; ++j) {  // B = J_c W (3 x nq), with J_c column j = Jv_j - r x Jw_j
+        const double wx = J[3 * nq + j], wy = J[4 * nq + j], wz = J[5 * nq + j];
+        B[0][j][l] = w[j] * (J[0 * nq + j] - (r[1] * wz - r[2] * wy));
+        B[1][j][l] = w[j] * (J[1 * nq + j] - (r[2] * wx - r[0] * wz));
+        B[2][j][l] = w[j] * (J[2 * nq + j] - (r[0] * wy - r[1] * wx));
+      }
+    }
+    // force-space normal equations G3 = B B^T (3 x 3), h3 = B yw
+    alignas(64) double G3[3][3][kBlock], h3[3][kBlock];
+    for (int c = 0; c < 3; ++c) {
+      for (int d = c; d < 3; ++d) {
+        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+          double sum = 0.0;
+          for (int j = 0; j < nq; ++j) sum += B[c][j][l] * B[d][j][l];
+          G3[c][d][l] = sum;
+          G3[d][c][l] = sum;
+        }
+      }
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        double sum = 0.0;
+        for (int j = 0; j < nq; ++j) sum += B[c][j][l] * yw[j];
+        h3[c][l] = sum;
+      }
+    }
+    // edge space: G = D^T G3 D + ridge I (4 x 4), h = D^T h3
+    alignas(64) double G[4][4][kBlock], h[4][kBlock], yy[kBlock], best_cost[kBlock], best[4][kBlock];
+    for (int m = 0; m < 4; ++m) {
+      for (int n = m; n < 4; ++n) {
+        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+          double sum = 0.0;
+          for (int c = 0; c < 3; ++c)
+            for (int d = 0; d < 3; ++d) sum += D[m][c][l] * G3[c][d][l] * D[n][d][l];
+          G[m][n][l] = sum + (m == n ? fs.ridge : 0.0);
+          G[n][m][l] = G[m][n][l];
+        }
+      }
+      TW_SIMD for (int l = 0; l < kBlock; ++l) h[m][l] = D[m][0][l] * h3[0][l] + D[m][1][l] * h3[1][l] + D[m][2][l] * h3[2][l];
+    }
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      yy[l] = yy0;
+      best_cost[l] = yy0;  // a = 0
+      for (int m = 0; m < 4; ++m) best[m][l] = 0.0;
+    }
+    static constexpr int s1[4][1] = {{0}, {1}, {2}, {3}};
+    static constexpr int s2[6][2] = {{0, 1}, {0, 2}, {0, 3}, {1, 2}, {1, 3}, {2, 3}};
+    static constexpr int s3[4][3] = {{0, 1, 2}, {0, 1, 3}, {0, 2, 3}, {1, 2, 3}};
+    static constexpr int s4[4] = {0, 1, 2, 3};
+    for (const auto& idx : s1) try_support<1>(G, h, yy, idx, best_cost, best);
+    for (const auto& idx : s2) try_support<2>(G, h, yy, idx, best_cost, best);
+    for (const auto& idx : s3) try_support<3>(G, h, yy, idx, best_cost, best);
+    try_support<4>(G, h, yy, s4, best_cost, best);
+    for (int l = 0; l < valid; ++l) {
+      const int64_t i = row + l;
+      double* f = force_out + 3 * i;
+      for (int c = 0; c < 3; ++c)
+        f[c] = best[0][l] * D[0][c][l] + best[1][l] * D[1][c][l] + best[2][l] * D[2][c][l] + best[3][l] * D[3][c][l];
+      const double magnitude = std::sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]);
+      double cost = best_cost[l];
+      if (magnitude > fs.max_force) {  // scaled to the bound: the objective at s a
+        const double scale = fs.max_force / magnitude;
+        double aGa = 0.0, ah = 0.0;
+        for (int m = 0; m < 4; ++m) {
+          ah += best[m][l] * h[m][l];
+          for (int n = 0; n < 4; ++n) aGa += best[m][l] * G[m][n][l] * best[n][l];
+        }
+        for (int c = 0; c < 3; ++c) f[c] *= scale;
+        cost = yy[l] - 2.0 * scale * ah + scale * scale * aGa;
+      }
+      cost_out[i] = cost;
+    }
+  }
+}
+
+// The closest point of link k's contact surface to p (link frame) and the outward normal there. The surface
+// is the capsule's cylinder, plus its end hemisphere where end_cap[k] (the last link's tip): the other ends
+// lie inside the next or previous link's capsule, where a contact belongs to that link.
+inline void project_to_capsule(const Capsules& cap, int k, const double* p, double* point, double* normal) {
+  const double* s = cap.start + 3 * k;
+  const double* ax = cap.axis + 3 * k;
+  const double radius = cap.radius[k];
+  const double len2 = ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2];
+  const double t_free = len2 > 1e-12 ? ((p[0] - s[0]) * ax[0] + (p[1] - s[1]) * ax[1] + (p[2] - s[2]) * ax[2]) / len2 : 1.0;
+  const bool on_cap = cap.end_cap[k] > 0.5 && t_free > 1.0;
+  const double t = std::min(1.0, std::max(0.0, t_free));
+  double d[3], c[3];
+  for (int a = 0; a < 3; ++a) {
+    c[a] = s[a] + t * ax[a];
+    d[a] = p[a] - c[a];
+  }
+  if (!on_cap && len2 > 1e-12) {  // on the cylinder: the radial direction only
+    const double along = (d[0] * ax[0] + d[1] * ax[1] + d[2] * ax[2]) / len2;
+    for (int a = 0; a < 3; ++a) d[a] -= along * ax[a];
+  }
+  const double dn = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+  if (dn < 1e-9) {  // on the axis: leave along the capsule's u direction
+    for (int a = 0; a < 3; ++a) d[a] = cap.u[3 * k + a];
+  } else {
+    for (double& x : d) x /= dn;
+  }
+  for (int a = 0; a < 3; ++a) {
+    normal[a] = d[a];
+    point[a] = c[a] + radius * d[a];
+  }
+}
+
+// A point uniformly distributed on link k's contact surface (above) from 2 uniforms in (0, 1).
+inline void capsule_surface_point(const Capsules& cap, int k, double u1, double u2, double* point) {
+  const double* s = cap.start + 3 * k;
+  const double* ax = cap.axis + 3 * k;
+  const double* u = cap.u + 3 * k;
+  const double* v = cap.v + 3 * k;
+  const double radius = cap.radius[k];
+  const double length = std::sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2]);
+  // share of the area: cylinder 2 pi r L, end hemisphere 2 pi r^2
+  const double cylinder = length / (length + (cap.end_cap[k] > 0.5 ? radius : 0.0));
+  const double phi = kTwoPi * u2;
+  const double c = std::cos(phi), sn = std::sin(phi);
+  if (u1 < cylinder) {
+    const double along = u1 / cylinder;
+    for (int a = 0; a < 3; ++a) point[a] = s[a] + along * ax[a] + radius * (c * u[a] + sn * v[a]);
+  } else {
+    const double z = (u1 - cylinder) / (1.0 - cylinder);  // uniform on the hemisphere
+    const double rho = std::sqrt(std::max(0.0, 1.0 - z * z));
+    for (int a = 0; a < 3; ++a) {
+      const double direction = length > 1e-9 ? ax[a] / length : 0.0;
+      point[a] = s[a] + ax[a] + radius * (rho * (c * u[a] + sn * v[a]) + z * direction);
+    }
+  }
+}
+
+constexpr uint64_t kBirthStream = 0x5EEDB1A7C0FFEE11ull;
+
+// Uniforms in (0, 1) of the birth stream for (seed, step): index 4 i + {0: birth?, 1: link, 2, 3: surface point}
+// belongs to particle i.
+void draw_birth_uniforms(uint64_t seed, uint64_t step, Out1 out) {
+  const uint64_t key = step_key(seed, step) ^ kBirthStream;
+  for (int64_t i = 0; i < static_cast<int64_t>(out.shape(0)); ++i) out(i) = uniform_open(key, static_cast<uint64_t>(i));
+}
+
+using In1i = nb::ndarray<const int32_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+using Out1i = nb::ndarray<int32_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+
+// Fit every hypothesis (link[i], point[i], normal[i]) to y: force_out (P, 3), cost_out (P,).
+void contact_fit(In3 rotation, In2 origin, In3 jacobian, In1i link, In2 point, In2 normal, In1 y, In1 weight,
+                 double mu, double ridge, double max_force, Out2 force_out, Out1 cost_out) {
+  const LinkFrames lf{rotation.data(), origin.data(), jacobian.data(), static_cast<int>(y.shape(0))};
+  const FitSettings fs{mu, ridge, max_force};
+  const int64_t n = static_cast<int64_t>(link.shape(0));
+  const int32_t* lk = link.data();
+  const double *p = point.data(), *nr = normal.data(), *yp = y.data(), *wp = weight.data();
+  double* f = force_out.data();
+  double* c = cost_out.data();
+  nb::gil_scoped_release release;
+  fit_contacts_block(lf, fs, yp, wp, lk, p, nr, n, f, c);
+}
+
+// One update of the contact particle filter's location posterior (DESIGN section 4), in one pass:
+//   proposal: with probability birth_fraction (or when the particle has no link yet, -1) a fresh point
+//     uniform on a uniformly chosen link; otherwise the point moved by N(0, diffusion^2 I)
+//     (truncated at +-3) and projected back onto its capsule;
+//   fit: force and cost of every proposed hypothesis (contact_fit above); log-likelihood -cost / 2;
+//   systematic resampling by the likelihoods: index_out (N,) into the proposal.
+// Returns log of the mean likelihood of the proposals, log((1/N) sum exp(-cost / 2)).
+double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, In2 cap_axis, In1 cap_radius,
+                        In2 cap_u, In2 cap_v, In1 cap_end, In1i link_in, In2 point_in, In1 y, In1 weight, double mu, double ridge,
+                        double max_force, double diffusion, double birth_fraction, uint64_t seed,
+                        uint64_t step, Out1i link_out, Out2 point_out, Out2 normal_out, Out2 force_out,
+                        Out1 loglik_out, Out1i index_out) {
+  const int nq = static_cast<int>(y.shape(0));
+  const LinkFrames lf{rotation.data(), origin.data(), jacobian.data(), nq};
+  const Capsules cap{cap_start.data(), cap_axis.data(), cap_radius.data(), cap_u.data(), cap_v.data(),
+                     cap_end.data()};
+  const FitSettings fs{mu, ridge, max_force};
+  const int64_t n = static_cast<int64_t>(link_in.shape(0));
+  const int32_t* lk_in = link_in.data();
+  const double *p_in = point_in.data(), *yp = y.data(), *wp = weight.data();
+  int32_t* lk = link_out.data();
+  double *p = point_out.data(), *nr = normal_out.data(), *f = force_out.data(), *ll = loglik_out.data();
+  int32_t* index = index_out.data();
+  nb::gil_scoped_release release;
+  const uint64_t key = step_key(seed, step);
+  std::vector<double> noise(static_cast<size_t>(3 * n));
+  truncated_normal(key, 3 * n, noise.data());
+  const uint64_t birth_key = key ^ kBirthStream;
+  double running_max = std::numeric_limits<double>::lowest();
+  for (int64_t i = 0; i < n; ++i) {
+    const double u_birth = uniform_open(birth_key, static_cast<uint64_t>(4 * i));
+    if (u_birth < birth_fraction || lk_in[i] < 0) {
+      const double u_link = uniform_open(birth_key, static_cast<uint64_t>(4 * i + 1));
+      const int k = std::min(nq - 1, static_cast<int>(u_link * nq));
+      const double u1 = uniform_open(birth_key, static_cast<uint64_t>(4 * i + 2));
+      const double u2 = uniform_open(birth_key, static_cast<uint64_t>(4 * i + 3));
+      double raw[3];
+      capsule_surface_point(cap, k, u1, u2, raw);
+      lk[i] = k;
+      project_to_capsule(cap, k, raw, p + 3 * i, nr + 3 * i);
+    } else {
+      double moved[3];
+      for (int a = 0; a < 3; ++a) moved[a] = p_in[3 * i + a] + diffusion * noise[3 * i + a];
+      lk[i] = lk_in[i];
+      project_to_capsule(cap, lk_in[i], moved, p + 3 * i, nr + 3 * i);
+    }
+  }
+  fit_contacts_block(lf, fs, yp, wp, lk, p, nr, n, f, ll);
+  for (int64_t i = 0; i < n; ++i) {
+    ll[i] *= -0.5;
+    running_max = std::max(running_max, ll[i]);
+  }
+  std::vector<double> cdf(static_cast<size_t>(n));
+  double acc = 0.0;
+  for (int64_t i = 0; i < n; ++i) {
+    acc += std::exp(ll[i] - running_max);
+    cdf[i] = acc;
+  }
+  const double u0 = uniform_open(key ^ kResampleStream, 0);
+  const double scale = acc / static_cast<double>(n);
+  int64_t src = 0;
+  for (int64_t k = 0; k < n; ++k) {
+    const double u = (u0 + static_cast<double>(k)) * scale;
+    while (src < n - 1 && cdf[src] < u) ++src;
+    index[k] = static_cast<int32_t>(src);
+  }
+  return running_max + std::log(acc) - std::log(static_cast<double>(n));
+}
+
 }  // namespace
 
 NB_MODULE(_kernels, m) {
@@ -581,6 +934,16 @@ NB_MODULE(_kernels, m) {
            nb::arg("loglik_out"), nb::arg("prior_out"), nb::arg("mean_out"), nb::arg("predicted_out"));
   m.def("draw_truncated_normal", &draw_truncated_normal, nb::arg("seed"), nb::arg("step"), nb::arg("out"));
   m.def("resampling_offset", &resampling_offset, nb::arg("seed"), nb::arg("step"));
+  m.def("draw_birth_uniforms", &draw_birth_uniforms, nb::arg("seed"), nb::arg("step"), nb::arg("out"));
+  m.def("contact_fit", &contact_fit, nb::arg("rotation"), nb::arg("origin"), nb::arg("jacobian"), nb::arg("link"),
+        nb::arg("point"), nb::arg("normal"), nb::arg("y"), nb::arg("weight"), nb::arg("mu"), nb::arg("ridge"),
+        nb::arg("max_force"), nb::arg("force_out"), nb::arg("cost_out"));
+  m.def("dynamics_pf_step", &dynamics_pf_step, nb::arg("rotation"), nb::arg("origin"), nb::arg("jacobian"),
+        nb::arg("cap_start"), nb::arg("cap_axis"), nb::arg("cap_radius"), nb::arg("cap_u"), nb::arg("cap_v"),
+        nb::arg("cap_end"), nb::arg("link_in"), nb::arg("point_in"), nb::arg("y"), nb::arg("weight"), nb::arg("mu"), nb::arg("ridge"),
+        nb::arg("max_force"), nb::arg("diffusion"), nb::arg("birth_fraction"),
+        nb::arg("seed"), nb::arg("step"), nb::arg("link_out"), nb::arg("point_out"), nb::arg("normal_out"),
+        nb::arg("force_out"), nb::arg("loglik_out"), nb::arg("index_out"));
   m.attr("BLOCK") = kBlock;
   m.attr("MAX_JOINTS") = kMaxJoints;
 }

@@ -130,7 +130,7 @@ def bench(
 
 @app.command()
 def demo(
-    detector: str = typer.Option("momentum_observer", help="Detector: seed_pf, residual or momentum_observer."),
+    detector: str = typer.Option("momentum_observer", help="Detector: seed_pf, residual, momentum_observer or dynamics_pf."),
     seed: int = typer.Option(0, help="Random seed (model error, moves, noise)."),
     out: Path = typer.Option(Path("demo-output"), help="Folder for summary.json, plots and logs."),
     no_calibrate: bool = typer.Option(False, "--no-calibrate", help="Skip the calibration run."),
@@ -275,7 +275,7 @@ def calibrate(
     log_files: list[Path] = typer.Argument(..., help="Collision-free logs (.npz, ROS 1 .bag or ROS 2 bag folder) of "
                                            "the robot in use: one or several trials (filters restart at each)."),
     out: Path = typer.Option(..., help="Detector configuration to write (.json)."),
-    detector: str = typer.Option("momentum_observer", help="Detector: seed_pf, residual or momentum_observer."),
+    detector: str = typer.Option("momentum_observer", help="Detector: seed_pf, residual, momentum_observer or dynamics_pf."),
     false_alarms_per_hour: float = typer.Option(0.1, help="Target false-alarm rate (1/h)."),
     identify: bool = typer.Option(True, help="Identify link parameters, friction, sensor offsets and springs "
                                   "before setting thresholds."),

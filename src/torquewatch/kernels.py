@@ -13,7 +13,7 @@ from . import _kernels
 from .samples import InputError, as_joint_array
 
 __all__ = ["ChainKernels", "gravity", "inverse_dynamics", "seed_pf_step", "draw_truncated_normal",
-           "resampling_offset"]
+           "resampling_offset", "draw_birth_uniforms"]
 
 ChainKernels = _kernels.ChainKernels
 MAX_JOINTS: int = _kernels.MAX_JOINTS
@@ -107,6 +107,14 @@ def draw_truncated_normal(seed: int, step: int, count: int) -> np.ndarray:
     """The standard normal draws truncated at ±3 that ``seed_pf_step`` uses for (seed, step): (count,)."""
     out = np.empty(count)
     _kernels.draw_truncated_normal(seed, step, out)
+    return out
+
+
+def draw_birth_uniforms(seed: int, step: int, count: int) -> np.ndarray:
+    """The uniforms in (0, 1) the contact particle update draws for (seed, step): (count,); particle i uses
+    4 i (reborn?), 4 i + 1 (link), 4 i + 2 and 4 i + 3 (surface point)."""
+    out = np.empty(count)
+    _kernels.draw_birth_uniforms(seed, step, out)
     return out
 
 

@@ -513,6 +513,20 @@ class Robot:
         m = pin.crba(self._model, self._data, q)
         return np.triu(m) + np.triu(m, 1).T
 
+    def momentum_terms(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The momentum observer's per-sample terms at one state: p = M(q) q̇ (nq,) and
+        Cᵀ(q, q̇) q̇ − g(q) − :meth:`extra_joint_torque` (nq,) N·m. For the per-sample hot path: q and qd
+        must be finite float64 (nq,) arrays (not checked; :class:`torquewatch.Sample` does that)."""
+        model, data = self._model, self._data
+        mass = pin.crba(model, data, q)  # the upper triangle is M's (as in mass_matrix)
+        momentum = np.triu(mass) @ qd + np.triu(mass, 1).T @ qd
+        coriolis = pin.computeCoriolisMatrix(model, data, q, qd)
+        gravity = pin.computeGeneralizedGravity(model, data, q)
+        extra = self.damping * qd + self.friction * smooth_sign(qd) + self.torque_offset
+        for row, joint in enumerate(self.spring_joints):
+            extra[joint] -= spring_torque_at(float(q[joint]), tuple(self.spring_coefficients[row]))
+        return momentum, coriolis.T @ qd - gravity - extra
+
     def coriolis_matrix(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """Coriolis matrix C(q, q̇), (nq, nq), with Ṁ − 2C skew-symmetric (Pinocchio's)."""
         q = as_joint_vector(q, "q", self.nq)

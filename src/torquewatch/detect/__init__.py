@@ -11,6 +11,9 @@ Which detector for which use:
     but needs accelerations: at 100 Hz their lag shows in fast moves.
   * ``momentum_observer`` — the industry's standard: no acceleration, first-order estimate of τ_ext,
     isolation and force identification; the default for motion at 100 Hz and 1 kHz.
+  * ``dynamics_pf`` — the contact particle filter on the full dynamics: the posterior probability of a
+    contact, its link, point and force at once; rest and motion; the most expensive (one compiled
+    particle update per sample: about 0.3 ms per sample at its default 500 particles).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import Any
 from ..model import Robot
 from ..samples import InputError
 from .base import Calibration, Decision, Detector, Parameter
+from .dynamics_pf import DynamicsParticleFilter
 from .momentum_observer import MomentumObserver
 from .residual import TorqueResidual
 from .seed_pf import SeedParticleFilter
@@ -30,7 +34,7 @@ __all__ = ["Calibration", "Decision", "Detector", "Parameter", "available_detect
            "load_detector", "detector_class", "DEFAULT_DETECTOR"]
 
 _REGISTRY: dict[str, type[Detector]] = {cls.kind: cls for cls in (SeedParticleFilter, TorqueResidual,
-                                                                  MomentumObserver)}
+                                                                  MomentumObserver, DynamicsParticleFilter)}
 DEFAULT_DETECTOR = "momentum_observer"
 
 

@@ -64,6 +64,7 @@ class Parameter:
     kind: type = float
     choices: tuple = ()
     minimum: float | None = None
+    maximum: float | None = None
 
     def check(self, name: str, value: Any) -> Any:
         if self.choices:
@@ -82,6 +83,8 @@ class Parameter:
             raise InputError(f"{name}: expected a finite number ({self.unit}), got {value!r}")
         if self.minimum is not None and converted < self.minimum:
             raise InputError(f"{name}: must be at least {self.minimum} {self.unit}, got {value!r}")
+        if self.maximum is not None and converted > self.maximum:
+            raise InputError(f"{name}: must be at most {self.maximum} {self.unit}, got {value!r}")
         return converted
 
 

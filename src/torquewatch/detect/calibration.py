@@ -259,13 +259,22 @@ def identify_dynamics(robot: Robot, trials: SampleLog | list[SampleLog], *, torq
     return Identification(identified, before, after, noise)
 
 
-def _correlation_factor(residual: np.ndarray) -> np.ndarray:
-    """(1 + ρ) / (1 − ρ) per joint, ρ the lag-1 autocorrelation of the residual rows (T, nq): how many
-    samples count as one in an AR(1) sequence (1 for white noise)."""
+def lag1_autocorrelation(residual: np.ndarray) -> np.ndarray:
+    """ρ per joint (nq,), the lag-1 autocorrelation of the rows (T, nq) of a residual (rows with NaN are
+    dropped), clipped to [0, 0.999]."""
+    residual = residual[np.isfinite(residual).all(axis=1)]
+    if len(residual) < 3:
+        return np.zeros(residual.shape[1])
     centred = residual - residual.mean(axis=0)
     variance = np.sum(centred ** 2, axis=0)
     rho = np.sum(centred[1:] * centred[:-1], axis=0) / np.maximum(variance, 1e-300)
-    rho = np.clip(rho, 0.0, 0.999)
+    return np.clip(rho, 0.0, 0.999)
+
+
+def _correlation_factor(residual: np.ndarray) -> np.ndarray:
+    """(1 + ρ) / (1 − ρ) per joint, ρ the lag-1 autocorrelation of the residual rows (T, nq): how many
+    samples count as one in an AR(1) sequence (1 for white noise)."""
+    rho = lag1_autocorrelation(residual)
     return (1.0 + rho) / (1.0 - rho)
 
 

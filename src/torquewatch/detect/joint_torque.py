@@ -1,6 +1,7 @@
 """Shared machinery of detectors that estimate the external joint torque τ_ext directly
 (``residual``, ``momentum_observer``): per-joint thresholds, a normalized score, debounce,
-isolation/identification at alarm, and per-joint threshold calibration.
+isolation/identification at alarm (the shared contact locator, ``contact.py``), and per-joint
+threshold calibration.
 
 score = maxᵢ |τ̂_ext,ᵢ| / θᵢ with threshold 1; a collision needs ``debounce`` consecutive samples over it.
 """
@@ -14,7 +15,7 @@ import numpy as np
 from ..samples import InputError, Sample, SampleLog
 from .base import Decision, Detector, Parameter
 from .calibration import threshold_for_rate
-from .contact import ContactTracker
+from .contact import ContactTracker, filter_autocorrelation, tempered_noise
 
 __all__ = ["JointTorqueDetector"]
 
@@ -22,11 +23,8 @@ JOINT_PARAMETERS = {
     "threshold_nm": Parameter(2.5, "N·m", "per-joint |τ_ext| threshold before calibration", minimum=1e-6),
     "debounce": Parameter(2, "samples", "consecutive samples over the threshold before a collision", kind=int,
                           minimum=1),
-    "isolation_fraction": Parameter(0.5, "", "a joint's residual is significant above this fraction of its "
-                                    "threshold (isolation: the last significant joint bounds the link)",
-                                    minimum=0.0),
-    "isolation_interval": Parameter(0.02, "s", "during an alarm, the contact link and force are re-estimated "
-                                    "this often", minimum=0.0),
+    "isolation_interval": Parameter(0.01, "s", "during an alarm, the contact locator is updated at most this "
+                                    "often (its particle posterior starts at the alarm onset)", minimum=0.0),
 }
 
 
@@ -68,18 +66,21 @@ class JointTorqueDetector(Detector):
         collision = self._over_count >= self._params["debounce"]
         link = force = point = None
         if collision:
-            significant = np.flatnonzero(ratio > self._params["isolation_fraction"])
-            first = int(significant[-1]) if significant.size else 0
-            estimate = self._tracker.estimate(sample.t, sample.q, external, first_link=first,
-                                              noise=self._noise_scale())
+            rho = filter_autocorrelation(self._correlation_time(), max(dt, self._params["isolation_interval"]))
+            estimate = self._tracker.estimate(sample.t, sample.q, external, tempered_noise(self._noise_scale(), rho))
             link, force, point = estimate.link, estimate.force, estimate.point
         else:
             self._tracker.reset()
         return Decision(t=sample.t, collision=collision, score=score, threshold=1.0, evaluated=True, link=link,
                         force=force, external_torque=external, predicted_tau=predicted, contact_point=point)
 
+    @abstractmethod
+    def _correlation_time(self) -> float:
+        """Time (s) over which the errors of τ̂_ext are correlated (its filter's time constant)."""
+
     def _noise_scale(self) -> np.ndarray:
-        """Per-joint noise scale (N·m) for the contact fit: the thresholds are a fixed multiple of it."""
+        """Per-joint noise σ (N·m) of τ̂_ext for the contact locator: a sixth of the thresholds (which cover the
+        model error in motion too), before the correlation factor."""
         return self._joint_thresholds / 6.0
 
     def _calibration_scores(self, log: SampleLog) -> np.ndarray:
@@ -88,12 +89,12 @@ class JointTorqueDetector(Detector):
         for i, sample in enumerate(log.samples()):
             decision = self.update(sample)
             if decision.evaluated and decision.external_torque is not None:
-                values[i] = np.abs(decision.external_torque)
+                values[i] = decision.external_torque
         return values
 
     def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float,
                                 false_alarms_per_hour: float) -> dict:
-        values = values[np.isfinite(values).all(axis=1)]
+        values = np.abs(values[np.isfinite(values).all(axis=1)])
         if not values.size:
             raise InputError("samples: no sample could be evaluated")
         per_joint_rate = false_alarms_per_hour / self.nominal_robot.nq  # Bonferroni over joints

@@ -20,7 +20,48 @@ from ..samples import Sample
 from .base import Parameter
 from .joint_torque import JOINT_PARAMETERS, JointTorqueDetector
 
-__all__ = ["MomentumObserver"]
+__all__ = ["MomentumObserver", "GeneralizedMomentumResidual"]
+
+
+class GeneralizedMomentumResidual:
+    """The observer's state and update (per run): r (nq,) N·m ≈ τ_ext, the exact discretization above.
+    Shared by ``momentum_observer`` and ``dynamics_pf`` (its measurement)."""
+
+    def __init__(self, gain: float) -> None:
+        self.gain = gain
+        self.residual: np.ndarray | None = None
+        self._momentum: np.ndarray | None = None
+        self._beta: np.ndarray | None = None
+        self._q_prev: np.ndarray | None = None
+
+    def _velocity(self, sample: Sample, dt: float | None) -> np.ndarray:
+        if sample.qd is not None:
+            return sample.qd
+        if dt is None or self._q_prev is None:
+            return np.zeros_like(sample.q)
+        return (sample.q - self._q_prev) / dt
+
+    @staticmethod
+    def _momentum_and_beta(robot, sample: Sample, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        momentum, terms = robot.momentum_terms(sample.q, qd)
+        return momentum, sample.tau + terms
+
+    def restart(self, robot, sample: Sample) -> None:
+        """Start from ``sample`` with r = 0."""
+        self._q_prev = sample.q.copy()
+        self._momentum, self._beta = self._momentum_and_beta(robot, sample, self._velocity(sample, None))
+        self.residual = np.zeros(robot.nq)
+
+    def step(self, robot, sample: Sample, dt: float) -> np.ndarray:
+        """Advance by ``sample`` (``dt`` s after the previous one); returns r (the state itself: copy to keep)."""
+        qd = self._velocity(sample, dt)
+        self._q_prev = sample.q.copy()
+        momentum, beta = self._momentum_and_beta(robot, sample, qd)
+        a = 1.0 - np.exp(-self.gain * dt)
+        drive = (momentum - self._momentum) / dt - 0.5 * (beta + self._beta)
+        self.residual = self.residual + a * (drive - self.residual)
+        self._momentum, self._beta = momentum, beta
+        return self.residual
 
 
 class MomentumObserver(JointTorqueDetector):
@@ -36,45 +77,22 @@ class MomentumObserver(JointTorqueDetector):
 
     def reset(self) -> None:
         super().reset()
-        self._residual: np.ndarray | None = None
-        self._momentum: np.ndarray | None = None
-        self._beta: np.ndarray | None = None
+        self._observer = GeneralizedMomentumResidual(self._params["gain"])
 
     @property
     def residual(self) -> np.ndarray | None:
         """The observer's residual r (nq,) N·m (≈ τ_ext), or None before the first sample."""
-        return None if self._residual is None else self._residual.copy()
-
-    def _velocity(self, sample: Sample, dt: float | None) -> np.ndarray:
-        if sample.qd is not None:
-            return sample.qd
-        if dt is None or self._q_prev is None:
-            return np.zeros_like(sample.q)
-        return (sample.q - self._q_prev) / dt
-
-    def _momentum_and_beta(self, sample: Sample, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        robot = self.robot
-        mass = robot.mass_matrix(sample.q)
-        coriolis = robot.coriolis_matrix(sample.q, qd)
-        gravity = robot.gravity(sample.q)
-        beta = sample.tau + coriolis.T @ qd - gravity - robot.extra_joint_torque(sample.q, qd)
-        return mass @ qd, beta
+        r = self._observer.residual
+        return None if r is None else r.copy()
 
     def _restart(self, sample: Sample) -> None:
-        self._q_prev = sample.q.copy()
-        qd = self._velocity(sample, None)
-        self._momentum, self._beta = self._momentum_and_beta(sample, qd)
-        self._residual = np.zeros(self.nominal_robot.nq)
+        self._observer.restart(self.robot, sample)
         self._over_count = 0
 
     def _estimate(self, sample: Sample, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        qd = self._velocity(sample, dt)
-        self._q_prev = sample.q.copy()
-        momentum, beta = self._momentum_and_beta(sample, qd)
-        a = 1.0 - np.exp(-self._params["gain"] * dt)
-        drive = (momentum - self._momentum) / dt - 0.5 * (beta + self._beta)
-        self._residual = self._residual + a * (drive - self._residual)
-        self._momentum, self._beta = momentum, beta
+        residual = self._observer.step(self.robot, sample, dt).copy()
         # the torque the model expects for this sample: τ = ṗ − Cᵀq̇ + g + friction − τ_ext ≈ τ − r
-        predicted = sample.tau + self._residual
-        return self._residual.copy(), predicted
+        return residual, sample.tau + residual
+
+    def _correlation_time(self) -> float:
+        return 1.0 / self._params["gain"]

@@ -44,3 +44,6 @@ class TorqueResidual(JointTorqueDetector):
         qd, qdd = self._derivatives.qd, self._derivatives.qdd
         predicted = self.robot.expected_torque(sample.q, qd, qdd)
         return predicted - self._tau_filtered, predicted
+
+    def _correlation_time(self) -> float:
+        return 1.0 / (2.0 * np.pi * self._params["cutoff_hz"])

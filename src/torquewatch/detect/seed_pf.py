@@ -46,8 +46,8 @@ class SeedParticleFilter(Detector):
         "command_settle_time": Parameter(1.0, "s", "with prior='commanded': how long the command must be unchanged",
                                          minimum=0.0),
         "seed": Parameter(0, "", "random stream of the particles", kind=int, minimum=0),
-        "isolation_interval": Parameter(0.02, "s", "during an alarm, the contact link and force are re-estimated "
-                                        "this often", minimum=0.0),
+        "isolation_interval": Parameter(0.01, "s", "during an alarm, the contact locator is updated at most this "
+                                        "often (its particle posterior starts at the alarm onset)", minimum=0.0),
     }
 
     def _default_thresholds(self) -> dict:
@@ -147,10 +147,8 @@ class SeedParticleFilter(Detector):
         link = force = point = None
         external = self._predicted - sample.tau  # τ_ext = g(x̂) + extra − τ at rest
         if collision:
-            significant = np.abs(external) > 3.0 * self._params["sigma_tau"]
-            first = int(np.flatnonzero(significant)[-1]) if significant.any() else 0
-            estimate = self._tracker.estimate(sample.t, self._mean, external, first_link=first,
-                                              noise=np.full(self.robot.nq, self._params["sigma_tau"]))
+            estimate = self._tracker.estimate(sample.t, self._mean, external,
+                                              np.full(self.robot.nq, self._params["sigma_tau"]))
             link, force, point = estimate.link, estimate.force, estimate.point
         else:
             self._tracker.reset()

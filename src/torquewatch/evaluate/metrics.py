@@ -24,6 +24,7 @@ class ContactOutcome:
     delay_s: float | None
     link_estimated: int | None
     force_rel_err: float | None
+    force_magnitude_rel_err: float | None = None
 
 
 @dataclass
@@ -49,6 +50,10 @@ class StreamMetrics:
     @property
     def force_errors(self) -> np.ndarray:
         return np.array([o.force_rel_err for o in self.outcomes if o.force_rel_err is not None])
+
+    @property
+    def force_magnitude_errors(self) -> np.ndarray:
+        return np.array([o.force_magnitude_rel_err for o in self.outcomes if o.force_magnitude_rel_err is not None])
 
     def merge(self, other: "StreamMetrics") -> "StreamMetrics":
         return StreamMetrics(self.duration_s + other.duration_s, self.contact_free_s + other.contact_free_s,
@@ -83,15 +88,16 @@ def alarm_onsets(collision: np.ndarray) -> np.ndarray:
 
 
 def score_stream(log: SampleLog, decisions: list[Decision], *, grace_s: float = 0.3,
-                 force_window_s: float = 0.2, robot=None) -> StreamMetrics:
+                 force_window_s: float = 0.1, robot=None) -> StreamMetrics:
     """Compare decisions with the ground truth of ``log``.
 
     Contact intervals less than ``grace_s`` apart are one contact (a chattering contact). An alarm onset
     inside a contact (or up to ``grace_s`` after it) belongs to that contact; any other is
     a false alarm (fault decisions included). A contact is detected by an alarm during it; its delay
     runs from contact onset to the first alarm. Isolation uses the link estimated at the last alarm in
-    the ``force_window_s`` after detection (the estimate once the residual has settled); the force error
-    is the median of |F̂ − F| / |F| over the alarms in that window.
+    the ``force_window_s`` after detection (the estimate once the residual has settled), and so does the
+    force-magnitude error ||F̂| − |F|| / |F|; the force error is the median of |F̂ − F| / |F| over the
+    alarms in that window.
     """
     if log.contact is None:
         raise InputError("log: has no ground truth (contact)")
@@ -115,10 +121,15 @@ def score_stream(log: SampleLog, decisions: list[Decision], *, grace_s: float = 
             link_est = None if link_name is None else _link_index(link_name, robot)
             errors = [np.linalg.norm(decisions[i].force - log.force[i]) / max(np.linalg.norm(log.force[i]), 1e-9)
                       for i in window]
+            magnitude_error = None
+            if window:
+                last = window[-1]
+                true_magnitude = max(float(np.linalg.norm(log.force[last])), 1e-9)
+                magnitude_error = abs(float(np.linalg.norm(decisions[last].force)) - true_magnitude) / true_magnitude
             outcomes.append(ContactOutcome(t[start], end_t, int(log.link[start]),
                                            float(np.linalg.norm(truth_force, axis=1).max()), True,
                                            float(t[first] - t[start]), link_est,
-                                           float(np.median(errors)) if errors else None))
+                                           float(np.median(errors)) if errors else None, magnitude_error))
         else:
             outcomes.append(ContactOutcome(t[start], end_t, int(log.link[start]),
                                            float(np.linalg.norm(truth_force, axis=1).max()), False, None, None, None))

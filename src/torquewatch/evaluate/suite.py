@@ -216,6 +216,7 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
     delays = np.array([o["delay_s"] for o in detected])
     isolation = [o["link_estimated"] == o["link_true"] for o in detected]
     force_errors = [o["force_rel_err"] for o in detected if o["force_rel_err"] is not None]
+    magnitude_errors = [o["force_magnitude_rel_err"] for o in detected if o.get("force_magnitude_rel_err") is not None]
     positives = [p for r in results for p in r["detectors"][kind]["positives"]]
     negatives = [n for r in results for n in r["detectors"][kind]["negatives"]]
     # the smallest force above which at least 90 % of contacts are detected
@@ -255,6 +256,8 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
         "p95_delay_s": float(np.percentile(delays, 95)) if delays.size else None,
         "isolation_rate": float(np.mean(isolation)) if isolation else None,
         "force_rel_err_median": float(np.median(force_errors)) if force_errors else None,
+        "force_magnitude_rel_err_median": float(np.median(magnitude_errors)) if magnitude_errors else None,
+        "force_magnitude_rel_err_p90": float(np.percentile(magnitude_errors, 90)) if magnitude_errors else None,
         "min_detectable_force_n": min_force,
         "auc": _auc(positives, negatives),
     }
@@ -347,12 +350,14 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
                 f"{evaluation.get('jobs', 1)} worker(s)" if wall else "") + f". Reproduce with `{command}`.", "",
              *([f"**Interrupted**: only {metrics['scenarios']} of the {metrics['scenarios_planned']} scenarios "
                 "finished; the figures cover those.", ""] if metrics.get("interrupted") else []),
-             "| detector | false alarms/h | detected | median delay | p95 delay | isolation | force error | "
-             "min. detectable force | AUC |", "|---|---|---|---|---|---|---|---|---|"]
+             "| detector | false alarms/h | detected | median delay | p95 delay | link right | |F| error median "
+             "| p90 | min. detectable force | AUC |", "|---|---|---|---|---|---|---|---|---|---|"]
     for kind, m in metrics["detectors"].items():
         lines.append(f"| {kind} | {fmt(m['false_alarms_per_hour'], digits=1)} | {fmt(m['detection_rate'], ' %', 100, 0)} "
                      f"| {fmt(m['median_delay_s'], ' ms', 1000, 0)} | {fmt(m['p95_delay_s'], ' ms', 1000, 0)} "
-                     f"| {fmt(m['isolation_rate'], ' %', 100, 0)} | {fmt(m['force_rel_err_median'], ' %', 100, 0)} "
+                     f"| {fmt(m['isolation_rate'], ' %', 100, 0)} "
+                     f"| {fmt(m.get('force_magnitude_rel_err_median'), ' %', 100, 0)} "
+                     f"| {fmt(m.get('force_magnitude_rel_err_p90'), ' %', 100, 0)} "
                      f"| {fmt(m['min_detectable_force_n'], ' N', digits=1)} | {fmt(m['auc'], digits=3)} |")
     lines += ["", "False alarms over the collision-free time, with the one-sided 95 % upper bound of the rate:", "",
               "| detector | contact-free hours | false alarms | rate (1/h) | 95 % bound (1/h) |", "|---|---|---|---|---|"]
@@ -374,7 +379,8 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
               for a in evaluation["arms"]]
     lines += ["", "Definitions: a contact is detected by an alarm during it; delay from contact onset to the first "
               "alarm; an alarm onset outside every contact (and 0.3 s after it) is a false alarm, counted per hour "
-              "of contact-free time; isolation and force error from the estimate in the 0.2 s after detection; "
+              "of contact-free time; link and force-magnitude error ||F̂| − |F||/|F| from the estimate 0.1 s after "
+              "detection; "
               "`seed_pf` judges the arm at rest only, so contacts in motion count as missed for it. AUC: contact "
               f"windows against {WINDOW_S} s contact-free windows, by their largest score/threshold.", "",
               "![ROC](roc.png)", "", "![delays](delays.png)", ""]

@@ -16,6 +16,7 @@ from .mjcf import Obstacle
 from .simulator import ArmSimulator, SimConfig
 
 __all__ = ["MoveRun", "HoldSpec", "PushSpec", "random_targets", "run_moves", "simulate_scenario", "SCENARIOS",
+           "pushes_during_fast_moves",
            "default_hold"]
 
 SCENARIOS = ("free", "hold", "push", "obstacle", "sweep")
@@ -179,6 +180,21 @@ def _random_push(robot: Robot, rng: np.random.Generator, t_start: float, *, dura
     k = int(rng.integers(min(2, robot.nq - 1), robot.nq)) if link is None else link
     point, push = random_surface_push(robot, k, rng, along=(0.2, 0.9))
     return PushSpec(k, point, rng.uniform(*magnitude) * push, t_start, duration, link_frame=True)
+
+
+def pushes_during_fast_moves(robot: Robot, rng: np.random.Generator, config: SimConfig, *, n_moves: int = 30,
+                             move_time: float = 2.5, amplitude: float = 0.5,
+                             magnitude: tuple[float, float] = (20.0, 40.0), push_s: float = 0.4) -> MoveRun:
+    """``n_moves`` fast moves (±``amplitude`` rad per joint in ``move_time`` s: up to ~1.3 rad/s on Baxter) from
+    the neutral pose, each with one push of ``push_s`` s on a random point of links 3.. (``magnitude`` N,
+    within 30° of the inward normal) 0.3–0.9 s into the move, its fastest part."""
+    start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    targets = random_targets(robot, rng, n_moves, start=start, amplitude=amplitude)
+    rest_before = 1.0
+    pushes = tuple(_random_push(robot, rng, rest_before + m * move_time + rng.uniform(0.3, 0.9), duration=push_s,
+                                magnitude=magnitude) for m in range(n_moves))
+    return run_moves(ArmSimulator(robot, config, start=start), targets, move_time=move_time, rest_before=rest_before,
+                     pushes=pushes)
 
 
 def _obstacle_in_path(robot: Robot, start: np.ndarray, targets: np.ndarray, *, half_size: float = 0.03,

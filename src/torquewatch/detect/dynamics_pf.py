@@ -1,0 +1,300 @@
+"""``dynamics_pf``: the full-dynamics contact particle filter (DESIGN §4; after Manuelli & Tedrake,
+"Localizing external contact using proprioceptive sensors: the Contact Particle Filter", IROS 2016).
+
+Measurement: the generalized-momentum residual r (nq,) N·m of the full dynamics (M, C, g, friction,
+offsets, springs; no acceleration needed, so it works while the arm moves), less a slowly drifting
+per-joint bias b. Hypotheses: no contact, or a contact at a point of a link's surface with its
+friction-cone force solved per particle (``contact.py``; one compiled call per update). Per update:
+
+  ℓ = log[(1/N) Σₙ exp(−costₙ/2)] + ‖(r − b)/σ̃‖²/2      evidence of a contact over no contact (≥ 0)
+  L ← L e^(−Δt/T) + ℓ                                     the evidence of the last T s (``memory``)
+  π = 1 / (1 + e^−(L + log κ))                            posterior probability of a contact
+
+σ̃ is the per-joint noise σ of r tempered for the correlation of successive residuals (r is a first-order
+filter of time constant 1/K_O: σ̃ = σ √((1 + ρ)/(1 − ρ)), ρ = e^(−K_O Δt)), so an update counts as the
+share of an independent observation that it is and L means about the same at 100 Hz and 1 kHz. κ is the
+prior odds of a contact; ``calibrate`` sets σ from collision-free data and log κ = −L* with L* the level
+that L exceeds at the requested false-alarm rate there (at least log 100: decisive evidence).
+score = π, threshold = 0.5. While no contact is believed (π < 5 %), every hypothesis is drawn afresh
+from the prior, always the same draw (so ℓ is the evidence of a new contact anywhere, free of Monte
+Carlo noise); once one is, they track it (``birth_fraction`` reborn per update). ``link``, ``contact_point`` and ``force`` come from
+the particles. The bias follows r with time constant ``bias_time`` while every |r − b| < ``bias_gate`` σ
+(no contact in sight), within ±``bias_limit`` σ.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..bench import register_benchmark
+from ..samples import InputError, Sample, SampleLog
+from .base import Decision, Detector, Parameter
+from .calibration import threshold_for_rate
+from .contact import ContactFitSettings, ContactLocator, filter_autocorrelation, tempered_noise
+from .momentum_observer import GeneralizedMomentumResidual
+
+__all__ = ["DynamicsParticleFilter", "reference_update", "MIN_EVIDENCE"]
+
+MIN_EVIDENCE = math.log(100.0)  # calibrated log κ is at most −this: a contact needs at least 100:1 evidence
+
+
+class DynamicsParticleFilter(Detector):
+    kind = "dynamics_pf"
+    summary = "contact particle filter on the full dynamics: P(contact), link, point and force, rest and motion"
+    PARAMETERS = {
+        "n_particles": Parameter(500, "", "number of contact hypotheses", kind=int, minimum=1),
+        "gain": Parameter(25.0, "1/s", "momentum-observer gain K_O of the measurement", minimum=1e-3),
+        "sigma_nm": Parameter(0.5, "N·m", "per-joint residual noise σ before calibration", minimum=1e-6),
+        "log_contact_prior": Parameter(-6.0, "", "log κ before calibration: the log prior odds of a contact "
+                                       "(more negative: fewer false alarms)"),
+        "memory": Parameter(0.05, "s", "time constant T of the evidence accumulated over updates", minimum=1e-4),
+        "diffusion": Parameter(0.01, "m", "random walk of a contact point per update", minimum=0.0),
+        "birth_fraction": Parameter(0.1, "", "share of hypotheses drawn afresh per update", minimum=0.0,
+                                    maximum=1.0),
+        "friction": Parameter(0.6, "", "friction coefficient of the contact cone", minimum=1e-6),
+        "force_scale": Parameter(50.0, "N", "prior scale of the contact force (prefers the smallest force)",
+                                 minimum=1e-6),
+        "max_force": Parameter(250.0, "N", "physical bound on the contact force", minimum=1e-6),
+        "bias_time": Parameter(5.0, "s", "time constant of the drifting per-joint bias", minimum=1e-3),
+        "bias_gate": Parameter(2.0, "σ", "the bias adapts only while every |r − b| is below this", minimum=0.0),
+        "bias_limit": Parameter(3.0, "σ", "bound of the bias", minimum=0.0),
+        "seed": Parameter(0, "", "random stream of the particles", kind=int, minimum=0),
+    }
+
+    # -- thresholds ---------------------------------------------------------------------------------
+    def _default_thresholds(self) -> dict:
+        return {"threshold": 0.5, "sigma_nm": [self._params["sigma_nm"]] * self.nominal_robot.nq,
+                "log_contact_prior": self._params["log_contact_prior"]}
+
+    def _set_thresholds(self, thresholds: dict) -> None:
+        nq = self.nominal_robot.nq
+        sigma = np.asarray(thresholds.get("sigma_nm", ()), dtype=float)
+        if sigma.shape != (nq,) or not np.all(sigma > 0) or not np.all(np.isfinite(sigma)):
+            raise InputError(f"sigma_nm: expected {nq} positive values (N·m)")
+        log_prior = float(thresholds.get("log_contact_prior", math.nan))
+        if not math.isfinite(log_prior):
+            raise InputError("log_contact_prior: expected a finite number")
+        super()._set_thresholds({**thresholds, "threshold": 0.5})
+        self._sigma = sigma
+        self._log_prior = log_prior
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """Per-joint residual noise σ (nq,) N·m of the likelihood."""
+        return self._sigma.copy()
+
+    @property
+    def log_contact_prior(self) -> float:
+        """log κ, the log prior odds of a contact (π = 0.5 where the accumulated evidence L = −log κ)."""
+        return self._log_prior
+
+    # -- state ----------------------------------------------------------------------------------------
+    def _on_model_change(self) -> None:
+        p = self._params
+        self._locator = ContactLocator(
+            self.robot, n_particles=p["n_particles"], diffusion_m=p["diffusion"], birth_fraction=p["birth_fraction"],
+            settings=ContactFitSettings(p["friction"], p["force_scale"], p["max_force"]), seed=p["seed"])
+
+    def reset(self) -> None:
+        super().reset()
+        self._observer = GeneralizedMomentumResidual(self._params["gain"])
+        self._locator.reset()
+        self._bias = np.zeros(self.nominal_robot.nq)
+        self._probability = 0.0
+        self._evidence_sum = 0.0
+        self._observer_only = False
+        self.evidence = math.nan
+
+    @property
+    def bias(self) -> np.ndarray:
+        """The drifting per-joint bias b (nq,) N·m."""
+        return self._bias.copy()
+
+    @property
+    def locator(self) -> ContactLocator:
+        """The contact hypotheses (read-only use)."""
+        return self._locator
+
+    def _restart(self, sample: Sample) -> None:
+        self._observer.restart(self.robot, sample)
+        self._probability = 0.0
+        self._evidence_sum = 0.0
+
+    def _advance(self, q: np.ndarray, residual: np.ndarray, dt: float, probability: float):
+        """Bias, particles and evidence for one residual r (nq,) at q, with P(contact) ``probability`` before
+        this sample: (r − b, evidence ℓ); the contact estimate is ``self._locator.estimate()``. While no
+        contact is believed every hypothesis is drawn afresh (the particles sample the prior, so ℓ is the
+        evidence of a new contact)."""
+        measured = residual - self._bias
+        noise = tempered_noise(self._sigma, filter_autocorrelation(1.0 / self._params["gain"], dt))
+        # a contact believed (π ≥ 5 %): the particles track it; otherwise they sample the prior afresh
+        births = 1.0 if probability < 0.05 else max(self._params["birth_fraction"], 1.0 - probability)
+        self._locator.update(q, measured, noise, birth_fraction=births, estimate=False)
+        white = measured / noise
+        evidence = max(self._locator.log_mean_likelihood + 0.5 * float(white @ white), 0.0)
+        if np.all(np.abs(measured / self._sigma) < self._params["bias_gate"]):
+            a = 1.0 - math.exp(-dt / self._params["bias_time"])
+            limit = self._params["bias_limit"] * self._sigma
+            self._bias = np.clip(self._bias + a * (residual - self._bias), -limit, limit)
+        return measured, evidence
+
+    def _accumulate(self, evidence: float, dt: float) -> float:
+        """L after this update's evidence."""
+        self._evidence_sum = self._evidence_sum * math.exp(-dt / self._params["memory"]) + evidence
+        return self._evidence_sum
+
+    def _step(self, sample: Sample, dt: float) -> Decision:
+        residual = self._observer.step(self.robot, sample, dt).copy()
+        if self._observer_only:  # collecting calibration residuals
+            return Decision(t=sample.t, collision=False, score=math.nan, threshold=0.5, evaluated=True,
+                            external_torque=residual)
+        measured, evidence = self._advance(sample.q, residual, dt, self._probability)
+        self.evidence = self._accumulate(evidence, dt)
+        self._probability = _sigmoid(self.evidence + self._log_prior)
+        collision = self._probability > 0.5
+        link = force = point = None
+        if collision:
+            estimate = self._locator.estimate()
+            link, force, point = estimate.link, estimate.force, estimate.point
+        return Decision(t=sample.t, collision=collision, score=self._probability, threshold=0.5, evaluated=True,
+                        link=link, force=force, external_torque=measured, predicted_tau=sample.tau + residual,
+                        contact_point=point)
+
+    # -- calibration ----------------------------------------------------------------------------------
+    def _calibration_scores(self, log: SampleLog) -> np.ndarray:
+        """Per sample: r (nq), q (nq), dt (s; NaN where the filter restarts); σ and κ come from these."""
+        self.reset()
+        self._observer_only = True
+        nq = self.nominal_robot.nq
+        values = np.full((len(log), 2 * nq + 1), np.nan)
+        t_prev = None
+        for i, sample in enumerate(log.samples()):
+            decision = self.update(sample)
+            if decision.evaluated and decision.fault is None:
+                values[i, :nq] = decision.external_torque
+                values[i, nq:2 * nq] = sample.q
+                values[i, -1] = sample.t - t_prev
+            t_prev = sample.t
+        self._observer_only = False
+        return values
+
+    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float,
+                                false_alarms_per_hour: float) -> dict:
+        nq = self.nominal_robot.nq
+        usable = np.isfinite(values[:, :nq]).all(axis=1)
+        if not usable.any():
+            raise InputError("samples: no sample could be evaluated")
+        residual = values[usable, :nq]
+        # σ: the residual's spread about its slowly drifting level, per joint (floored at 2 % of the largest)
+        sigma = np.sqrt(np.mean((residual - np.median(residual, axis=0)) ** 2, axis=0))
+        sigma = np.maximum(sigma, max(0.02 * float(sigma.max()), 1e-3))
+        thresholds = {"threshold": 0.5, "sigma_nm": sigma.tolist(), "log_contact_prior": 0.0}
+        self._set_thresholds(thresholds)
+        accumulated = self._replay_evidence(values)
+        accumulated = accumulated[np.isfinite(accumulated)]
+        # margin 1: L is a running sum of evidence, and its tail beyond a short calibration is heavier than the
+        # exponential fit says (measured: L up to 3.1 over 20 min of a stream whose first 50 s peaked at 1.8);
+        # and never below decisive evidence, odds of 100:1 (MuJoCo arms in motion reached L = 1.8 unpushed)
+        level = threshold_for_rate(accumulated, false_alarms_per_hour=false_alarms_per_hour,
+                                   samples_per_hour=samples_per_hour, margin=1.0)
+        thresholds["log_contact_prior"] = -max(level, MIN_EVIDENCE)
+        return thresholds
+
+    def _replay_evidence(self, values: np.ndarray) -> np.ndarray:
+        """The accumulated evidence L (T,) at every usable sample of ``values`` with the current σ (bias,
+        particles and L restart where the samples do; NaN elsewhere). Collision-free data: no contact is
+        believed, so every update samples the prior."""
+        nq = self.nominal_robot.nq
+        accumulated = np.full(len(values), np.nan)
+        self.reset()
+        for i, row in enumerate(values):
+            if not np.isfinite(row).all():
+                self.reset()
+                continue
+            _, evidence = self._advance(row[nq:2 * nq], row[:nq], row[-1], 0.0)
+            accumulated[i] = self._accumulate(evidence, row[-1])
+        self.reset()
+        return accumulated
+
+
+def _sigmoid(x: float) -> float:
+    return 1.0 / (1.0 + math.exp(-x)) if x > -700 else 0.0
+
+
+def reference_update(robot, q: np.ndarray, measured: np.ndarray, sigma: np.ndarray, link: np.ndarray,
+                     point: np.ndarray, *, diffusion: float, birth_fraction: float,
+                     settings: ContactFitSettings, seed: int, step: int) -> dict:
+    """The particle update of ``ContactLocator.update`` in numpy with a Python loop over Pinocchio's point
+    Jacobians and SciPy's NNLS per particle (the benchmark's reference and the tests' independent
+    implementation; same random draws): proposal link (N,), point (N, 3), force (N, 3), loglik (N,),
+    resampling index (N,), log mean likelihood."""
+    from ..kernels import draw_birth_uniforms, draw_truncated_normal, resampling_offset
+    from .contact import ContactSurface, reference_fit
+
+    n, nq = len(link), robot.nq
+    surface = ContactSurface(robot)
+    noise = draw_truncated_normal(seed, step, 3 * n).reshape(n, 3)
+    uniforms = draw_birth_uniforms(seed, step, 4 * n).reshape(n, 4)
+    new_link, new_point = np.empty(n, int), np.empty((n, 3))
+    for i in range(n):
+        if uniforms[i, 0] < birth_fraction or link[i] < 0:
+            k = min(nq - 1, int(uniforms[i, 1] * nq))
+            new_link[i] = k
+            new_point[i] = _surface_point(surface, k, uniforms[i, 2], uniforms[i, 3])
+        else:
+            new_link[i] = link[i]
+            new_point[i] = point[i] + diffusion * noise[i]
+    new_point, normal = surface.project(new_link, new_point)
+    force, loglik = np.empty((n, 3)), np.empty(n)
+    for i in range(n):
+        force[i], cost = reference_fit(robot, q, int(new_link[i]), new_point[i], normal[i], measured, sigma, settings)
+        loglik[i] = -0.5 * cost
+    top = loglik.max()
+    weights = np.exp(loglik - top)
+    cdf = np.cumsum(weights)
+    u = (resampling_offset(seed, step) + np.arange(n)) * (cdf[-1] / n)
+    index = np.minimum(np.searchsorted(cdf, u, side="left"), n - 1)
+    return {"link": new_link, "point": new_point, "force": force, "loglik": loglik, "index": index,
+            "log_mean_likelihood": top + math.log(cdf[-1] / n)}
+
+
+def _surface_point(surface, k: int, u1: float, u2: float) -> np.ndarray:
+    """A uniform point of link k's contact surface from two uniforms (the compiled kernel's formula)."""
+    start, axis, radius, u, v = surface.start[k], surface.axis[k], surface.radius[k], surface.u[k], surface.v[k]
+    length = float(np.linalg.norm(axis))
+    cylinder = length / (length + (radius if surface.end_cap[k] > 0.5 else 0.0))
+    phi = 2.0 * math.pi * u2
+    ring = math.cos(phi) * u + math.sin(phi) * v
+    if u1 < cylinder:
+        return start + (u1 / cylinder) * axis + radius * ring
+    z = (u1 - cylinder) / (1.0 - cylinder)
+    rho = math.sqrt(max(0.0, 1.0 - z * z))
+    direction = axis / length if length > 1e-9 else np.zeros(3)
+    return start + axis + radius * (rho * ring + z * direction)
+
+
+@register_benchmark("dynamics_pf_update")
+def _bench_dynamics_pf(robot, n: int, rng: np.random.Generator):
+    from .contact import ContactFitSettings
+
+    q = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    measured = rng.normal(scale=2.0, size=robot.nq)
+    sigma = np.full(robot.nq, 0.5)
+    locator = ContactLocator(robot, n_particles=n)
+    locator.update(q, measured, sigma)
+
+    def ours() -> None:  # the update and its estimate
+        locator.update(q, measured, sigma)
+
+    link, point = locator.particles
+    settings = ContactFitSettings()
+    step = [0]
+
+    def reference() -> None:
+        step[0] += 1
+        reference_update(robot, q, measured, sigma, link, point, diffusion=0.01, birth_fraction=0.1,
+                         settings=settings, seed=0, step=step[0])
+
+    return ours, reference
