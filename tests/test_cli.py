@@ -90,8 +90,10 @@ def _interrupt_after(args, seconds, sig, *, after_line=None):
         assert seen.wait(timeout=300), "".join(lines)
     time.sleep(seconds)
     process.send_signal(getattr(signal, sig))
+    signalled = time.monotonic()
     out = process.stdout.read()
     process.wait(timeout=120)
+    _interrupt_after.exit_s = time.monotonic() - signalled  # from the signal to the end of the process
     reader.join(timeout=10)
     return process.returncode, out, "".join(lines)
 
@@ -122,6 +124,16 @@ def test_an_interrupted_evaluation_keeps_the_finished_scenarios(tmp_path):
     metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert metrics["interrupted"] and 0 < metrics["scenarios"] < metrics["scenarios_planned"]
     assert "Interrupted" in (tmp_path / "ev" / "report.md").read_text()
+
+
+def test_an_interrupted_evaluation_on_local_processes_stops_its_workers(tmp_path):
+    """Ctrl-C while two worker processes run 10-minute collision-free scenarios (a minute or more of work
+    each): the workers are ended, not waited for."""
+    code, _, err = _interrupt_after(["evaluate", "--suite", "full", "--hours", "0.2", "--jobs", "2", "--detector",
+                                     "residual", "--out", str(tmp_path / "ev")], 2.0, "SIGINT",
+                                    after_line="running 52 scenarios")
+    assert code == 130 and "nothing written" in err and "Traceback" not in err, err
+    assert _interrupt_after.exit_s < 10.0
 
 
 def test_an_interrupted_demo_is_one_line(tmp_path):

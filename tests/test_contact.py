@@ -175,3 +175,26 @@ def test_located_on_independent_streams_with_model_error(robot, kind):
         assert metrics.isolation_rate >= minimum, phase
         assert np.median(errors) <= 0.20, phase
         assert np.percentile(errors, 90) <= 0.50, phase
+
+
+@pytest.fixture(scope="module")
+def weak_push_runs(robot):
+    """Two runs of random moves with a push of 4–6 N (0.3 s, one every 3 s, on a random point of links 3–7):
+    torques of one to a few N·m, near the calibrated noise; 40 pushes."""
+    return [simulate_scenario(robot, "push", duration=62.0, config=SimConfig(seed=seed, **ARM),
+                              push_magnitude=(4.0, 6.0)).log for seed in (21, 23)]
+
+
+def test_dynamics_pf_accumulates_the_evidence_of_weak_pushes(robot, calibrated, weak_push_runs):
+    """The particles persist, so the evidence of a contact that stays put adds up over the push (the prior's
+    spread over the surfaces is paid once): ``dynamics_pf`` finds ≥ 85 % of these weak pushes (measured: 37
+    of 40; the per-joint observer 11; drawing the particles afresh at every update until a contact is in
+    sight, 32), with 0 false alarms in between."""
+    found = {}
+    for kind in LOCATING:
+        metrics = [score_stream(log, calibrated[kind].run(log), robot=robot) for log in weak_push_runs]
+        assert [len(m.outcomes) for m in metrics] == [20, 20]
+        assert all(m.false_alarm_onsets == 0 for m in metrics), kind
+        found[kind] = sum(o.detected for m in metrics for o in m.outcomes)
+    assert found["dynamics_pf"] >= 34
+    assert found["dynamics_pf"] >= found["momentum_observer"] + 15

@@ -13,7 +13,7 @@ METRIC_KEYS = {"false_alarms_per_hour", "detection_rate", "median_delay_s", "p95
                "force_rel_err_median", "force_magnitude_rel_err_median", "force_magnitude_rel_err_p90",
                "min_detectable_force_n", "auc", "false_alarms_per_hour_upper95",
                "false_alarm_onsets", "contact_free_hours", "detection_by_force", "detection_by_force_and_link",
-               "min_detectable_force_by_link_n"}
+               "min_detectable_force_by_link_n", "detection_rate_10n_and_above"}
 
 
 def test_local_processes_give_the_serial_result():
@@ -50,6 +50,7 @@ def test_metrics_from_hand_made_results():
     assert m["force_magnitude_rel_err_median"] == pytest.approx(0.1)
     assert m["force_magnitude_rel_err_p90"] == pytest.approx(np.percentile([0.05, 0.15, 0.1], 90))
     assert m["min_detectable_force_n"] == 10.0  # every contact of 10 N and more was detected
+    assert m["detection_rate_10n_and_above"] == 1.0
     assert m["auc"] == pytest.approx(15 / 16)  # 0.5 loses only to the 1.0 window
     # 3 false alarms in 0.5 h: the one-sided 95 % Poisson bound is 7.75 events, 15.5/h
     assert m["false_alarms_per_hour_upper95"] == pytest.approx(15.507, abs=1e-3)
@@ -64,6 +65,7 @@ def test_detection_by_force_and_the_bound_of_no_false_alarm():
     outcomes = ([swept(2, 3.0, False), swept(2, 5.0, True), swept(2, 10.0, True), swept(2, 20.0, True),
                  swept(2, 40.0, True)] + [swept(6, 3.0, False), swept(6, 5.0, False), swept(6, 10.0, False),
                                           swept(6, 20.0, True), swept(6, 40.0, True), swept(6, 10.0, True)])
+    outcomes[-1]["force_true_n"] = 9.97  # a sweep's push counts at its level, though its peak fell short
     results = [{"sim_s": 36000.0, "detectors": {"d": {"contact_free_s": 36000.0, "false_alarm_onsets": 0,
                                                       "outcomes": outcomes, "positives": [1.0], "negatives": [0.1]}}}]
     m = detector_metrics(results, "d")
@@ -72,14 +74,17 @@ def test_detection_by_force_and_the_bound_of_no_false_alarm():
     assert m["detection_by_force"] == {"3": 0.0, "5": 0.5, "10": pytest.approx(2 / 3), "20": 1.0, "40": 1.0}
     assert m["detection_by_force_and_link"]["6"]["10"] == 0.5
     assert m["min_detectable_force_by_link_n"] == {"2": 5.0, "6": 20.0}
+    assert m["detection_rate_10n_and_above"] == pytest.approx(6 / 7)
 
 
 def test_ray_gives_the_local_result():
-    """The same tasks on a local Ray instance started for the run: metrics.json identical to the serial run."""
+    """The same tasks on a local Ray instance started for the run: metrics.json identical to the serial run,
+    and every per-scenario float to the last bit (Ray's workers have one BLAS thread, so must the others)."""
     pytest.importorskip("ray", reason="ray is not installed (the Makefile installs the pinned extra: '.[test,ray]')")
     serial = run_suite("smoke", jobs=1, detectors=("momentum_observer", "seed_pf"))
     on_ray = run_suite("smoke", jobs=2, executor="ray", detectors=("momentum_observer", "seed_pf"))
     assert json.dumps(on_ray["metrics"], sort_keys=True) == json.dumps(serial["metrics"], sort_keys=True)
+    assert on_ray["results"] == serial["results"]
     assert on_ray["executor"] == "ray" and on_ray["metrics"]["scenarios"] == 2
 
 

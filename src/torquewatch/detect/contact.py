@@ -278,27 +278,28 @@ class ContactLocator:
 
 class ContactTracker:
     """A :class:`ContactLocator` for the alarms of a detector: started afresh at each alarm onset, then
-    updated at most every ``interval`` s while the alarm lasts (the estimate is held in between)."""
+    updated at most every ``interval`` s while the alarm lasts (the estimate is held in between).
+    ``locator_options``: the locator's keyword arguments (``n_particles``, ``settings``, ...)."""
 
-    def __init__(self, robot: Robot, *, interval: float = 0.0, seed: int = 0) -> None:
+    def __init__(self, robot: Robot, *, interval: float = 0.0, seed: int = 0, **locator_options) -> None:
         self.robot = robot
         self.interval = interval
-        self._seed = seed
+        self._locator_options = {"seed": seed, **locator_options}  # ContactLocator's keyword arguments
         self._locator: ContactLocator | None = None
         self.reset()
 
     def reset(self) -> None:
         """The alarm is over (or a new run): the next estimate starts a new posterior."""
+        if self._locator is not None and getattr(self, "_last", None) is not None:  # updated since the last reset
+            self._locator.reset()
         self._last: ContactEstimate | None = None
         self._t_last = -np.inf
-        if self._locator is not None:
-            self._locator.reset()
 
     def estimate(self, t: float, q: np.ndarray, external_torque: np.ndarray, noise: np.ndarray) -> ContactEstimate:
         """The contact estimate during an alarm at time ``t`` (s) from τ̂_ext (nq,) N·m and its noise (nq,) N·m."""
         if self._last is None or t - self._t_last >= self.interval - 1e-9:
             if self._locator is None:
-                self._locator = ContactLocator(self.robot, seed=self._seed)
+                self._locator = ContactLocator(self.robot, **self._locator_options)
             self._last = self._locator.update(q, external_torque, noise)
             self._t_last = t
         return self._last

@@ -15,11 +15,15 @@ filter of time constant 1/K_O: σ̃ = σ √((1 + ρ)/(1 − ρ)), ρ = e^(−K_
 share of an independent observation that it is and L means about the same at 100 Hz and 1 kHz. κ is the
 prior odds of a contact; ``calibrate`` sets σ from collision-free data and log κ = −L* with L* the level
 that L exceeds at the requested false-alarm rate there (at least log 100: decisive evidence).
-score = π, threshold = 0.5. While no contact is believed (π < 5 %), every hypothesis is drawn afresh
-from the prior, always the same draw (so ℓ is the evidence of a new contact anywhere, free of Monte
-Carlo noise); once one is, they track it (``birth_fraction`` reborn per update). ``link``, ``contact_point`` and ``force`` come from
-the particles. The bias follows r with time constant ``bias_time`` while every |r − b| < ``bias_gate`` σ
-(no contact in sight), within ±``bias_limit`` σ.
+score = π, threshold = 0.5. The hypotheses persist from update to update (resampled, diffused, and
+``birth_fraction`` of them reborn uniformly each time), so ℓ is the sequential evidence of a contact that
+stays where it is: the prior's spread over the surfaces is paid once, while the particles find the
+contact, not again at every update (drawing them afresh each time, as the first version did, charged it
+per update and missed pushes of a few N·m on the shoulder; measured in ``docs/design.md`` §9). Once a
+contact is in sight (π ≥ 5 %) a :class:`~torquewatch.detect.contact.ContactTracker` starts a posterior of
+its own on the same r − b, from which ``link``, ``contact_point`` and ``force`` come: the detection particles have spent
+the time before the contact explaining noise. The bias follows r with time constant ``bias_time`` while
+every |r − b| < ``bias_gate`` σ (no contact in sight), within ±``bias_limit`` σ.
 """
 
 from __future__ import annotations
@@ -32,11 +36,12 @@ from ..bench import register_benchmark
 from ..samples import InputError, Sample, SampleLog
 from .base import Decision, Detector, Parameter
 from .calibration import threshold_for_rate
-from .contact import ContactFitSettings, ContactLocator, filter_autocorrelation, tempered_noise
+from .contact import ContactFitSettings, ContactLocator, ContactTracker, filter_autocorrelation, tempered_noise
 from .momentum_observer import GeneralizedMomentumResidual
 
 __all__ = ["DynamicsParticleFilter", "reference_update", "MIN_EVIDENCE"]
 
+TRACK_FROM = 0.05  # P(contact) from which the contact's own posterior (the estimate) follows it
 MIN_EVIDENCE = math.log(100.0)  # calibrated log κ is at most −this: a contact needs at least 100:1 evidence
 
 
@@ -93,14 +98,16 @@ class DynamicsParticleFilter(Detector):
     # -- state ----------------------------------------------------------------------------------------
     def _on_model_change(self) -> None:
         p = self._params
-        self._locator = ContactLocator(
-            self.robot, n_particles=p["n_particles"], diffusion_m=p["diffusion"], birth_fraction=p["birth_fraction"],
-            settings=ContactFitSettings(p["friction"], p["force_scale"], p["max_force"]), seed=p["seed"])
+        options = dict(n_particles=p["n_particles"], diffusion_m=p["diffusion"], birth_fraction=p["birth_fraction"],
+                       settings=ContactFitSettings(p["friction"], p["force_scale"], p["max_force"]))
+        self._locator = ContactLocator(self.robot, seed=p["seed"], **options)
+        self._tracker = ContactTracker(self.robot, seed=p["seed"] + 1, **options)
 
     def reset(self) -> None:
         super().reset()
         self._observer = GeneralizedMomentumResidual(self._params["gain"])
         self._locator.reset()
+        self._tracker.reset()
         self._bias = np.zeros(self.nominal_robot.nq)
         self._probability = 0.0
         self._evidence_sum = 0.0
@@ -121,24 +128,21 @@ class DynamicsParticleFilter(Detector):
         self._observer.restart(self.robot, sample)
         self._probability = 0.0
         self._evidence_sum = 0.0
+        self._tracker.reset()
 
-    def _advance(self, q: np.ndarray, residual: np.ndarray, dt: float, probability: float):
-        """Bias, particles and evidence for one residual r (nq,) at q, with P(contact) ``probability`` before
-        this sample: (r − b, evidence ℓ); the contact estimate is ``self._locator.estimate()``. While no
-        contact is believed every hypothesis is drawn afresh (the particles sample the prior, so ℓ is the
-        evidence of a new contact)."""
+    def _advance(self, q: np.ndarray, residual: np.ndarray, dt: float):
+        """Bias, particles and evidence for one residual r (nq,) at q: (r − b, its tempered noise σ̃ (nq,),
+        evidence ℓ)."""
         measured = residual - self._bias
         noise = tempered_noise(self._sigma, filter_autocorrelation(1.0 / self._params["gain"], dt))
-        # a contact believed (π ≥ 5 %): the particles track it; otherwise they sample the prior afresh
-        births = 1.0 if probability < 0.05 else max(self._params["birth_fraction"], 1.0 - probability)
-        self._locator.update(q, measured, noise, birth_fraction=births, estimate=False)
+        self._locator.update(q, measured, noise, estimate=False)
         white = measured / noise
         evidence = max(self._locator.log_mean_likelihood + 0.5 * float(white @ white), 0.0)
         if np.all(np.abs(measured / self._sigma) < self._params["bias_gate"]):
             a = 1.0 - math.exp(-dt / self._params["bias_time"])
             limit = self._params["bias_limit"] * self._sigma
             self._bias = np.clip(self._bias + a * (residual - self._bias), -limit, limit)
-        return measured, evidence
+        return measured, noise, evidence
 
     def _accumulate(self, evidence: float, dt: float) -> float:
         """L after this update's evidence."""
@@ -150,14 +154,17 @@ class DynamicsParticleFilter(Detector):
         if self._observer_only:  # collecting calibration residuals
             return Decision(t=sample.t, collision=False, score=math.nan, threshold=0.5, evaluated=True,
                             external_torque=residual)
-        measured, evidence = self._advance(sample.q, residual, dt, self._probability)
+        measured, noise, evidence = self._advance(sample.q, residual, dt)
         self.evidence = self._accumulate(evidence, dt)
         self._probability = _sigmoid(self.evidence + self._log_prior)
         collision = self._probability > 0.5
         link = force = point = None
-        if collision:
-            estimate = self._locator.estimate()
-            link, force, point = estimate.link, estimate.force, estimate.point
+        if self._probability >= TRACK_FROM:  # a contact in sight: its own posterior follows it
+            estimate = self._tracker.estimate(sample.t, sample.q, measured, noise)
+            if collision:
+                link, force, point = estimate.link, estimate.force, estimate.point
+        else:
+            self._tracker.reset()
         return Decision(t=sample.t, collision=collision, score=self._probability, threshold=0.5, evaluated=True,
                         link=link, force=force, external_torque=measured, predicted_tau=sample.tau + residual,
                         contact_point=point)
@@ -204,8 +211,7 @@ class DynamicsParticleFilter(Detector):
 
     def _replay_evidence(self, values: np.ndarray) -> np.ndarray:
         """The accumulated evidence L (T,) at every usable sample of ``values`` with the current σ (bias,
-        particles and L restart where the samples do; NaN elsewhere). Collision-free data: no contact is
-        believed, so every update samples the prior."""
+        particles and L restart where the samples do; NaN elsewhere), as the live filter would compute it."""
         nq = self.nominal_robot.nq
         accumulated = np.full(len(values), np.nan)
         self.reset()
@@ -213,7 +219,7 @@ class DynamicsParticleFilter(Detector):
             if not np.isfinite(row).all():
                 self.reset()
                 continue
-            _, evidence = self._advance(row[nq:2 * nq], row[:nq], row[-1], 0.0)
+            _, _, evidence = self._advance(row[nq:2 * nq], row[:nq], row[-1])
             accumulated[i] = self._accumulate(evidence, row[-1])
         self.reset()
         return accumulated

@@ -2,6 +2,9 @@
 
 Every runner maps a module-level function over argument tuples and returns the results in submission
 order, so the results depend only on the tasks' seeds, never on the runner or the number of workers.
+Every task runs with one BLAS/OpenMP thread (:func:`run_task`): a multi-threaded BLAS sums in another
+order, and its last bits moved the metrics of the same seeds between local processes and Ray workers
+(which Ray starts with one thread); one thread per task is also what parallel workers want.
 On Ctrl-C (KeyboardInterrupt) a runner cancels what has not finished and raises :class:`Interrupted`
 carrying the results that did finish (in submission order, with their indices).
 """
@@ -10,13 +13,23 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Sequence
 
 from ..samples import InputError
 
-__all__ = ["Interrupted", "Runner", "make_runner", "EXECUTORS"]
+__all__ = ["Interrupted", "Runner", "make_runner", "run_task", "EXECUTORS"]
 
 EXECUTORS = ("local", "ray")
+
+
+def run_task(function: Callable, *args) -> Any:
+    """``function(*args)`` with the BLAS and OpenMP thread pools limited to one thread (module-level, so
+    that worker processes and Ray can run it)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        return function(*args)
 
 
 class Interrupted(Exception):
@@ -42,12 +55,21 @@ class Runner:
         results = []
         try:
             for args in arguments:
-                results.append(function(*args))
+                results.append(run_task(function, *args))
                 if on_done:
                     on_done()
         except KeyboardInterrupt:
             raise Interrupted(list(enumerate(results))) from None
         return results
+
+
+def _worker_signals() -> None:
+    """In a worker process: Ctrl-C is the parent's to handle (it stops the workers), and SIGTERM ends the
+    worker (not the parent's handler, inherited through fork, that would only abort the current task)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 class _ProcessRunner(Runner):
@@ -57,7 +79,7 @@ class _ProcessRunner(Runner):
         self.jobs = jobs
 
     def __enter__(self) -> "_ProcessRunner":
-        self._pool = ProcessPoolExecutor(max_workers=self.jobs)
+        self._pool = ProcessPoolExecutor(max_workers=self.jobs, initializer=_worker_signals)
         self._interrupted = False
         return self
 
@@ -65,19 +87,30 @@ class _ProcessRunner(Runner):
         self._pool.shutdown(wait=not self._interrupted, cancel_futures=self._interrupted)
         return False
 
+    def _stop(self) -> None:
+        """Cancel what has not started and end the workers now: the tasks they run are abandoned (waiting for
+        them could take minutes)."""
+        self._interrupted = True
+        if hasattr(self._pool, "terminate_workers"):  # Python ≥ 3.14
+            self._pool.terminate_workers()
+            return
+        workers = list((getattr(self._pool, "_processes", None) or {}).values())  # shutdown forgets them
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for process in workers:
+            process.terminate()
+
     def map(self, function, arguments, on_done=None):
-        futures = [self._pool.submit(function, *args) for args in arguments]
+        futures = [self._pool.submit(run_task, function, *args) for args in arguments]
         results = []
         try:
             for future in futures:  # in submission order
                 results.append(future.result())
                 if on_done:
                     on_done()
-        except KeyboardInterrupt:
-            self._interrupted = True
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        except (KeyboardInterrupt, BrokenProcessPool):  # Ctrl-C, or the workers ended by SIGTERM
             finished = [(i, f.result()) for i, f in enumerate(futures)
                         if f.done() and not f.cancelled() and f.exception() is None]
+            self._stop()
             raise Interrupted(finished) from None
         return results
 
@@ -121,8 +154,8 @@ class _RayRunner(Runner):
 
     def map(self, function, arguments, on_done=None):
         ray = self._ray
-        remote = ray.remote(function)
-        refs = [remote.remote(*args) for args in arguments]
+        remote = ray.remote(run_task)
+        refs = [remote.remote(function, *args) for args in arguments]
         pending = list(refs)
         try:
             while pending:

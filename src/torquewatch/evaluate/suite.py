@@ -21,6 +21,7 @@ __all__ = ["Arm", "Scenario", "SUITES", "suite_tasks", "run_suite", "detector_me
 
 WINDOW_S = 0.5  # ROC: contact windows against contact-free windows of this length
 PUSH_MAGNITUDE_N = (3.0, 40.0)  # pushes from barely felt to firm, to find the smallest detectable force
+FIRM_CONTACT_N = 10.0  # `detection_rate_10n_and_above`: the share of the contacts of at least this force detected
 
 
 @dataclass(frozen=True)
@@ -242,6 +243,9 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
         levels = [level for level in SWEEP_FORCES_N if rates[f"{level:g}"] is not None]
         min_by_link[str(link)] = next((level for i, level in enumerate(levels)
                                        if all(rates[f"{l:g}"] >= 0.9 for l in levels[i:])), None)
+    # a sweep's push counts at its level (its measured peak may fall a hair short of it); others at their peak
+    firm = [o["detected"] for o in outcomes
+            if (o["force_level_n"] if o.get("force_level_n") is not None else o["force_true_n"]) >= FIRM_CONTACT_N]
     hours = free_s / 3600.0
     return {
         "false_alarms_per_hour": onsets / hours if free_s > 0 else None,
@@ -252,6 +256,7 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
         "detection_by_force_and_link": by_link,
         "min_detectable_force_by_link_n": min_by_link,
         "detection_rate": float(np.mean([o["detected"] for o in outcomes])) if outcomes else None,
+        "detection_rate_10n_and_above": _rate(firm),
         "median_delay_s": float(np.median(delays)) if delays.size else None,
         "p95_delay_s": float(np.percentile(delays, 95)) if delays.size else None,
         "isolation_rate": float(np.mean(isolation)) if isolation else None,
@@ -350,10 +355,11 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
                 f"{evaluation.get('jobs', 1)} worker(s)" if wall else "") + f". Reproduce with `{command}`.", "",
              *([f"**Interrupted**: only {metrics['scenarios']} of the {metrics['scenarios_planned']} scenarios "
                 "finished; the figures cover those.", ""] if metrics.get("interrupted") else []),
-             "| detector | false alarms/h | detected | median delay | p95 delay | link right | |F| error median "
-             "| p90 | min. detectable force | AUC |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| detector | false alarms/h | detected | detected ≥ 10 N | median delay | p95 delay | link right "
+             "| |F| error median | p90 | min. detectable force | AUC |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for kind, m in metrics["detectors"].items():
         lines.append(f"| {kind} | {fmt(m['false_alarms_per_hour'], digits=1)} | {fmt(m['detection_rate'], ' %', 100, 0)} "
+                     f"| {fmt(m.get('detection_rate_10n_and_above'), ' %', 100, 0)} "
                      f"| {fmt(m['median_delay_s'], ' ms', 1000, 0)} | {fmt(m['p95_delay_s'], ' ms', 1000, 0)} "
                      f"| {fmt(m['isolation_rate'], ' %', 100, 0)} "
                      f"| {fmt(m.get('force_magnitude_rel_err_median'), ' %', 100, 0)} "
