@@ -286,13 +286,14 @@ class ContactTracker:
         self.interval = interval
         self._locator_options = {"seed": seed, **locator_options}  # ContactLocator's keyword arguments
         self._locator: ContactLocator | None = None
+        self._last: ContactEstimate | None = None
         self.reset()
 
     def reset(self) -> None:
         """The alarm is over (or a new run): the next estimate starts a new posterior."""
-        if self._locator is not None and getattr(self, "_last", None) is not None:  # updated since the last reset
+        if self._locator is not None and self._last is not None:  # updated since the last reset
             self._locator.reset()
-        self._last: ContactEstimate | None = None
+        self._last = None
         self._t_last = -np.inf
 
     def estimate(self, t: float, q: np.ndarray, external_torque: np.ndarray, noise: np.ndarray) -> ContactEstimate:

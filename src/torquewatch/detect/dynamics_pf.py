@@ -19,11 +19,11 @@ score = π, threshold = 0.5. The hypotheses persist from update to update (resam
 ``birth_fraction`` of them reborn uniformly each time), so ℓ is the sequential evidence of a contact that
 stays where it is: the prior's spread over the surfaces is paid once, while the particles find the
 contact, not again at every update (drawing them afresh each time, as the first version did, charged it
-per update and missed pushes of a few N·m on the shoulder; measured in ``docs/design.md`` §9). Once a
-contact is in sight (π ≥ 5 %) a :class:`~torquewatch.detect.contact.ContactTracker` starts a posterior of
-its own on the same r − b, from which ``link``, ``contact_point`` and ``force`` come: the detection particles have spent
-the time before the contact explaining noise. The bias follows r with time constant ``bias_time`` while
-every |r − b| < ``bias_gate`` σ (no contact in sight), within ±``bias_limit`` σ.
+per update and missed more of the weak pushes; measured in ``docs/design.md`` §9). Once a contact is in
+sight (π ≥ 5 %) a :class:`~torquewatch.detect.contact.ContactTracker` starts a posterior of its own on
+the same r − b, from which ``link``, ``contact_point`` and ``force`` come: the detection particles have
+spent the time before the contact explaining noise. The bias follows r with time constant ``bias_time``
+while every |r − b| < ``bias_gate`` σ (no contact in sight), within ±``bias_limit`` σ.
 """
 
 from __future__ import annotations
