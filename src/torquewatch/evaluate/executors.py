@@ -88,13 +88,12 @@ class _ProcessRunner(Runner):
         return False
 
     def _stop(self) -> None:
-        """Cancel what has not started and end the workers now: the tasks they run are abandoned (waiting for
-        them could take minutes)."""
+        """Cancel what has not started and end the workers now with SIGTERM (they ignore SIGINT): the tasks
+        they run are abandoned (waiting for them could take minutes). The pool's own list of its processes
+        (``_processes``; Python 3.14's ``terminate_workers`` reads the same) is taken before ``shutdown``
+        forgets it."""
         self._interrupted = True
-        if hasattr(self._pool, "terminate_workers"):  # Python ≥ 3.14
-            self._pool.terminate_workers()
-            return
-        workers = list((getattr(self._pool, "_processes", None) or {}).values())  # shutdown forgets them
+        workers = list((getattr(self._pool, "_processes", None) or {}).values())
         self._pool.shutdown(wait=False, cancel_futures=True)
         for process in workers:
             process.terminate()
