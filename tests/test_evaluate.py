@@ -106,14 +106,21 @@ def test_sweep_pushes_every_link_at_every_force_level():
 
 def test_cli_evaluate_writes_the_report(tmp_path):
     result = subprocess.run([sys.executable, "-m", "torquewatch", "evaluate", "--suite", "smoke", "--out",
-                             str(tmp_path), "--json", "--detector", "residual", "--jobs", "1"],
+                             str(tmp_path), "--json", "--detector", "residual", "--jobs", "1", "--reaction", "retract"],
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     metrics = json.loads(result.stdout)
     assert metrics == json.loads((tmp_path / "metrics.json").read_text())
-    assert list(metrics["detectors"]) == ["residual"]
+    assert list(metrics["detectors"]) == ["residual"] and metrics["reaction"] == "retract"
+    # the hold, rerun with the detector in the loop: retract lets go of the hand, halt keeps pressing
+    by_reaction = metrics["detectors"]["residual"]["force_after_alarm_by_reaction_n"]
+    assert set(by_reaction) == {"halt", "retract"} and by_reaction["retract"]["contacts"] == 1
+    retract, halt = by_reaction["retract"], by_reaction["halt"]
+    assert metrics["detectors"]["residual"]["force_after_alarm_n"] == retract
+    assert retract["alarm"] == halt["alarm"] and retract["2.0"] <= max(1.0, 0.1 * retract["alarm"]) < halt["2.0"]
     report = (tmp_path / "report.md").read_text()
     assert "| residual |" in report and "torquewatch evaluate --suite smoke" in report
+    assert "| residual | retract | 1 |" in report and "--reaction retract" in report
     assert (tmp_path / "roc.png").stat().st_size > 0 and (tmp_path / "delays.png").stat().st_size > 0
     bad = subprocess.run([sys.executable, "-m", "torquewatch", "evaluate", "--suite", "huge", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=600)

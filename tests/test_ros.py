@@ -63,9 +63,10 @@ def _torquewatch(*args):
 
 
 class _Sim:
-    def __init__(self, env, scenario, summary: Path):
+    def __init__(self, env, scenario, summary: Path, *args):
         self.summary = summary
-        self.process = subprocess.Popen(_torquewatch("ros-sim", "--scenario", scenario, "--summary", str(summary)),
+        self.process = subprocess.Popen(_torquewatch("ros-sim", "--scenario", scenario, "--summary", str(summary),
+                                                     *args),
                                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         time.sleep(2.0)  # registered with the master and publishing
 
@@ -82,32 +83,44 @@ def _monitor(env, *args, timeout=180):
     return result
 
 
-def test_free_run_calibrate_then_the_hold_is_caught_and_the_arm_halted(ros_env, tmp_path):
+@pytest.fixture(scope="module")
+def live_run(ros_env, tmp_path_factory):
+    """A recorded free run of the simulated arm (--no-halt) and a detector calibrated on the bag, as a lab would
+    on its own Baxter: (free summary, ros-sim's summary, bag, configuration)."""
+    folder = tmp_path_factory.mktemp("live")
+    sim = _Sim(ros_env, "free", folder / "sim_free.json")
+    free = _monitor(ros_env, "--moves", "8", "--seed", "1", "--no-halt", "--record", str(folder / "free.bag"))
+    sim_free = sim.stop()
+    assert free.returncode == 0, free.stderr
+    calibrate = subprocess.run(_torquewatch("calibrate", str(folder / "free.bag"), "--out", str(folder / "live.json")),
+                               env=ros_env, capture_output=True, text=True, timeout=300)
+    assert calibrate.returncode == 0, calibrate.stderr
+    return json.loads(free.stdout), sim_free, folder / "free.bag", folder / "live.json"
+
+
+@pytest.fixture(scope="module")
+def live_config(live_run):
+    return live_run[3]
+
+
+def test_free_run_calibrate_then_the_hold_is_caught_and_the_arm_halted(ros_env, tmp_path, live_run):
     """The seed's experiment live: record a free run (--no-halt), calibrate on the bag, then the hand holds the
     arm after its third target: the alarm comes during move 4, the arm is still within 0.5 s, target 4 is
     never reached, and the node's receive → publish latency stays under 5 ms (p99)."""
-    sim = _Sim(ros_env, "free", tmp_path / "sim_free.json")
-    free = _monitor(ros_env, "--moves", "8", "--seed", "1", "--no-halt", "--record", str(tmp_path / "free.bag"))
-    sim_free = sim.stop()
-    assert free.returncode == 0, free.stderr
-    free_summary = json.loads(free.stdout)
+    free_summary, sim_free, bag, config = live_run
     assert free_summary["moves_commanded"] == 8 and free_summary["moves_completed"] == 8
     assert free_summary["halted"] is False
     assert sim_free["targets_reached"] == 8 and sim_free["contact_onset_stamp"] is None
     # the recording is a readable bag with Baxter's topics and the node's decisions
     from rosbags.rosbag1 import Reader
 
-    with Reader(tmp_path / "free.bag") as reader:
+    with Reader(bag) as reader:
         topics = {c.topic for c in reader.connections}
         assert {"/robot/joint_states", "/torquewatch/collision", "/torquewatch/external_torque"} <= topics
         assert reader.message_count > 3 * 2500
-    calibrate = subprocess.run(_torquewatch("calibrate", str(tmp_path / "free.bag"), "--out",
-                                            str(tmp_path / "live.json")), env=ros_env, capture_output=True,
-                               text=True, timeout=300)
-    assert calibrate.returncode == 0, calibrate.stderr
 
     sim = _Sim(ros_env, "hold_after_move_3", tmp_path / "sim_hold.json")
-    hold = _monitor(ros_env, "--moves", "10", "--seed", "1", "--config", str(tmp_path / "live.json"))
+    hold = _monitor(ros_env, "--moves", "10", "--seed", "1", "--config", str(config))
     sim_hold = sim.stop()
     assert hold.returncode == 0, hold.stderr
     summary = json.loads(hold.stdout)
@@ -115,7 +128,7 @@ def test_free_run_calibrate_then_the_hold_is_caught_and_the_arm_halted(ros_env, 
                             "detected_during_move", "halted", "detection_stamp", "latency_ms"}
     assert summary["collision_detected"] and summary["detected_during_move"] == 4 and summary["halted"]
     assert summary["moves_completed"] == 3
-    assert sim_hold["targets_reached"] == 3  # target 4 never reached
+    assert sim_hold["targets_reached"] == 3, json.dumps([sim_hold, summary])  # target 4 never reached
     assert sim_hold["contact_onset_stamp"] is not None
     assert sim_hold["contact_onset_stamp"] <= summary["detection_stamp"] + 0.02
     assert sim_hold["still_from_stamp"] is not None
@@ -181,3 +194,76 @@ def test_reset_clears_the_alarm_and_the_detector_restarts(ros_env, tmp_path):
     assert node.returncode == 0, err
     summary = json.loads(out)
     assert summary["resets"] == 1 and summary["alarms"] == 2 and summary["halted"]
+
+
+PROGRAM = str(Path(__file__).resolve().parents[1] / "scripts" / "streaming-user-program.py")
+GATE_REMAP = "/robot/limb/left/joint_command:=/torquewatch/limb/left/joint_command"
+
+
+class _UserProgram:
+    """A user's program streaming its targets the way baxter_interface does (scripts/streaming-user-program.py)."""
+
+    def __init__(self, env, *args):
+        self.process = subprocess.Popen([sys.executable, PROGRAM, *args], env=env, stdout=subprocess.PIPE,
+                                        stderr=subprocess.PIPE, text=True)
+
+    def stop(self) -> dict:
+        self.process.send_signal(signal.SIGINT)
+        out, err = self.process.communicate(timeout=30)
+        assert self.process.returncode == 0, err
+        return json.loads(out.strip().splitlines()[-1])
+
+
+def test_behind_the_gate_the_halt_holds_while_the_user_program_streams(ros_env, tmp_path, live_config):
+    """A push while the user's program streams its moves through the gate: the alarm halts the arm, re-sent at
+    every sample; the program's commands are dropped from then on and the arm stays within 0.02 rad of where it
+    was halted (from 2 s after the alarm, once the push and the arm's momentum are over)."""
+    sim = _Sim(ros_env, "push", tmp_path / "sim.json", "--push-every", "100", "--push-start", "5")
+    program = _UserProgram(ros_env, "--targets", "20", "--duration", "30", GATE_REMAP)
+    node = _monitor(ros_env, "--config", str(live_config), "--gate", "--duration", "8")
+    streamed = program.stop()
+    sim_summary = sim.stop()
+    assert node.returncode == 0, node.stderr
+    summary = json.loads(node.stdout)
+    assert summary["collision_detected"] and summary["halted"] and summary["gate"]
+    assert summary["forwarded_commands"] > 20 and summary["gated_commands"] > 200
+    assert streamed["commands_sent"] >= summary["gated_commands"]
+    assert summary["other_commanders"] == [] and not summary["halt_overridden"]
+    assert summary["max_deviation_after_alarm_rad"] is not None and summary["max_deviation_after_alarm_rad"] <= 0.02
+    # the halt is re-sent at every sample (100 Hz) until the node stops, not once
+    node_commands = sim_summary["commands_by_caller"]["/torquewatch"] - summary["forwarded_commands"]
+    halted_for = sim_summary["last_command_stamp_by_caller"]["/torquewatch"] - summary["detection_stamp"]
+    assert halted_for > 3.0 and node_commands >= 0.8 * 100 * halted_for
+    assert "/user_program" not in sim_summary["commands_by_caller"]  # it only ever spoke to the gate
+
+
+def test_without_the_gate_the_other_commander_is_named_and_the_override_reported(ros_env, tmp_path, live_config):
+    """The user's program on Baxter's own topic overrides the halt: the node names it, reports the halt as
+    overridden and (--escalate) stops the arm with /robot/set_super_stop."""
+    sim = _Sim(ros_env, "push", tmp_path / "sim.json", "--push-every", "100", "--push-start", "5")
+    program = _UserProgram(ros_env, "--targets", "20", "--duration", "30")
+    node = _monitor(ros_env, "--config", str(live_config), "--escalate", "--duration", "8")
+    program.stop()
+    sim_summary = sim.stop()
+    assert node.returncode == 0, node.stderr
+    summary = json.loads(node.stdout)
+    assert summary["collision_detected"] and summary["gated_commands"] == 0
+    assert summary["other_commanders"] == ["/user_program"]
+    assert summary["halt_overridden"] and summary["escalated"]
+    assert "the halt was overridden" in node.stderr and "other commanders of /robot/limb/left/joint_command" in node.stderr
+    assert sim_summary["disabled_stamp"] is not None
+
+
+def test_a_user_program_that_moves_on_at_once_still_gets_the_grip(ros_env, tmp_path, live_config):
+    """ros-sim's hand grips at the third target however the commands come: here a program that moves on as soon
+    as a target is reached, behind the gate; the alarm comes, the gate drops the program's commands."""
+    sim = _Sim(ros_env, "hold_after_move_3", tmp_path / "sim.json", "--seed", "1")
+    program = _UserProgram(ros_env, "--targets", "6", "--duration", "40", "--seed", "3", GATE_REMAP)
+    node = _monitor(ros_env, "--config", str(live_config), "--gate", "--duration", "14")
+    program.stop()
+    sim_summary = sim.stop()
+    assert node.returncode == 0, node.stderr
+    summary = json.loads(node.stdout)
+    assert sim_summary["targets_reached"] >= 3 and sim_summary["grip_stamp"] is not None
+    assert summary["collision_detected"] and summary["detection_stamp"] >= sim_summary["grip_stamp"]
+    assert summary["gated_commands"] > 0 and not summary["halt_overridden"]

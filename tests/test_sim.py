@@ -220,7 +220,8 @@ def test_log_roundtrip_and_bad_files(robot, tmp_path):
 
 # -- the main job --------------------------------------------------------------------------------------------
 SUMMARY_KEYS = {"name", "moves_commanded", "moves_completed", "collision_detected", "detected_during_move", "halted",
-                "contact_onset_t", "detection_t", "true_force_n", "estimated_force_n", "true_link", "estimated_link"}
+                "contact_onset_t", "detection_t", "true_force_n", "estimated_force_n", "true_link", "estimated_link",
+                "reaction", "force_after_alarm_n"}
 
 
 @pytest.mark.parametrize("detector,seed,payload", [("momentum_observer", 0, 0.0), ("seed_pf", 0, 0.0),
@@ -232,7 +233,7 @@ def test_demo_end_to_end(detector, seed, payload, tmp_path):
     result = run_demo(detector=detector, seed=seed, payload_kg=payload, out=tmp_path, render=False)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary == result.summary
-    assert set(summary) == {"detector", "seed", "payload_kg", "model_error", "runs"}
+    assert set(summary) == {"detector", "seed", "payload_kg", "model_error", "reaction", "runs"}
     assert summary["detector"] == detector and summary["payload_kg"] == payload
     runs = {r["name"]: r for r in summary["runs"]}
     assert list(runs) == ["free", "hold_after_move_3"]
@@ -240,12 +241,15 @@ def test_demo_end_to_end(detector, seed, payload, tmp_path):
     free, hold = runs["free"], runs["hold_after_move_3"]
     assert free == {"name": "free", "moves_commanded": 10, "moves_completed": 10, "collision_detected": False,
                     "detected_during_move": None, "halted": False, "contact_onset_t": None, "detection_t": None,
-                    "true_force_n": None, "estimated_force_n": None, "true_link": None, "estimated_link": None}
+                    "true_force_n": None, "estimated_force_n": None, "true_link": None, "estimated_link": None,
+                    "reaction": "halt", "force_after_alarm_n": {"alarm": None, "0.5": None, "2.0": None}}
     assert hold["collision_detected"] and hold["detected_during_move"] == 4 and hold["halted"]
     assert hold["moves_completed"] == 3 and hold["contact_onset_t"] < hold["detection_t"]
     # the contact starts when the grip's force first exceeds 1 N, once move 4 pulls against it
     assert 13.0 - 0.05 <= hold["contact_onset_t"] < 14.0
     assert hold["true_force_n"] > 1.0 and hold["true_link"] == "left_upper_forearm"
+    after = hold["force_after_alarm_n"]
+    assert after["alarm"] == pytest.approx(hold["true_force_n"]) and after["2.0"] is not None
     assert hold["estimated_force_n"] > 0.0 and hold["estimated_link"] in tw.load_robot("baxter_left").link_names
     assert expected_outcome(summary) == []
     # halting means commanding the measured position: the command stops at the arm

@@ -11,8 +11,10 @@ _os.environ.setdefault("MUJOCO_GL", "egl")
 
 from .detect import Decision, Detector, available_detectors, load_detector, make_detector
 from .model import Robot, known_robots, load_robot
+from .monitor import Monitor
+from .reaction import Reaction
 from .samples import InputError, Sample, SampleLog
 
-__all__ = ["Decision", "Detector", "InputError", "Robot", "Sample", "SampleLog", "available_detectors",
-           "known_robots", "load_detector", "load_robot", "make_detector"]
+__all__ = ["Decision", "Detector", "InputError", "Monitor", "Reaction", "Robot", "Sample", "SampleLog",
+           "available_detectors", "known_robots", "load_detector", "load_robot", "make_detector"]
 __version__ = "0.1.0"

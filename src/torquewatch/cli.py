@@ -136,6 +136,11 @@ def demo(
     no_calibrate: bool = typer.Option(False, "--no-calibrate", help="Skip the calibration run."),
     payload: float = typer.Option(0.0, help="Payload at the hand (kg), unknown to the detector until calibrated."),
     model_error: float = typer.Option(0.03, help="Relative error of the arm's link masses and centres of mass."),
+    reaction: str = typer.Option("halt", help="After the alarm: halt (hold the measured position), retract (back "
+                                 "along the path to where the arm was --retract-s before) or comply (zero-g)."),
+    retract_s: float = typer.Option(0.3, help="With --reaction retract: how far back along the path (s)."),
+    comply_s: Optional[float] = typer.Option(None, help="With --reaction comply: hold position again after this "
+                                             "many seconds (default: until the end of the run)."),
     as_json: bool = typer.Option(False, "--json", help="Print summary.json on stdout."),
 ) -> None:
     """The seed's experiment in simulation: calibrate, 10 free moves, then a hand holds the arm after move 3."""
@@ -143,8 +148,10 @@ def demo(
 
     from .detect import detector_class
     from .evaluate.demo import expected_outcome, run_demo
+    from .reaction import Reaction
 
     detector_class(detector)  # unknown names fail before any simulation
+    policy = Reaction(reaction, retract_s=retract_s, comply_s=comply_s)
     _log_to_stderr()
     stages = ["calibration run", "run free", "run hold_after_move_3"] if not no_calibrate else \
         ["run free", "run hold_after_move_3"]
@@ -163,7 +170,7 @@ def demo(
         try:
             with _TerminateAsInterrupt():
                 result = run_demo(detector=detector, seed=seed, calibrate=not no_calibrate, out=out, progress=report,
-                                  payload_kg=payload, model_error=model_error)
+                                  payload_kg=payload, model_error=model_error, reaction=policy)
         except KeyboardInterrupt:
             progress.stop()
             err_console.print("interrupted: the demo did not finish (nothing was written)")
@@ -197,12 +204,19 @@ def demo(
                           "yes" if run["halted"] else "no", _number(onset, 2), _number(found, 2), delay,
                           _number(run["true_force_n"]), _number(run["estimated_force_n"]))
         out_console.print(table)
+        for run in summary["runs"]:
+            after = run["force_after_alarm_n"]
+            if after["alarm"] is not None:
+                out_console.print(f"{run['name']}: reaction {run['reaction']}; true |F| at the alarm "
+                                  f"{_number(after['alarm'])} N, +0.5 s {_number(after['0.5'])} N, "
+                                  f"+2 s {_number(after['2.0'])} N", highlight=False)
         out_console.print(f"wrote {len(result.files)} files to {out}/ (summary.json, plots, logs, detector.json)")
     if problems:
         for problem in problems:
             err_console.print(f"[bold red]unexpected:[/] {problem}", highlight=False)
         raise typer.Exit(2)
-    err_console.print("as expected: no alarm in the free run; the hold was detected during move 4 and the arm halted")
+    err_console.print("as expected: no alarm in the free run; the hold was detected during move 4 and the arm "
+                      + {"halt": "halted", "retract": "retracted", "comply": "complied (zero-g)"}[policy.kind])
 
 
 @app.command()
@@ -337,7 +351,7 @@ def replay(
                                         "sensor_msgs/JointState topic carrying all the robot's joints)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
 ) -> None:
-    """Run a detector over a recorded log; one detection per alarm onset."""
+    """Run a detector over a recorded log; one detection per alarm onset, and the contact-level episodes apart."""
     import numpy as np
 
     from .detect import DEFAULT_DETECTOR, load_detector, make_detector
@@ -352,18 +366,30 @@ def replay(
     from .monitor import Monitor
 
     monitor = Monitor(det, halt=False)
-    detections = []
+    detections, contacts = [], []
+    open_contact = None
     for i, sample in enumerate(log.samples()):
         step = monitor.step(sample)
+        d = step.decision
+        if step.contact_onset:
+            open_contact = {"stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0]), "duration_s": 0.0,
+                            "reached_collision": False}
+            contacts.append(open_contact)
+        if open_contact is not None:
+            if d.level == "none":
+                open_contact = None
+            else:
+                open_contact["duration_s"] = float(log.t[i] - open_contact["stamp"])
+                open_contact["reached_collision"] |= d.collision
         if not step.onset:
             continue
-        d = step.decision
         detections.append({"stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0]), "link": d.link,
                            "force": None if d.force is None else [float(v) for v in d.force],
                            "score": None if not np.isfinite(d.score) else float(d.score),
                            **({"fault": d.fault} if d.fault else {})})
     result = {"detector": det.kind, "samples": len(log), "duration_s": log.duration,
-              "first_detection_stamp": detections[0]["stamp"] if detections else None, "detections": detections}
+              "first_detection_stamp": detections[0]["stamp"] if detections else None, "detections": detections,
+              "contacts": contacts}
     if as_json:
         _print_json(result)
         return
@@ -375,6 +401,11 @@ def replay(
         table.add_row(f"{d['t']:.2f}", d["link"] or (d.get("fault") or "—"), force,
                       "—" if d["score"] is None else f"{d['score']:.3g}")
     out_console.print(table if detections else f"no detection in {log_file}")
+    below = [c for c in contacts if not c["reached_collision"]]
+    if contacts:
+        out_console.print(f"{len(contacts)} contact-level episode(s), {len(below)} of them below the collision "
+                          "level: " + ", ".join(f"{c['t']:.2f} s ({c['duration_s']:.2f} s)" for c in below[:10])
+                          + (" …" if len(below) > 10 else ""), highlight=False)
 
 
 @app.command()
@@ -388,6 +419,9 @@ def evaluate(
     hours: Optional[float] = typer.Option(None, help="With --suite full: hours of collision-free motion (default 10)."),
     detector: Optional[list[str]] = typer.Option(None, help="Evaluate only these detectors (repeatable)."),
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    reaction: Optional[str] = typer.Option(None, help="Also judge a reaction (halt, retract or comply; halt beside "
+                                           "it): holds and obstacles rerun with each detector in the loop, the "
+                                           "true force 0.5 s and 2 s after the alarm."),
     as_json: bool = typer.Option(False, "--json", help="Print metrics.json on stdout."),
 ) -> None:
     """Every detector side by side on simulated scenarios: false alarms, detection, delay, isolation, force."""
@@ -402,6 +436,10 @@ def evaluate(
 
     suite_tasks(suite, hours=hours)
     make_runner(executor, jobs=1, address=address)  # bad options fail before any work
+    if reaction is not None:
+        from .reaction import Reaction
+
+        Reaction(reaction)
     for kind in detector or ():
         detector_class(kind)
     workers = jobs if jobs > 0 else (os.cpu_count() or 1)
@@ -417,12 +455,13 @@ def evaluate(
                                       f"{executor} ({workers} worker(s))")
 
             evaluation = run_suite(suite, robot=robot, detectors=tuple(detector) if detector else None,
-                                   jobs=workers, executor=executor, address=address, hours=hours, progress=report)
+                                   jobs=workers, executor=executor, address=address, hours=hours,
+                                   reaction=reaction, progress=report)
     except KeyboardInterrupt:
         err_console.print("interrupted before any scenario finished: nothing written")
         raise typer.Exit(130) from None
     command = (f"torquewatch evaluate --suite {suite} --out {out}" + (f" --hours {hours:g}" if hours else "")
-               + "".join(f" --detector {d}" for d in detector or ()))
+               + "".join(f" --detector {d}" for d in detector or ()) + (f" --reaction {reaction}" if reaction else ""))
     write_report(out, evaluation, command=command)
     metrics = evaluation["metrics"]
     if as_json:
@@ -465,16 +504,32 @@ def ros_node(
     moves: int = typer.Option(0, help="Also drive the seed's experiment: N random moves ±0.3 rad around neutral."),
     seed: int = typer.Option(0, help="Random seed of the driven moves (as `demo`)."),
     no_halt: bool = typer.Option(False, "--no-halt", help="Only monitor: never command the arm."),
-    record: Optional[Path] = typer.Option(None, help="ROS 1 bag to write what the node receives and decides."),
+    reaction: str = typer.Option("halt", help="After an alarm: halt (hold the measured position), retract (back "
+                                 "along the path to where the arm was --retract-s before) or comply (zero-g)."),
+    retract_s: float = typer.Option(0.3, help="With --reaction retract: how far back along the path (s)."),
+    comply_s: Optional[float] = typer.Option(None, help="With --reaction comply: hold position again after this "
+                                             "many seconds (default: until /torquewatch/reset)."),
+    gate: bool = typer.Option(False, "--gate", help="Be the arm's command gate: forward the user's commands from "
+                              "/torquewatch/limb/<arm>/joint_command while no alarm is latched, drop them after."),
+    escalate: bool = typer.Option(False, "--escalate", help="When the halt is overridden, also publish Baxter's "
+                                  "stop (/robot/set_super_stop: the arm's motors are disabled)."),
+    record: Optional[Path] = typer.Option(None, help="ROS 1 bag to write what the node receives, decides and "
+                                          "commands."),
     duration: Optional[float] = typer.Option(None, help="Stop after this many seconds."),
-    wait: float = typer.Option(10.0, help="Seconds to wait for joint states carrying the arm's joints."),
+    wait: Optional[float] = typer.Option(None, "--wait-s", "--wait", help="Exit (1) when no joint state carrying "
+                                         "the arm's joints came within this many seconds (default: wait as long "
+                                         "as it runs)."),
     as_json: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout when the node stops."),
 ) -> None:
-    """The live ROS 1 monitor: detect on every joint state, publish the decision, halt Baxter on an alarm."""
+    """The live ROS 1 monitor: detect on every joint state, publish the decision, react on an alarm."""
     from .detect import DEFAULT_DETECTOR, load_detector, make_detector
     from .io.ros_live import run_monitor_node
     from .model import load_robot
+    from .reaction import Reaction
 
+    policy = Reaction(reaction, retract_s=retract_s, comply_s=comply_s)
+    if wait is not None and not wait > 0:
+        raise InputError(f"wait_s: expected > 0 s, got {wait}")
     if arm not in ("left", "right"):
         raise InputError(f"arm: expected left or right, got {arm!r}")
     if detector is not None and config is not None:
@@ -484,15 +539,20 @@ def ros_node(
     model = load_robot(robot or f"baxter_{arm}")
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
     _log_to_stderr()
-    summary, node = run_monitor_node(model, det, arm=arm, halt=not no_halt, moves=moves, seed=seed, record=record,
-                                     duration=duration, wait_s=wait)
+    summary, node = run_monitor_node(model, det, arm=arm, halt=not no_halt, reaction=policy, gate=gate,
+                                     escalate=escalate, moves=moves, seed=seed, record=record, duration=duration,
+                                     wait_s=wait)
     interrupted = node.stop_reason in ("SIGINT", "SIGTERM")
     if as_json:
         _print_json(summary)
     else:
         err_console.print(f"{summary['samples']} samples; collision: {summary['collision_detected']}; latency "
                           f"median {_number(summary['latency_ms']['median'], 2)} ms, "
-                          f"p99 {_number(summary['latency_ms']['p99'], 2)} ms")
+                          f"p99 {_number(summary['latency_ms']['p99'], 2)} ms (from the header stamp: "
+                          f"{_number(summary['stamp_latency_ms']['median'], 2)} / "
+                          f"{_number(summary['stamp_latency_ms']['p99'], 2)} ms)"
+                          + (f"; {summary['gated_commands']} user commands dropped by the gate" if gate else "")
+                          + ("; the halt was OVERRIDDEN" if summary["halt_overridden"] else ""))
     if record is not None:
         err_console.print(f"recorded {record}")
     if interrupted:
@@ -507,8 +567,11 @@ def ros_sim(
     arm_seed: int = typer.Option(0, help="Random seed of the simulated arm itself (as `simulate`)."),
     arm: str = typer.Option("left", help="Which of Baxter's arms to simulate."),
     summary: Optional[Path] = typer.Option(None, help="JSON summary written on exit (SIGINT/SIGTERM)."),
+    push_every: float = typer.Option(3.0, help="With --scenario push: seconds between pushes."),
+    push_start: float = typer.Option(2.0, help="With --scenario push: the first push (s after the start)."),
 ) -> None:
-    """The simulated Baxter behind its ROS topics, in real time, until SIGINT/SIGTERM."""
+    """The simulated Baxter behind its ROS topics, in real time, until SIGINT/SIGTERM; it obeys joint commands as
+    Baxter's controller does (last command wins, 0.2 s command timeout, torque mode, /robot/set_super_stop)."""
     from .io.ros_live import run_sim_node
     from .model import load_robot
 
@@ -516,8 +579,9 @@ def ros_sim(
         raise InputError(f"arm: expected left or right, got {arm!r}")
     _log_to_stderr()
     result = run_sim_node(load_robot(f"baxter_{arm}"), summary_path=summary, scenario=scenario, seed=seed,
-                          arm_seed=arm_seed)
-    err_console.print(f"ros-sim {scenario}: {result['targets_reached']} targets reached"
+                          arm_seed=arm_seed, push_every=push_every, push_start=push_start)
+    err_console.print(f"ros-sim {scenario}: {result['targets_reached']} targets reached, "
+                      f"{result['timeouts']} command timeouts"
                       + (f"; wrote {summary}" if summary else ""))
 
 

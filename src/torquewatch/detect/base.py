@@ -19,7 +19,18 @@ import numpy as np
 from ..model import SPRING_BASIS_SIZE, Robot
 from ..samples import InputError, Sample, SampleLog
 
-__all__ = ["Decision", "Detector", "Parameter", "Calibration"]
+__all__ = ["Decision", "Detector", "Parameter", "Calibration", "LEVELS", "level_of", "CONTACT_FRACTION"]
+
+#: The levels of a decision, as Franka's lower and upper thresholds: ``contact`` is reported, ``collision`` is
+#: reacted to (``collision`` <=> ``level == "collision"``).
+LEVELS = ("none", "contact", "collision")
+#: Before calibration, the contact level sits at this fraction of the collision level's threshold.
+CONTACT_FRACTION = 0.6
+
+
+def level_of(collision: bool, contact: bool) -> str:
+    """The decision level: ``collision`` wins over ``contact``."""
+    return "collision" if collision else ("contact" if contact else "none")
 
 
 class Decision(NamedTuple):
@@ -39,6 +50,8 @@ class Decision(NamedTuple):
     contact_point : (3,) array or None, estimated contact point, world frame (m)
     external_torque : (nq,) array or None, estimated external joint torque τ_ext (N·m)
     predicted_tau : (nq,) array or None, the model's joint torque for this sample (N·m)
+    level : "none", "contact" (over the contact level, below the collision level) or "collision"
+        (``collision`` <=> ``level == "collision"``)
     """
 
     t: float
@@ -52,6 +65,7 @@ class Decision(NamedTuple):
     external_torque: np.ndarray | None = None
     predicted_tau: np.ndarray | None = None
     contact_point: np.ndarray | None = None
+    level: str = "none"
 
 
 @dataclass(frozen=True)
@@ -106,8 +120,10 @@ class Calibration:
     damping, friction : (nq,) identified viscous (N·m·s/rad) and Coulomb (N·m) friction
     torque_offset : (nq,) identified joint-torque sensor offsets (N·m)
     spring_joints : names of the spring-loaded joints; spring_coefficients : (len, 4) their spring torque (N·m)
-    thresholds : detector-specific thresholds (``threshold`` and/or ``joint_thresholds``)
-    false_alarms_per_hour : the rate the thresholds were chosen for
+    thresholds : detector-specific thresholds of both levels (``threshold`` and/or ``joint_thresholds``; the
+        contact level's under ``contact_``-prefixed keys)
+    false_alarms_per_hour : the rate the collision level was chosen for
+    contact_alarms_per_hour : the rate the contact level was chosen for
     samples, duration_s, trials : size of the calibration data
     rms_before_nm : (nq,) RMS joint-torque error of the nominal model
     rms_after_nm : (nq,) RMS joint-torque error of the identified model, out of sample (cross-validated)
@@ -132,6 +148,7 @@ class Calibration:
     noise_nm: np.ndarray | None = None
     trials: int = 1
     folds: int = 0
+    contact_alarms_per_hour: float | None = None
 
     _ARRAYS: ClassVar[tuple[str, ...]] = ("dynamic_parameters", "damping", "friction", "rms_before_nm",
                                           "rms_after_nm")
@@ -141,7 +158,8 @@ class Calibration:
     def as_dict(self) -> dict:
         return {**{name: _jsonable(getattr(self, name)) for name in self._ARRAYS + self._OPTIONAL_ARRAYS},
                 "spring_joints": list(self.spring_joints), "thresholds": _jsonable(self.thresholds),
-                "false_alarms_per_hour": self.false_alarms_per_hour, "samples": self.samples,
+                "false_alarms_per_hour": self.false_alarms_per_hour,
+                "contact_alarms_per_hour": self.contact_alarms_per_hour, "samples": self.samples,
                 "duration_s": self.duration_s, "trials": self.trials, "folds": self.folds}
 
     @classmethod
@@ -154,7 +172,9 @@ class Calibration:
             return cls(**arrays, **optional, thresholds=dict(data["thresholds"]),
                        false_alarms_per_hour=float(data["false_alarms_per_hour"]), samples=int(data["samples"]),
                        duration_s=float(data["duration_s"]), spring_joints=tuple(data.get("spring_joints", ())),
-                       trials=int(data.get("trials", 1)), folds=int(data.get("folds", 0)))
+                       trials=int(data.get("trials", 1)), folds=int(data.get("folds", 0)),
+                       contact_alarms_per_hour=None if data.get("contact_alarms_per_hour") is None else
+                       float(data["contact_alarms_per_hour"]))
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"calibration: invalid or incomplete calibration record ({err})") from err
 
@@ -252,8 +272,9 @@ class Detector(ABC):
             if restart:
                 self._t_prev = s.t
                 self._restart(s)
-            return Decision(t=s.t, collision=bool(self._params["fail_safe"]), score=math.nan,
-                            threshold=self.threshold, evaluated=False, fault=fault)
+            fail_safe = bool(self._params["fail_safe"])
+            return Decision(t=s.t, collision=fail_safe, score=math.nan, threshold=self.threshold, evaluated=False,
+                            fault=fault, level=level_of(fail_safe, False))
         if self._t_prev is None:
             self._t_prev = s.t
             self._restart(s)
@@ -296,9 +317,12 @@ class Detector(ABC):
         reset state with the current model): (T,) or (T, k), NaN where not evaluated."""
 
     @abstractmethod
-    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float,
-                                false_alarms_per_hour: float) -> dict:
-        """Thresholds for a false-alarm rate from pooled :meth:`_calibration_scores` of collision-free data."""
+    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float, false_alarms_per_hour: float,
+                                contact_alarms_per_hour: float) -> dict:
+        """Thresholds of both levels from pooled :meth:`_calibration_scores` of collision-free data: the collision
+        level for ``false_alarms_per_hour``, the contact level (``contact_`` keys) for ``contact_alarms_per_hour``,
+        both by :func:`torquewatch.detect.calibration.threshold_for_rate`; the contact level is never above the
+        collision level."""
 
     def _scores_over(self, trials: list[SampleLog]) -> np.ndarray:
         values = [self._calibration_scores(log) for log in trials]
@@ -311,10 +335,12 @@ class Detector(ABC):
         self.reset()
 
     def calibrate(self, samples: SampleLog | Iterable[SampleLog] | Iterable[Sample],
-                  false_alarms_per_hour: float = 0.1, *, identify: bool = True,
-                  spring_joints: Iterable[str] | None = None,
+                  false_alarms_per_hour: float = 0.1, *, contact_alarms_per_hour: float = 10.0,
+                  identify: bool = True, spring_joints: Iterable[str] | None = None,
                   torque_noise: float | np.ndarray | None = None) -> Calibration:
-        """Learn from collision-free samples: identify the joint-torque model, then set thresholds.
+        """Learn from collision-free samples: identify the joint-torque model, then set both levels' thresholds.
+
+        All or nothing: if it raises, the detector is exactly as it was (model, thresholds, calibration).
 
         Parameters
         ----------
@@ -322,7 +348,10 @@ class Detector(ABC):
             of Sample. Collision-free data from the robot in use (rest and motion; the more poses the better);
             any sampling jitter, gaps longer than ``max_gap`` split a trial.
         false_alarms_per_hour : float
-            Target rate of false alarm onsets (1/h) in collision-free operation.
+            Target rate of false alarm onsets (1/h) of the collision level (the one reactions act on).
+        contact_alarms_per_hour : float
+            Target rate of contact-level onsets (1/h) in collision-free operation (reported, not reacted to);
+            at least ``false_alarms_per_hour``.
         identify : bool
             Identify link inertial parameters, joint friction, sensor offsets and parallel springs first
             (regularized least squares on Pinocchio's joint-torque regressor). With False, the nominal model
@@ -335,11 +364,29 @@ class Detector(ABC):
         trial) are split into cross-validation folds, each scored with a model identified on the others;
         the model kept is then identified on all the data. ``rms_after_nm`` is the out-of-fold error.
         """
+        for name, rate in (("false_alarms_per_hour", false_alarms_per_hour),
+                           ("contact_alarms_per_hour", contact_alarms_per_hour)):
+            if not (isinstance(rate, (int, float)) and rate > 0 and math.isfinite(rate)):
+                raise InputError(f"{name}: expected a positive rate, got {rate!r}")
+        if contact_alarms_per_hour < false_alarms_per_hour:
+            raise InputError(f"contact_alarms_per_hour: the contact level is the lower one: expected at least "
+                             f"false_alarms_per_hour ({false_alarms_per_hour}), got {contact_alarms_per_hour}")
+        saved = (self._robot, self._thresholds, self._calibration)
+        try:
+            return self._calibrate(samples, false_alarms_per_hour, contact_alarms_per_hour, identify=identify,
+                                   spring_joints=spring_joints, torque_noise=torque_noise)
+        except BaseException:
+            self._robot, thresholds, self._calibration = saved
+            self._on_model_change()
+            self._set_thresholds(thresholds)
+            self.reset()
+            raise
+
+    def _calibrate(self, samples, false_alarms_per_hour: float, contact_alarms_per_hour: float, *, identify: bool,
+                   spring_joints, torque_noise) -> Calibration:
         from .calibration import as_trials, cross_validation_folds, estimate_noise, identify_dynamics, \
             model_rms_error
 
-        if not (false_alarms_per_hour > 0 and math.isfinite(false_alarms_per_hour)):
-            raise InputError(f"false_alarms_per_hour: expected a positive rate, got {false_alarms_per_hour!r}")
         trials = as_trials(samples, self.nominal_robot.nq)
         nominal = self.nominal_robot if spring_joints is None else \
             self.nominal_robot.with_spring_joints(tuple(spring_joints))
@@ -371,14 +418,16 @@ class Detector(ABC):
         self._use_model(robot)
         if identify:  # the kept model on its own trials too: the thresholds hold there as well
             values = np.concatenate([values, self._scores_over(trials)])
-        thresholds = self._thresholds_from_scores(values, samples_per_hour, false_alarms_per_hour)
+        thresholds = self._thresholds_from_scores(values, samples_per_hour, false_alarms_per_hour,
+                                                  contact_alarms_per_hour)
         self._set_thresholds(thresholds)
         self._calibration = Calibration(
             dynamic_parameters=robot.dynamic_parameters(), damping=robot.damping.copy(),
             friction=robot.friction.copy(), torque_offset=robot.torque_offset.copy(),
             spring_joints=tuple(robot.joint_names[j] for j in robot.spring_joints),
             spring_coefficients=robot.spring_coefficients.copy(), thresholds=thresholds,
-            false_alarms_per_hour=false_alarms_per_hour, samples=sum(len(log) for log in trials),
+            false_alarms_per_hour=false_alarms_per_hour, contact_alarms_per_hour=contact_alarms_per_hour,
+            samples=sum(len(log) for log in trials),
             duration_s=duration, rms_before_nm=rms_before, rms_after_nm=rms_after, rms_in_sample_nm=rms_in,
             noise_nm=noise, trials=len(trials), folds=len(folds) if identify else 0)
         self.reset()

@@ -34,7 +34,7 @@ import numpy as np
 
 from ..bench import register_benchmark
 from ..samples import InputError, Sample, SampleLog
-from .base import Decision, Detector, Parameter
+from .base import CONTACT_FRACTION, Decision, Detector, Parameter, level_of
 from .calibration import threshold_for_rate
 from .contact import ContactFitSettings, ContactLocator, ContactTracker, filter_autocorrelation, tempered_noise
 from .momentum_observer import GeneralizedMomentumResidual
@@ -43,6 +43,7 @@ __all__ = ["DynamicsParticleFilter", "reference_update", "MIN_EVIDENCE"]
 
 TRACK_FROM = 0.05  # P(contact) from which the contact's own posterior (the estimate) follows it
 MIN_EVIDENCE = math.log(100.0)  # calibrated log κ is at most −this: a contact needs at least 100:1 evidence
+MIN_CONTACT_EVIDENCE = math.log(10.0)  # the contact level's log κ is at most −this (10:1)
 
 
 class DynamicsParticleFilter(Detector):
@@ -70,8 +71,9 @@ class DynamicsParticleFilter(Detector):
 
     # -- thresholds ---------------------------------------------------------------------------------
     def _default_thresholds(self) -> dict:
+        log_prior = self._params["log_contact_prior"]
         return {"threshold": 0.5, "sigma_nm": [self._params["sigma_nm"]] * self.nominal_robot.nq,
-                "log_contact_prior": self._params["log_contact_prior"]}
+                "log_contact_prior": log_prior, "contact_log_contact_prior": CONTACT_FRACTION * log_prior}
 
     def _set_thresholds(self, thresholds: dict) -> None:
         nq = self.nominal_robot.nq
@@ -81,9 +83,14 @@ class DynamicsParticleFilter(Detector):
         log_prior = float(thresholds.get("log_contact_prior", math.nan))
         if not math.isfinite(log_prior):
             raise InputError("log_contact_prior: expected a finite number")
+        # the contact level needs less evidence (a larger log κ); saved before it existed: CONTACT_FRACTION of it
+        contact = float(thresholds.get("contact_log_contact_prior", CONTACT_FRACTION * log_prior))
+        if not math.isfinite(contact):
+            raise InputError("contact_log_contact_prior: expected a finite number")
         super()._set_thresholds({**thresholds, "threshold": 0.5})
         self._sigma = sigma
         self._log_prior = log_prior
+        self._contact_log_prior = max(contact, log_prior)
 
     @property
     def sigma(self) -> np.ndarray:
@@ -158,6 +165,7 @@ class DynamicsParticleFilter(Detector):
         self.evidence = self._accumulate(evidence, dt)
         self._probability = _sigmoid(self.evidence + self._log_prior)
         collision = self._probability > 0.5
+        contact = self.evidence + self._contact_log_prior > 0.0
         link = force = point = None
         if self._probability >= TRACK_FROM:  # a contact in sight: its own posterior follows it
             estimate = self._tracker.estimate(sample.t, sample.q, measured, noise)
@@ -167,7 +175,7 @@ class DynamicsParticleFilter(Detector):
             self._tracker.reset()
         return Decision(t=sample.t, collision=collision, score=self._probability, threshold=0.5, evaluated=True,
                         link=link, force=force, external_torque=measured, predicted_tau=sample.tau + residual,
-                        contact_point=point)
+                        contact_point=point, level=level_of(collision, contact))
 
     # -- calibration ----------------------------------------------------------------------------------
     def _calibration_scores(self, log: SampleLog) -> np.ndarray:
@@ -187,8 +195,8 @@ class DynamicsParticleFilter(Detector):
         self._observer_only = False
         return values
 
-    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float,
-                                false_alarms_per_hour: float) -> dict:
+    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float, false_alarms_per_hour: float,
+                                contact_alarms_per_hour: float) -> dict:
         nq = self.nominal_robot.nq
         usable = np.isfinite(values[:, :nq]).all(axis=1)
         if not usable.any():
@@ -197,7 +205,8 @@ class DynamicsParticleFilter(Detector):
         # σ: the residual's spread about its slowly drifting level, per joint (floored at 2 % of the largest)
         sigma = np.sqrt(np.mean((residual - np.median(residual, axis=0)) ** 2, axis=0))
         sigma = np.maximum(sigma, max(0.02 * float(sigma.max()), 1e-3))
-        thresholds = {"threshold": 0.5, "sigma_nm": sigma.tolist(), "log_contact_prior": 0.0}
+        thresholds = {"threshold": 0.5, "sigma_nm": sigma.tolist(), "log_contact_prior": 0.0,
+                      "contact_log_contact_prior": 0.0}
         self._set_thresholds(thresholds)
         accumulated = self._replay_evidence(values)
         accumulated = accumulated[np.isfinite(accumulated)]
@@ -207,6 +216,10 @@ class DynamicsParticleFilter(Detector):
         level = threshold_for_rate(accumulated, false_alarms_per_hour=false_alarms_per_hour,
                                    samples_per_hour=samples_per_hour, margin=1.0)
         thresholds["log_contact_prior"] = -max(level, MIN_EVIDENCE)
+        contact = threshold_for_rate(accumulated, false_alarms_per_hour=contact_alarms_per_hour,
+                                     samples_per_hour=samples_per_hour, margin=0.0)
+        thresholds["contact_log_contact_prior"] = max(-max(contact, MIN_CONTACT_EVIDENCE),
+                                                      thresholds["log_contact_prior"])
         return thresholds
 
     def _replay_evidence(self, values: np.ndarray) -> np.ndarray:

@@ -3,7 +3,8 @@
 isolation/identification at alarm (the shared contact locator, ``contact.py``), and per-joint
 threshold calibration.
 
-score = maxᵢ |τ̂_ext,ᵢ| / θᵢ with threshold 1; a collision needs ``debounce`` consecutive samples over it.
+score = maxᵢ |τ̂_ext,ᵢ| / θᵢ with threshold 1; a collision needs ``debounce`` consecutive samples over it. The
+contact level is the same test against its own (lower) per-joint thresholds.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from abc import abstractmethod
 import numpy as np
 
 from ..samples import InputError, Sample, SampleLog
-from .base import Decision, Detector, Parameter
+from .base import CONTACT_FRACTION, Decision, Detector, Parameter, level_of
 from .calibration import threshold_for_rate
 from .contact import ContactTracker, filter_autocorrelation, tempered_noise
 
@@ -32,19 +33,32 @@ class JointTorqueDetector(Detector):
     """Base of detectors whose estimate is τ̂_ext (nq,) N·m; subclasses implement ``_estimate``."""
 
     def _default_thresholds(self) -> dict:
-        return {"threshold": 1.0, "joint_thresholds": [self._params["threshold_nm"]] * self.nominal_robot.nq}
+        joint = [self._params["threshold_nm"]] * self.nominal_robot.nq
+        return {"threshold": 1.0, "joint_thresholds": joint,
+                "contact_joint_thresholds": [CONTACT_FRACTION * value for value in joint]}
 
     def _set_thresholds(self, thresholds: dict) -> None:
+        nq = self.nominal_robot.nq
         joint = np.asarray(thresholds["joint_thresholds"], dtype=float)
-        if joint.shape != (self.nominal_robot.nq,) or not np.all(joint > 0):
-            raise InputError(f"joint_thresholds: expected {self.nominal_robot.nq} positive values (N·m)")
+        if joint.shape != (nq,) or not np.all(joint > 0):
+            raise InputError(f"joint_thresholds: expected {nq} positive values (N·m)")
+        # configurations saved before the contact level existed: it sits at CONTACT_FRACTION of the collision level
+        contact = np.asarray(thresholds.get("contact_joint_thresholds", CONTACT_FRACTION * joint), dtype=float)
+        if contact.shape != (nq,) or not np.all(contact > 0):
+            raise InputError(f"contact_joint_thresholds: expected {nq} positive values (N·m)")
         super()._set_thresholds(thresholds)
         self._joint_thresholds = joint
+        self._contact_thresholds = np.minimum(contact, joint)
 
     @property
     def joint_thresholds(self) -> np.ndarray:
-        """Per-joint |τ_ext| thresholds θ (nq,) N·m."""
+        """Per-joint |τ_ext| thresholds θ (nq,) N·m of the collision level."""
         return self._joint_thresholds.copy()
+
+    @property
+    def contact_joint_thresholds(self) -> np.ndarray:
+        """Per-joint |τ_ext| thresholds (nq,) N·m of the contact level (never above the collision level's)."""
+        return self._contact_thresholds.copy()
 
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])
@@ -52,6 +66,7 @@ class JointTorqueDetector(Detector):
     def reset(self) -> None:
         super().reset()
         self._over_count = 0
+        self._contact_count = 0
         self._tracker.reset()
 
     @abstractmethod
@@ -62,8 +77,12 @@ class JointTorqueDetector(Detector):
         external, predicted = self._estimate(sample, dt)
         ratio = np.abs(external) / self._joint_thresholds
         score = float(ratio.max())
+        debounce = self._params["debounce"]
         self._over_count = self._over_count + 1 if score > 1.0 else 0
-        collision = self._over_count >= self._params["debounce"]
+        collision = self._over_count >= debounce
+        over_contact = bool(np.any(np.abs(external) > self._contact_thresholds))
+        self._contact_count = self._contact_count + 1 if over_contact else 0
+        contact = self._contact_count >= debounce
         link = force = point = None
         if collision:
             rho = filter_autocorrelation(self._correlation_time(), max(dt, self._params["isolation_interval"]))
@@ -72,7 +91,8 @@ class JointTorqueDetector(Detector):
         else:
             self._tracker.reset()
         return Decision(t=sample.t, collision=collision, score=score, threshold=1.0, evaluated=True, link=link,
-                        force=force, external_torque=external, predicted_tau=predicted, contact_point=point)
+                        force=force, external_torque=external, predicted_tau=predicted, contact_point=point,
+                        level=level_of(collision, contact))
 
     @abstractmethod
     def _correlation_time(self) -> float:
@@ -92,12 +112,17 @@ class JointTorqueDetector(Detector):
                 values[i] = decision.external_torque
         return values
 
-    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float,
-                                false_alarms_per_hour: float) -> dict:
+    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float, false_alarms_per_hour: float,
+                                contact_alarms_per_hour: float) -> dict:
         values = np.abs(values[np.isfinite(values).all(axis=1)])
         if not values.size:
             raise InputError("samples: no sample could be evaluated")
-        per_joint_rate = false_alarms_per_hour / self.nominal_robot.nq  # Bonferroni over joints
-        joint = [threshold_for_rate(values[:, j], false_alarms_per_hour=per_joint_rate,
-                                    samples_per_hour=samples_per_hour) for j in range(values.shape[1])]
-        return {"threshold": 1.0, "joint_thresholds": joint}
+        nq = self.nominal_robot.nq
+
+        def joint_levels(rate: float, margin: float) -> list[float]:  # Bonferroni over joints
+            return [threshold_for_rate(values[:, j], false_alarms_per_hour=rate / nq,
+                                       samples_per_hour=samples_per_hour, margin=margin) for j in range(nq)]
+
+        joint = joint_levels(false_alarms_per_hour, 0.2)
+        contact = np.minimum(joint_levels(contact_alarms_per_hour, 0.0), joint)
+        return {"threshold": 1.0, "joint_thresholds": joint, "contact_joint_thresholds": contact.tolist()}

@@ -20,8 +20,8 @@ import numpy as np
 
 from ..bench import register_benchmark
 from ..model import spring_torque_at
-from ..samples import Sample, SampleLog
-from .base import Decision, Detector, Parameter
+from ..samples import InputError, Sample, SampleLog
+from .base import CONTACT_FRACTION, Decision, Detector, Parameter, level_of
 from .calibration import threshold_for_rate
 from .contact import ContactTracker
 from .filters import lowpass_gain
@@ -51,7 +51,20 @@ class SeedParticleFilter(Detector):
     }
 
     def _default_thresholds(self) -> dict:
-        return {"threshold": self._params["threshold"]}
+        return {"threshold": self._params["threshold"], "contact_threshold": CONTACT_FRACTION * self._params["threshold"]}
+
+    def _set_thresholds(self, thresholds: dict) -> None:
+        threshold = float(thresholds["threshold"])
+        contact = float(thresholds.get("contact_threshold", CONTACT_FRACTION * threshold))
+        if not (math.isfinite(threshold) and math.isfinite(contact)):
+            raise InputError("threshold: expected finite thresholds (−log η)")
+        super()._set_thresholds(thresholds)
+        self._contact_threshold = min(contact, threshold)
+
+    @property
+    def contact_threshold(self) -> float:
+        """The contact level's score threshold (−log η; never above :attr:`threshold`)."""
+        return self._contact_threshold
 
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])
@@ -144,6 +157,7 @@ class SeedParticleFilter(Detector):
             self._predicted += extra
         score = -log_eta
         collision = score > self.threshold
+        contact = score > self._contact_threshold
         link = force = point = None
         external = self._predicted - sample.tau  # τ_ext = g(x̂) + extra − τ at rest
         if collision:
@@ -154,16 +168,19 @@ class SeedParticleFilter(Detector):
             self._tracker.reset()
         return Decision(t=sample.t, collision=collision, score=score, threshold=self.threshold, evaluated=True,
                         link=link, force=force, external_torque=external, predicted_tau=self._predicted.copy(),
-                        contact_point=point)
+                        contact_point=point, level=level_of(collision, contact))
 
     def _calibration_scores(self, log: SampleLog) -> np.ndarray:
         self.reset()
         return np.array([self.update(sample).score for sample in log.samples()])
 
-    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float,
-                                false_alarms_per_hour: float) -> dict:
-        return {"threshold": threshold_for_rate(values, false_alarms_per_hour=false_alarms_per_hour,
-                                                samples_per_hour=samples_per_hour)}
+    def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float, false_alarms_per_hour: float,
+                                contact_alarms_per_hour: float) -> dict:
+        threshold = threshold_for_rate(values, false_alarms_per_hour=false_alarms_per_hour,
+                                       samples_per_hour=samples_per_hour)
+        contact = threshold_for_rate(values, false_alarms_per_hour=contact_alarms_per_hour,
+                                     samples_per_hour=samples_per_hour, margin=0.0)
+        return {"threshold": threshold, "contact_threshold": min(contact, threshold)}
 
 
 def reference_step(model, data, q_ref: np.ndarray, tau: np.ndarray, *, sigma_q: float, sigma_tau: float,

@@ -3,7 +3,9 @@
 A Baxter-like simulated arm (with model error) is calibrated on a collision-free run, as a user would on
 their own robot; then two runs of 10 random moves (±0.3 rad around the neutral pose, 4 s each) with the
 detector in the loop: ``free`` (no alarm expected) and ``hold_after_move_3`` (a hand holds the forearm
-after move 3: the alarm must come during move 4, and the arm is halted by commanding its measured position).
+after move 3: the alarm must come during move 4, and the arm reacts: ``halt`` commands its measured position,
+``retract`` goes back along its path, ``comply`` floats it in zero-g). Each run reports the true contact force at
+the alarm and 0.5 s and 2 s after it, by which a reaction is judged.
 """
 
 from __future__ import annotations
@@ -16,8 +18,10 @@ from typing import Callable
 
 import numpy as np
 
+from .metrics import force_after_alarm
 from ..detect import DEFAULT_DETECTOR, Calibration, Detector, make_detector
 from ..model import load_robot
+from ..reaction import Reaction
 from ..sim import ArmSimulator, HoldSpec, MoveRun, SimConfig, default_hold, random_targets, run_moves
 
 __all__ = ["DemoResult", "run_demo", "expected_outcome"]
@@ -28,6 +32,7 @@ N_MOVES = 10
 HOLD_AFTER = 3
 MOVE_TIME = 4.0
 AMPLITUDE = 0.3
+AFTER_ALARM_S = 2.5  # a run goes on this long after its alarm (the force at +2 s judges the reaction)
 
 
 @dataclass
@@ -40,7 +45,7 @@ class DemoResult:
     files: list[Path]
 
 
-def _run_summary(name: str, run: MoveRun, robot) -> dict:
+def _run_summary(name: str, run: MoveRun, robot, reaction: Reaction) -> dict:
     """One run's entry of summary.json; at the alarm, the true contact (link, |F| N) and the detector's estimate."""
     true_force = true_link = estimated_force = estimated_link = None
     decision = run.alarm_decision
@@ -54,7 +59,8 @@ def _run_summary(name: str, run: MoveRun, robot) -> dict:
         estimated_link = decision.link
     return {"name": name, "moves_commanded": run.moves_commanded, "moves_completed": run.moves_completed,
             "collision_detected": run.detection_t is not None, "detected_during_move": run.detected_during_move,
-            "halted": run.halted, "contact_onset_t": run.contact_onset_t, "detection_t": run.detection_t,
+            "halted": run.halted, "reaction": reaction.kind, "contact_onset_t": run.contact_onset_t,
+            "detection_t": run.detection_t, "force_after_alarm_n": force_after_alarm(run.log, run.detection_t),
             "true_force_n": true_force, "estimated_force_n": estimated_force, "true_link": true_link,
             "estimated_link": estimated_link}
 
@@ -79,12 +85,14 @@ def expected_outcome(summary: dict) -> list[str]:
 
 def run_demo(*, detector: str = DEFAULT_DETECTOR, seed: int = 0, calibrate: bool = True,
              robot: str = "baxter_left", out: Path | None = None, config: SimConfig | None = None,
-             payload_kg: float = 0.0, model_error: float = 0.03,
+             payload_kg: float = 0.0, model_error: float = 0.03, reaction: Reaction | str = "halt",
              progress: Callable[[str, float], None] | None = None, render: bool = True) -> DemoResult:
     """Run the experiment; write ``summary.json``, plots, logs and the detector configuration to ``out``.
 
     The simulated arm (``seed``; or ``config``) carries ``payload_kg`` kg at the hand and ``model_error`` on its
-    link masses and centres of mass, both unknown to the detector until it is calibrated."""
+    link masses and centres of mass, both unknown to the detector until it is calibrated. ``reaction``: what the
+    arm does after the alarm (a :class:`torquewatch.reaction.Reaction` or its kind)."""
+    reaction = Reaction(reaction) if isinstance(reaction, str) else reaction
     model = load_robot(robot)
     config = config or SimConfig(seed=seed, payload_kg=payload_kg, model_error=model_error)
     start = model.named_poses.get("neutral", model.named_poses["mid_range"])
@@ -109,9 +117,10 @@ def run_demo(*, detector: str = DEFAULT_DETECTOR, seed: int = 0, calibrate: bool
                                                                       after_move=HOLD_AFTER))):
         sim = ArmSimulator(model, config, start=start)
         runs[name] = run_moves(sim, targets, move_time=MOVE_TIME, detector=det, halt_on_alarm=True, hold=hold,
-                               progress=stage(f"run {name}"))
+                               reaction=reaction, after_halt=AFTER_ALARM_S, progress=stage(f"run {name}"))
     summary = {"detector": detector, "seed": seed, "payload_kg": config.payload_kg, "model_error": config.model_error,
-               "runs": [_run_summary(n, r, model) for n, r in runs.items()]}
+               "reaction": reaction.kind,
+               "runs": [_run_summary(n, r, model, reaction) for n, r in runs.items()]}
     files: list[Path] = []
     if out is not None:
         files = _write_outputs(Path(out), summary, runs, det, calibration, sim, model, render=render)

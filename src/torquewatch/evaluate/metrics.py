@@ -9,7 +9,25 @@ import numpy as np
 from ..detect import Decision
 from ..samples import InputError, SampleLog
 
-__all__ = ["ContactOutcome", "StreamMetrics", "contact_intervals", "episodes", "alarm_onsets", "score_stream"]
+__all__ = ["ContactOutcome", "StreamMetrics", "contact_intervals", "episodes", "alarm_onsets", "score_stream",
+           "force_after_alarm", "FORCE_AFTER_ALARM_S"]
+
+#: A reaction is judged by the true contact force this long (s) after the alarm (ISO/TS 15066: transient, then
+#: quasi-static contact).
+FORCE_AFTER_ALARM_S = (0.5, 2.0)
+
+
+def force_after_alarm(log: SampleLog, alarm_t: float | None) -> dict[str, float | None]:
+    """The true contact force |F| (N) at the alarm and :data:`FORCE_AFTER_ALARM_S` after it, from the log's ground
+    truth: ``{"alarm", "0.5", "2.0"}`` (None where there is no alarm or the log ends before)."""
+    keys = ["alarm"] + [f"{offset:.1f}" for offset in FORCE_AFTER_ALARM_S]
+    if alarm_t is None or log.force is None:
+        return dict.fromkeys(keys)
+    result: dict[str, float | None] = {}
+    for key, offset in zip(keys, (0.0,) + FORCE_AFTER_ALARM_S):
+        index = int(np.searchsorted(log.t, alarm_t + offset - 1e-9))
+        result[key] = float(np.linalg.norm(log.force[index])) if index < len(log) else None
+    return result
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,9 @@ __all__ = ["Arm", "Scenario", "SUITES", "suite_tasks", "run_suite", "detector_me
 WINDOW_S = 0.5  # ROC: contact windows against contact-free windows of this length
 PUSH_MAGNITUDE_N = (3.0, 40.0)  # pushes from barely felt to firm, to find the smallest detectable force
 FIRM_CONTACT_N = 10.0  # `detection_rate_10n_and_above`: the share of the contacts of at least this force detected
+#: `--reaction`: the scenarios whose contacts persist (a hand holds the arm, the arm drives into a box), rerun with
+#: each detector in the loop, are judged by the true force the reaction leaves
+REACTION_SCENARIOS = ("hold", "obstacle")
 
 
 @dataclass(frozen=True)
@@ -110,8 +113,34 @@ def _calibrate_arm(robot_name: str, arm: Arm, detectors: tuple[str, ...]) -> dic
     return configs
 
 
-def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[str, dict]) -> dict:
+def _configured(robot, saved: dict):
     from ..detect import Calibration, make_detector
+
+    detector = make_detector(saved["kind"], robot, **saved["params"])
+    detector._apply_calibration(Calibration.from_dict(saved["calibration"]))
+    return detector
+
+
+def _reaction_outcome(robot, config, scenario: Scenario, saved: dict, reaction: str) -> dict | None:
+    """The scenario again, with the detector in the loop reacting to its first alarm: the true force at the
+    alarm and after it (``force_after_alarm``), or None when the first alarm is not inside a contact."""
+    from ..reaction import Reaction
+    from ..sim import simulate_scenario
+    from .metrics import force_after_alarm
+
+    run = simulate_scenario(robot, scenario.kind, duration=scenario.duration, config=config,
+                            push_magnitude=PUSH_MAGNITUDE_N, detector=_configured(robot, saved),
+                            reaction=Reaction(reaction))
+    if run.detection_t is None:
+        return None
+    index = int(np.searchsorted(run.log.t, run.detection_t - 1e-9))
+    if not run.log.contact[index]:
+        return None
+    return force_after_alarm(run.log, run.detection_t)
+
+
+def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[str, dict],
+                  reactions: tuple[str, ...] = ()) -> dict:
     from ..monitor import Monitor
     from ..model import load_robot
     from ..sim import SimConfig, simulate_scenario
@@ -127,8 +156,7 @@ def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[s
     intervals = episodes(log)
     result = {"scenario": asdict(scenario), "sim_s": log.duration, "detectors": {}}
     for kind, saved in configs.items():
-        detector = make_detector(kind, robot, **saved["params"])
-        detector._apply_calibration(Calibration.from_dict(saved["calibration"]))
+        detector = _configured(robot, saved)
         monitor = Monitor(detector, halt=False, keep_decisions=True)  # the scenario ran without halting
         for sample in log.samples():
             monitor.step(sample)
@@ -143,6 +171,9 @@ def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[s
         result["detectors"][kind] = {
             "contact_free_s": metrics.contact_free_s, "false_alarm_onsets": metrics.false_alarm_onsets,
             "outcomes": outcomes, "positives": positives, "negatives": negatives}
+        if reactions and scenario.kind in REACTION_SCENARIOS:
+            result["detectors"][kind]["reactions"] = {
+                reaction: _reaction_outcome(robot, config, scenario, saved, reaction) for reaction in reactions}
     return result
 
 
@@ -247,7 +278,19 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
     firm = [o["detected"] for o in outcomes
             if (o["force_level_n"] if o.get("force_level_n") is not None else o["force_true_n"]) >= FIRM_CONTACT_N]
     hours = free_s / 3600.0
-    return {
+    reacted = [r["detectors"][kind].get("reactions") for r in results if r["detectors"][kind].get("reactions")]
+    after_alarm = {}
+    for reaction in sorted({name for entry in reacted for name in entry}):
+        judged = [entry[reaction] for entry in reacted if entry.get(reaction) is not None]
+        after_alarm[reaction] = {key: (float(np.median([j[key] for j in judged if j[key] is not None]))
+                                       if any(j[key] is not None for j in judged) else None)
+                                 for key in ("alarm", "0.5", "2.0")}
+        after_alarm[reaction]["contacts"] = len(judged)
+    extra = {}
+    if after_alarm:
+        extra = {"force_after_alarm_n": after_alarm[max(after_alarm, key=lambda name: name != "halt")],
+                 "force_after_alarm_by_reaction_n": after_alarm}
+    return {**extra,
         "false_alarms_per_hour": onsets / hours if free_s > 0 else None,
         "false_alarms_per_hour_upper95": _poisson_upper95(onsets) / hours if free_s > 0 else None,
         "false_alarm_onsets": int(onsets),
@@ -270,12 +313,14 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
 
 def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, ...] | None = None,
               jobs: int = 1, executor: str = "local", address: str | None = None, hours: float | None = None,
-              progress: Callable[[int, int], None] | None = None) -> dict:
+              reaction: str | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
     """Run a suite; returns ``{"metrics": <metrics.json>, "results": [per-scenario results], "wall_s"}``.
 
     ``executor``: ``local`` (this process with ``jobs`` = 1, else local processes) or ``ray`` (the cluster at
     ``address``, or a local Ray instance with ``jobs`` CPUs); the metrics are the same for any executor and
-    number of workers. Ctrl-C (KeyboardInterrupt) cancels the scenarios not yet run and keeps those that
+    number of workers. ``reaction`` (halt, retract, comply): the hold and obstacle scenarios are also run with each
+    detector in the loop reacting with it, and with ``halt`` beside it, and judged by the true force after the
+    alarm (``force_after_alarm_n``). Ctrl-C (KeyboardInterrupt) cancels the scenarios not yet run and keeps those that
     finished: the metrics then cover them and carry ``"interrupted": true`` (KeyboardInterrupt again when
     none had finished)."""
     import time
@@ -285,6 +330,12 @@ def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, .
 
     arms, scenarios = suite_tasks(suite, hours=hours)
     detectors = tuple(detectors or available_detectors())
+    reactions: tuple[str, ...] = ()
+    if reaction is not None:
+        from ..reaction import Reaction
+
+        Reaction(reaction)  # a bad name fails before any work
+        reactions = ("halt",) if reaction == "halt" else ("halt", reaction)
     by_name = {arm.name: arm for arm in arms}
     total = len(arms) + len(scenarios)
     done = 0
@@ -305,8 +356,8 @@ def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, .
             raise KeyboardInterrupt from None
         configs = {arm.name: config for arm, config in zip(arms, calibrated)}
         try:
-            results = runner.map(_run_scenario, [(robot, by_name[s.arm], s, configs[s.arm]) for s in scenarios],
-                                 tick)
+            results = runner.map(_run_scenario, [(robot, by_name[s.arm], s, configs[s.arm], reactions)
+                                                 for s in scenarios], tick)
         except Interrupted as stop:
             interrupted = True
             results = [result for _, result in stop.finished]
@@ -314,6 +365,8 @@ def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, .
         raise KeyboardInterrupt
     metrics = {"suite": suite, "scenarios": len(results), "sim_hours": sum(r["sim_s"] for r in results) / 3600.0,
                "detectors": {kind: detector_metrics(results, kind) for kind in detectors}}
+    if reaction is not None:
+        metrics["reaction"] = reaction
     if interrupted:
         metrics["interrupted"] = True
         metrics["scenarios_planned"] = len(scenarios)
@@ -380,6 +433,19 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
             lines.append(f"| {kind} | " + " | ".join(fmt(m["detection_by_force"][level], " %", 100, 0) for level in levels)
                          + f" | {by_link} |")
         lines += ["", "![detection by force](detection_by_force.png)"]
+    reacted = {kind: m["force_after_alarm_by_reaction_n"] for kind, m in metrics["detectors"].items()
+               if m.get("force_after_alarm_by_reaction_n")}
+    if reacted:
+        names = sorted({name for entry in reacted.values() for name in entry}, key=lambda n: (n != "halt", n))
+        lines += ["", "After the alarm: the true contact force (median over the hold and obstacle contacts detected, "
+                  "each scenario rerun with the detector in the loop and the reaction acting; N):", "",
+                  "| detector | reaction | contacts | at the alarm | +0.5 s | +2 s |", "|---|---|---|---|---|---|"]
+        for kind, entry in reacted.items():
+            for name in names:
+                f = entry.get(name)
+                if f is not None:
+                    lines.append(f"| {kind} | {name} | {f['contacts']} | {fmt(f['alarm'], digits=1)} "
+                                 f"| {fmt(f['0.5'], digits=1)} | {fmt(f['2.0'], digits=1)} |")
     lines += ["", "Arms (simulated Baxter left arm against the nominal URDF model):", ""]
     lines += [f"- `{a['name']}`: model error {a['model_error']:.0%}, unmodelled payload {a['payload_kg']} kg"
               for a in evaluation["arms"]]

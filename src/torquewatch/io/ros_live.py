@@ -1,19 +1,23 @@
-"""ROS 1 live: the monitor node that halts Baxter (``torquewatch ros``) and a simulated Baxter behind the same
+"""ROS 1 live: the monitor node that stops Baxter (``torquewatch ros``) and a simulated Baxter behind the same
 topics (``torquewatch ros-sim``). Thin adapters: samples walk topic → :class:`torquewatch.monitor.Monitor` →
-halt command, as they do from a bag or the simulator.
+reaction command, as they do from a bag or the simulator.
 
 ROS comes from Debian's packages (``rospy``, ``python3-sensor-msgs`` …; ``scripts/install-system-deps.sh
 --ros``). ``baxter_core_msgs`` is not packaged by Debian: its ``JointCommand`` class is generated at run time
 from the shipped ``.msg`` file (``genpy.dynamic``; the md5 equals Baxter's own).
 
 Topics (DESIGN §6): in ``/robot/joint_states`` (``sensor_msgs/JointState``, matched by name),
-``/robot/limb/<arm>/joint_command`` (``baxter_core_msgs/JointCommand``: ``q_cmd``), ``/torquewatch/reset``
-(``std_msgs/Empty``); out ``/torquewatch/collision`` (``std_msgs/Bool``, every sample),
-``/torquewatch/external_torque`` (``sensor_msgs/JointState``, effort = τ_ext), on an alarm
-``/torquewatch/contact`` (``geometry_msgs/WrenchStamped``, base frame, frame_id = the link) and
-``/torquewatch/contact_marker`` (``visualization_msgs/Marker``, an arrow), ``/torquewatch/diagnostics``
-(``diagnostic_msgs/DiagnosticArray``: faults and stalls), and the halt on ``/robot/limb/<arm>/joint_command``
-(position mode, the measured position at the alarm, re-sent at the sample rate until reset).
+``/robot/limb/<arm>/joint_command`` (``baxter_core_msgs/JointCommand``: ``q_cmd``, other nodes' only),
+``/torquewatch/reset`` (``std_msgs/Empty``) and, with the gate, the user's commands on
+``/torquewatch/limb/<arm>/joint_command`` (forwarded to Baxter's topic while no alarm is latched, dropped from the
+alarm until reset); out ``/torquewatch/collision`` (``std_msgs/Bool``) and ``/torquewatch/level``
+(``std_msgs/UInt8``: 0 none, 1 contact, 2 collision) at every sample, ``/torquewatch/external_torque``
+(``sensor_msgs/JointState``, effort = τ_ext), on an alarm ``/torquewatch/contact`` (``geometry_msgs/WrenchStamped``,
+base frame, frame_id = the link) and ``/torquewatch/contact_marker`` (``visualization_msgs/Marker``, an arrow),
+``/torquewatch/diagnostics`` (``diagnostic_msgs/DiagnosticArray``: waiting, faults, stalls, other commanders, an
+overridden halt), the reaction on ``/robot/limb/<arm>/joint_command`` (position mode 1 or torque mode 3, re-sent
+at the sample rate until reset) and, with ``escalate``, Baxter's stop ``/robot/set_super_stop`` when the halt is
+overridden.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import math
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -45,12 +50,41 @@ CONTACT = "/torquewatch/contact"
 CONTACT_MARKER = "/torquewatch/contact_marker"
 RESET = "/torquewatch/reset"
 DIAGNOSTICS = "/torquewatch/diagnostics"
+LEVEL = "/torquewatch/level"
+SUPER_STOP = "/robot/set_super_stop"
 POSITION_MODE = 1
+TORQUE_MODE = 3
 BASE_FRAME = "base"
+#: ``/torquewatch/level``'s codes (std_msgs/UInt8)
+LEVEL_CODES = {"none": 0, "contact": 1, "collision": 2}
+#: After an alarm, the arm this far (rad, any joint) from where the reaction holds it: the halt is overridden.
+OVERRIDE_RAD = 0.05
+#: Baxter's controller holds the arm where it is when its last command is older than this (s).
+COMMAND_TIMEOUT_S = 0.2
+#: ros-sim: a target is reached within this distance (rad, every joint).
+ARRIVAL_RAD = 0.02
+#: ros-sim: a command has come to rest when it moves slower than this (rad/s, every joint) — a program that
+#: filters its command towards the target as baxter_interface does comes to rest within a few cm of it.
+RESTING_RAD_S = 0.1
+#: ros-sim's hold scenario: the hand grips after the arm stayed this long (s) at its third target.
+HOLD_AFTER_STAY_S = 0.3
+#: The arm is judged overridden only from this long (s) after the alarm on: until then the contact itself may
+#: still deflect the servo (a 40 N push moves Baxter's shoulder by ~0.04 rad), and the reaction stops its momentum.
+OVERRIDE_AFTER_S = 1.0
+#: The arm's largest distance from where the reaction holds it is reported from this long (s) after the alarm on
+#: (the quasi-static phase, as the force at +2 s).
+SETTLE_S = 2.0
+#: The node asks the master for other commanders this long (s) after it starts (publishers register late).
+COMMANDERS_SETTLE_S = 1.0
 
 
 def _command_topic(arm: str) -> str:
     return f"/robot/limb/{arm}/joint_command"
+
+
+def _gate_topic(arm: str) -> str:
+    """Where a user's program publishes its commands behind ``--gate`` (remapped from Baxter's topic)."""
+    return f"/torquewatch/limb/{arm}/joint_command"
 
 
 def ros_available() -> str | None:
@@ -184,47 +218,64 @@ class _Moves:
 @dataclass
 class NodeSummary:
     detector: str
+    reaction: str = "halt"
     moves_commanded: int = 0
     moves_completed: int = 0
     collision_detected: bool = False
     detected_during_move: int | None = None
     halted: bool = False
     detection_stamp: float | None = None
-    latency_ms: dict = field(default_factory=lambda: {"median": None, "p99": None})
     samples: int = 0
     skipped_messages: int = 0
     stalls: int = 0
     alarms: int = 0
     resets: int = 0
+    gated_commands: int = 0
+    forwarded_commands: int = 0
+    other_commanders: list = field(default_factory=list)
+    halt_overridden: bool = False
+    max_deviation_after_alarm_rad: float | None = None
+    escalated: bool = False
+    contact_episodes: int = 0
     fault: str | None = None
 
 
 class MonitorNode:
     """The live monitor (see the module docstring). Build it, call :meth:`spin` (returns on stop, at the end
-    of the driven experiment, or on a stall that never recovers), then :meth:`summary`.
+    of the driven experiment, or after ``wait_s`` without the robot), then :meth:`summary`.
 
     Parameters
     ----------
     robot : Robot (its joints are matched by name in ``/robot/joint_states``)
     detector : Detector (calibrated, or not)
     arm : "left" or "right" (Baxter's limb topic names)
-    halt : hold the arm at the measured position on an alarm until ``/torquewatch/reset``
+    halt : react to an alarm (``reaction``) until ``/torquewatch/reset`` (False: only monitor)
+    reaction : Reaction (default: halt)
+    gate : be the arm's command gate: forward ``/torquewatch/limb/<arm>/joint_command`` to Baxter's topic while no
+        alarm is latched, drop it from the alarm until reset
+    escalate : when the halt is overridden (the arm moves > 0.05 rad from where the reaction holds it), also
+        publish Baxter's stop ``/robot/set_super_stop``
     moves, seed : drive the seed's experiment (``moves`` random targets ±0.3 rad around neutral, as ``demo``)
-    record : bag to write what the node receives and decides
-    wait_s : seconds to wait for the first joint state carrying the arm's joints
+    record : bag to write what the node receives, decides and commands
+    wait_s : seconds to wait for the first joint state carrying the arm's joints (None: as long as it runs)
     """
 
-    def __init__(self, robot, detector, *, arm: str = "left", halt: bool = True, moves: int = 0, seed: int = 0,
-                 record: Path | None = None, move_time: float = 4.0, rest_before: float = 1.0,
-                 after_halt: float = 2.0, wait_s: float = 10.0, duration: float | None = None) -> None:
+    def __init__(self, robot, detector, *, arm: str = "left", halt: bool = True, reaction=None, gate: bool = False,
+                 escalate: bool = False, moves: int = 0, seed: int = 0, record: Path | None = None,
+                 move_time: float = 4.0, rest_before: float = 1.0, after_halt: float = 2.0,
+                 wait_s: float | None = None, duration: float | None = None) -> None:
         from ..model import random_targets
         from ..monitor import Monitor
+        from ..reaction import Reaction
 
         self.robot = robot
         self.detector = detector
         self.arm = arm
-        self.monitor = Monitor(detector, halt=halt)
+        self.reaction = reaction or Reaction()
+        self.monitor = Monitor(detector, halt=halt, reaction=self.reaction)
         self.halt = halt
+        self.gate = gate
+        self.escalate = escalate
         self.names = tuple(robot.joint_names)
         start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
         self.moves = _Moves(random_targets(robot, np.random.default_rng([seed, 10]), moves, start=start,
@@ -244,8 +295,11 @@ class MonitorNode:
         self._stalled = False
         self._halt_wall: float | None = None
         self._first_wall: float | None = None
-        self._summary = NodeSummary(detector=detector.kind)
+        self._summary = NodeSummary(detector=detector.kind, reaction=self.reaction.kind)
         self._missing_seen: set[str] = set()
+        self._commanders_pending = True   # ask the master for other commanders (at start and at every alarm)
+        self._overridden_pending = False  # an override to report from the spin loop
+        self._previous_level = "none"
         self.stop_reason: str | None = None
 
     # -- set-up ------------------------------------------------------------------------------------------
@@ -254,23 +308,35 @@ class MonitorNode:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import WrenchStamped
         from sensor_msgs.msg import JointState
-        from std_msgs.msg import Bool, Empty
+        from std_msgs.msg import Bool, Empty, UInt8
         from visualization_msgs.msg import Marker
 
         self.JointCommand = joint_command_class()
+        self._name = rospy.get_name()
         self._pub_collision = rospy.Publisher(COLLISION, Bool, queue_size=10)
+        self._pub_level = rospy.Publisher(LEVEL, UInt8, queue_size=10)
         self._pub_external = rospy.Publisher(EXTERNAL_TORQUE, JointState, queue_size=10)
         self._pub_contact = rospy.Publisher(CONTACT, WrenchStamped, queue_size=10, latch=True)
         self._pub_marker = rospy.Publisher(CONTACT_MARKER, Marker, queue_size=10, latch=True)
         self._pub_diagnostics = rospy.Publisher(DIAGNOSTICS, DiagnosticArray, queue_size=10)
         self._pub_command = rospy.Publisher(_command_topic(self.arm), self.JointCommand, queue_size=10)
-        self._msg = {"Bool": Bool, "JointState": JointState, "WrenchStamped": WrenchStamped, "Marker": Marker,
-                     "DiagnosticArray": DiagnosticArray}
+        self._pub_stop = rospy.Publisher(SUPER_STOP, Empty, queue_size=1, latch=True) if self.escalate else None
+        self._msg = {"Bool": Bool, "UInt8": UInt8, "JointState": JointState, "WrenchStamped": WrenchStamped,
+                     "Marker": Marker, "DiagnosticArray": DiagnosticArray, "Empty": Empty}
         if self.record_path is not None:
             self._recorder = _BagRecorder(self.record_path)
         rospy.Subscriber(JOINT_STATES, JointState, self._on_joint_state, queue_size=100, tcp_nodelay=True)
         rospy.Subscriber(_command_topic(self.arm), self.JointCommand, self._on_command, queue_size=10)
+        if self.gate:
+            rospy.Subscriber(_gate_topic(self.arm), self.JointCommand, self._on_gated_command, queue_size=10,
+                             tcp_nodelay=True)
         rospy.Subscriber(RESET, Empty, self._on_reset, queue_size=10)
+
+    def _record(self, topic: str, message, stamp: float | None = None) -> None:
+        if self._recorder is not None:
+            import rospy
+
+            self._recorder.write(topic, message, rospy.get_time() if stamp is None else stamp)
 
     # -- callbacks (rospy threads) -------------------------------------------------------------------------
     def _arm_index(self, names: tuple[str, ...]) -> list[int] | None:
@@ -285,16 +351,43 @@ class MonitorNode:
             self._index_cache = (names, index)
         return index
 
-    def _on_command(self, message) -> None:
+    def _command_position(self, message) -> np.ndarray | None:
+        """The arm's commanded joint angles of a position-mode JointCommand (None for other modes or joints)."""
         if message.mode != POSITION_MODE or not set(self.names) <= set(message.names):
-            return
+            return None
         names = list(message.names)
+        return np.array([message.command[names.index(n)] for n in self.names])
+
+    def _on_command(self, message) -> None:
+        """Commands on Baxter's topic (the node's own are not q_cmd: they are its reaction, or forwarded)."""
+        header = getattr(message, "_connection_header", None) or {}
+        if header.get("callerid") == self._name:
+            return
+        position = self._command_position(message)
+        if position is not None and not self.gate:
+            with self._lock:
+                self._q_cmd = position
+
+    def _on_gated_command(self, message) -> None:
+        """The user's program behind the gate: forwarded while no alarm is latched, dropped from the alarm."""
+        position = self._command_position(message)
         with self._lock:
-            self._q_cmd = np.array([message.command[names.index(n)] for n in self.names])
+            latched = self.monitor.alarm is not None or self._stalled
+            if latched:
+                self._summary.gated_commands += 1
+            else:
+                self._summary.forwarded_commands += 1
+                if position is not None:
+                    self._q_cmd = position
+        self._record(_gate_topic(self.arm), message)
+        if not latched:
+            self._pub_command.publish(message)
+            self._record(_command_topic(self.arm), message)
 
     def _on_reset(self, _message) -> None:
         with self._lock:
             self._reset_pending = True
+        self._record(RESET, _message)
         log.info("reset: the alarm is cleared and the detector restarts")
 
     def _on_joint_state(self, message) -> None:
@@ -333,13 +426,19 @@ class MonitorNode:
                     self.moves.start_wall = self._first_wall
             self._stalled = False
             self._summary.samples += 1
+            self._summary.contact_episodes += step.contact_onset
             self._track_moves(q)
             if step.new_alarm:
                 self._on_alarm(step, stamp)
-        self._pub_collision.publish(self._msg["Bool"](data=bool(decision.collision)))
-        if step.halt_position is not None:
-            self._publish_halt(step.halt_position)
+            self._check_override(stamp, q)
+        collision = self._msg["Bool"](data=bool(decision.collision))
+        self._pub_collision.publish(collision)
+        level = self._msg["UInt8"](data=LEVEL_CODES[decision.level])
+        self._pub_level.publish(level)
+        if step.command is not None:
+            self._publish_command(step.command, stamp)
         self.monitor.record_latency(received)
+        self.monitor.stamp_latency.add(1000.0 * (rospy.get_time() - stamp))
         external = self._msg["JointState"]()
         external.header.stamp = message.header.stamp
         external.name = list(self.names)
@@ -348,9 +447,10 @@ class MonitorNode:
         if decision.fault:
             self._publish_diagnostic(decision.fault, level=2)
         if self._recorder is not None:
-            self._recorder.write(JOINT_STATES, message, stamp)
-            self._recorder.write(COLLISION, self._msg["Bool"](data=bool(decision.collision)), stamp)
-            self._recorder.write(EXTERNAL_TORQUE, external, stamp)
+            self._record(JOINT_STATES, message, stamp)
+            self._record(COLLISION, collision, stamp)
+            self._record(LEVEL, level, stamp)
+            self._record(EXTERNAL_TORQUE, external, stamp)
 
     # -- helpers (called with the lock held, except the publishers) ------------------------------------------
     def _track_moves(self, q: np.ndarray) -> None:
@@ -361,10 +461,30 @@ class MonitorNode:
             moves.reached_current = True
             moves.completed += 1
 
+    def _check_override(self, stamp: float, q: np.ndarray) -> None:
+        """After an alarm: the arm more than OVERRIDE_RAD from where the reaction holds it (from OVERRIDE_AFTER_S on)
+        is an overridden halt; from SETTLE_S on, the largest distance from it is kept
+        (``max_deviation_after_alarm_rad``)."""
+        state = self.monitor.reaction_state
+        if state is None or not self.halt:
+            return
+        expected = state.expected_position(stamp)
+        if expected is None:
+            return
+        deviation = float(np.max(np.abs(q - expected)))
+        since = stamp - state.t_alarm
+        if since >= SETTLE_S:
+            summary = self._summary
+            summary.max_deviation_after_alarm_rad = max(summary.max_deviation_after_alarm_rad or 0.0, deviation)
+        if since >= OVERRIDE_AFTER_S and deviation > OVERRIDE_RAD and not self._summary.halt_overridden:
+            self._summary.halt_overridden = True
+            self._overridden_pending = True
+
     def _on_alarm(self, step, stamp: float) -> None:
         decision = step.decision
         summary = self._summary
         summary.alarms += 1
+        self._commanders_pending = True
         if not summary.collision_detected:  # the summary describes the first alarm (a reset may bring others)
             summary.collision_detected = True
             summary.detection_stamp = float(stamp)
@@ -378,7 +498,8 @@ class MonitorNode:
             self._halt_wall = time.monotonic()
         where = f"{decision.link}, |F| = {np.linalg.norm(decision.force):.1f} N" if decision.force is not None else \
             (decision.fault or "no estimate")
-        log.warning("collision at %.3f s: %s%s", stamp, where, "; halting the arm" if self.halt else "")
+        log.warning("collision at %.3f s: %s%s", stamp, where,
+                    f"; reaction: {self.reaction.kind}" if self.halt else "")
         if decision.force is not None and decision.contact_point is not None:
             self._publish_contact(decision, stamp)
 
@@ -390,6 +511,7 @@ class MonitorNode:
         wrench.header.frame_id = decision.link
         wrench.wrench.force.x, wrench.wrench.force.y, wrench.wrench.force.z = (float(v) for v in decision.force)
         self._pub_contact.publish(wrench)
+        self._record(CONTACT, wrench, stamp)
         Marker = self._msg["Marker"]
         marker = Marker(type=Marker.ARROW, action=Marker.ADD, ns="torquewatch", id=0)
         marker.header.stamp = wrench.header.stamp
@@ -404,9 +526,12 @@ class MonitorNode:
         marker.pose.orientation.w = 1.0
         self._pub_marker.publish(marker)
 
-    def _publish_halt(self, position: np.ndarray) -> None:
-        self._pub_command.publish(self.JointCommand(mode=POSITION_MODE, command=position.tolist(),
-                                                    names=list(self.names)))
+    def _publish_command(self, command, stamp: float | None = None) -> None:
+        """The reaction's command on Baxter's topic (position mode 1 or torque mode 3), recorded."""
+        mode = TORQUE_MODE if command.mode == "torque" else POSITION_MODE
+        message = self.JointCommand(mode=mode, command=command.values.tolist(), names=list(self.names))
+        self._pub_command.publish(message)
+        self._record(_command_topic(self.arm), message, stamp)
 
     def _publish_diagnostic(self, text: str, *, level: int) -> None:
         from diagnostic_msgs.msg import DiagnosticStatus
@@ -414,32 +539,81 @@ class MonitorNode:
         status = DiagnosticStatus(level=level, name="torquewatch", message=text, hardware_id=self.robot.name)
         array = self._msg["DiagnosticArray"](status=[status])
         self._pub_diagnostics.publish(array)
+        self._record(DIAGNOSTICS, array)
 
     # -- the main loop: driver, watchdog, end ---------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
         self.stop_reason = self.stop_reason or reason
         self._stop.set()
 
+    def other_commanders(self) -> list[str]:
+        """The nodes other than this one that publish on Baxter's joint-command topic (asks the ROS master)."""
+        import rosgraph
+
+        publishers, _, _ = rosgraph.Master(self._name).getSystemState()
+        topic = _command_topic(self.arm)
+        return sorted(node for name, nodes in publishers if name == topic for node in nodes if node != self._name)
+
+    def _check_commanders(self) -> None:
+        try:
+            others = self.other_commanders()
+        except Exception as err:  # the master is gone: the stall watchdog speaks for the robot
+            log.warning("could not ask the ROS master for other commanders (%s)", err)
+            return
+        with self._lock:
+            known = set(self._summary.other_commanders)
+            self._summary.other_commanders = sorted(known | set(others))
+        new = sorted(set(others) - known)
+        if new:
+            text = (f"other commanders of {_command_topic(self.arm)}: {', '.join(new)}: "
+                    + ("they bypass the gate (remap them to " + _gate_topic(self.arm) + ")" if self.gate else
+                       "the halt cannot be guaranteed; run behind --gate and remap them to " + _gate_topic(self.arm)))
+            log.warning(text)
+            self._publish_diagnostic(text, level=1)
+
+    def _report_override(self) -> None:
+        text = (f"the halt was overridden: the arm moved more than {OVERRIDE_RAD} rad from where the reaction "
+                f"holds it; another program commands it"
+                + (f" ({', '.join(self._summary.other_commanders)})" if self._summary.other_commanders else ""))
+        if self.escalate:
+            self._pub_stop.publish(self._msg["Empty"]())
+            self._record(SUPER_STOP, self._msg["Empty"]())
+            with self._lock:
+                self._summary.escalated = True
+            text += f"; published {SUPER_STOP} (the arm is disabled)"
+        log.error(text)
+        self._publish_diagnostic(text, level=2)
+
     def spin(self, period: float = 0.01) -> None:
-        """Run until stopped (signal, end of the driven experiment, ``duration``); drives the moves and watches
-        for stalls at ``period`` s."""
+        """Run until stopped (signal, end of the driven experiment, ``duration``); waits for the robot, drives the
+        moves and watches for stalls at ``period`` s."""
         import rospy
 
         self._connect()
         started = time.monotonic()
         max_gap = float(self.detector.params["max_gap"])
+        next_wait_notice = started
         try:
             while not self._stop.is_set() and not rospy.is_shutdown():
                 now = time.monotonic()
                 with self._lock:
                     first, last, last_q = self._first_wall, self._last_receipt, self._last_q
+                if self._commanders_pending and now - started >= COMMANDERS_SETTLE_S:
+                    self._commanders_pending = False
+                    self._check_commanders()
+                if self._overridden_pending:
+                    self._overridden_pending = False
+                    self._report_override()
                 if first is None:
-                    if now - started > self.wait_s:
+                    if self.wait_s is not None and now - started > self.wait_s:
                         missing = sorted(self._missing_seen)
                         raise InputError(
                             f"joint_names: no message on {JOINT_STATES} carried the arm's joints within "
                             f"{self.wait_s:.0f} s" + (f" (missing {', '.join(missing)})" if missing else
                                                       " (no joint states at all)"))
+                    if now >= next_wait_notice:
+                        next_wait_notice = now + 1.0
+                        self._waiting_notice(now - started)
                 else:
                     self._drive(now)
                     self._watch(now, last, last_q, max_gap)
@@ -451,6 +625,14 @@ class MonitorNode:
         finally:
             if self._recorder is not None:
                 self._recorder.close()
+
+    def _waiting_notice(self, waited: float) -> None:
+        missing = sorted(self._missing_seen)
+        text = f"waiting for {JOINT_STATES}" + (f" with the arm's joints (messages lack {', '.join(missing)})"
+                                                 if missing else "") + f": {waited:.0f} s"
+        if waited < 0.5 or int(waited) % 10 == 0:
+            log.warning(text)
+        self._publish_diagnostic(text, level=1)
 
     def _drive(self, now: float) -> None:
         moves = self.moves
@@ -466,8 +648,11 @@ class MonitorNode:
                 log.info("move %d of %d", due, len(moves.targets))
             target = moves.targets[moves.commanded - 1] if moves.commanded else None
         if target is not None:  # re-sent while driving, as Baxter's SDK streams commands
-            self._pub_command.publish(self.JointCommand(mode=POSITION_MODE, command=target.tolist(),
-                                                        names=list(self.names)))
+            message = self.JointCommand(mode=POSITION_MODE, command=target.tolist(), names=list(self.names))
+            self._pub_command.publish(message)
+            self._record(_command_topic(self.arm), message)
+            with self._lock:
+                self._q_cmd = target.copy()
 
     def _watch(self, now: float, last: float, last_q: np.ndarray, max_gap: float) -> None:
         if now - last <= max_gap:
@@ -484,12 +669,15 @@ class MonitorNode:
                     self.moves.stopped = self.halt
         # fail safe: report the fault and keep the arm at its last measured position
         self._pub_collision.publish(self._msg["Bool"](data=True))
+        self._pub_level.publish(self._msg["UInt8"](data=LEVEL_CODES["collision"]))
         if newly:
             text = f"stall: no joint state on {JOINT_STATES} for {now - last:.3f} s (max_gap {max_gap} s)"
             log.warning(text)
             self._publish_diagnostic(text, level=2)
         if self.halt and last_q is not None:
-            self._publish_halt(last_q)
+            from ..reaction import ReactionCommand
+
+            self._publish_command(ReactionCommand("position", last_q))
 
     def _finished(self, now: float) -> bool:
         with self._lock:
@@ -502,12 +690,16 @@ class MonitorNode:
         s = self._summary
         if self.moves is not None:
             s.moves_commanded, s.moves_completed = self.moves.commanded, self.moves.completed
-        s.latency_ms = self.monitor.latency_ms()
-        result = {"detector": s.detector, "moves_commanded": s.moves_commanded, "moves_completed": s.moves_completed,
-                  "collision_detected": s.collision_detected, "detected_during_move": s.detected_during_move,
-                  "halted": s.halted, "detection_stamp": s.detection_stamp, "latency_ms": s.latency_ms,
-                  "samples": s.samples, "skipped_messages": s.skipped_messages, "stalls": s.stalls,
-                  "alarms": s.alarms, "resets": s.resets}
+        result = {"detector": s.detector, "reaction": s.reaction, "moves_commanded": s.moves_commanded,
+                  "moves_completed": s.moves_completed, "collision_detected": s.collision_detected,
+                  "detected_during_move": s.detected_during_move, "halted": s.halted,
+                  "detection_stamp": s.detection_stamp, "latency_ms": self.monitor.latency_ms(),
+                  "stamp_latency_ms": self.monitor.stamp_latency.summary(), "samples": s.samples,
+                  "skipped_messages": s.skipped_messages, "stalls": s.stalls, "alarms": s.alarms, "resets": s.resets,
+                  "contact_episodes": s.contact_episodes, "gate": self.gate, "gated_commands": s.gated_commands,
+                  "forwarded_commands": s.forwarded_commands, "other_commanders": list(s.other_commanders),
+                  "halt_overridden": s.halt_overridden, "escalated": s.escalated,
+                  "max_deviation_after_alarm_rad": s.max_deviation_after_alarm_rad}
         if s.fault:
             result["fault"] = s.fault
         if self._recorder is not None or self.record_path is not None:
@@ -546,14 +738,21 @@ def run_monitor_node(robot, detector, *, master_timeout: float = 5.0, **options)
 class SimNode:
     """The MuJoCo arm behind Baxter's topics in real time (``torquewatch ros-sim``): publishes
     ``/robot/joint_states`` at the sample rate (all 17 of Baxter's joints, alphabetical, effort = measured
-    torque), obeys position-mode joint commands like Baxter's controller (a new target is a new move), and runs
-    ``scenario``: ``free``; ``hold_after_move_3`` (the hand grips once the arm has reached its third commanded
-    target); ``push`` (a 0.3 s push of 15–40 N on a random link every 3 s)."""
+    torque) and obeys ``/robot/limb/<arm>/joint_command`` as Baxter's controller does: at each control tick the
+    last command received wins; a position target (mode 1) is tracked at Baxter's joint speed limit; torque mode
+    (mode 3) applies the commanded torques on top of the controller's gravity compensation (nominal model); a
+    command older than :data:`COMMAND_TIMEOUT_S` makes the arm hold where it is; ``/robot/set_super_stop``
+    disables the motors.
+
+    ``scenario``: ``free``; ``hold_after_move_3`` (a hand grips the forearm once the arm has reached its third
+    target — within 0.02 rad of a command that has come to rest — and stayed there 0.3 s, or at once when the
+    command moves on before that, however the commands come); ``push`` (a 0.3 s push of 15–40 N on a random
+    link from ``push_start`` s on, every ``push_every`` s)."""
 
     SCENARIOS = ("free", "hold_after_move_3", "push")
 
     def __init__(self, robot, *, scenario: str = "free", seed: int = 0, arm_seed: int = 0,
-                 still_speed: float = 0.05) -> None:
+                 still_speed: float = 0.05, push_every: float = 3.0, push_start: float = 2.0) -> None:
         from ..sim import ArmSimulator, SimConfig, default_hold
         from .bags import BAXTER_JOINT_ORDER
 
@@ -569,18 +768,34 @@ class SimNode:
         self._hold = default_hold(robot)
         self._rng = np.random.default_rng([seed, 3])
         self._lock = threading.Lock()
-        self._pending: np.ndarray | None = None
-        self._target: np.ndarray | None = None
-        self.targets_commanded = 0
+        self._pending: tuple[str, np.ndarray, float] | None = None
+        self._command: tuple[str, np.ndarray] | None = None
+        self._command_wall: float | None = None
+        self._timed_out = True
+        self._disable_pending = False
+        self.disabled_stamp: float | None = None
+        self.commands = {"position": 0, "torque": 0, "ignored": 0}
+        self.commands_by_caller: dict[str, int] = {}
+        self.last_command_stamp_by_caller: dict[str, float] = {}
+        self.timeouts = 0
         self.targets_reached = 0
-        self._reached_current = True
+        self._reached: list[np.ndarray] = []
+        self.reached_stamps: list[float] = []
+        self._departed = False
+        self._command_history: list[tuple[float, np.ndarray]] = []
+        self._last_command: np.ndarray | None = None
+        self._hold_command: np.ndarray | None = None
+        self._recent_path: deque[tuple[float, np.ndarray]] = deque()
         self._held = False
-        self._next_push = 2.0
+        self.grip_stamp: float | None = None
+        self._third_since: float | None = None
+        self._next_push = float(push_start)
+        if not push_every > 0:
+            raise InputError(f"push_every: expected > 0 s, got {push_every}")
+        self.push_every = push_every
         self.still_speed = still_speed
         self.contact_onset_stamp: float | None = None
-        self._last_fast_stamp: float | None = None
         self._still_from: float | None = None
-        self._settled_for = 0.0
         self.end_stamp: float | None = None
         self._stop = threading.Event()
 
@@ -588,57 +803,96 @@ class SimNode:
         self._stop.set()
 
     def _on_command(self, message) -> None:
-        if message.mode != POSITION_MODE or not set(self.robot.joint_names) <= set(message.names):
-            return
         names = list(message.names)
-        target = np.array([message.command[names.index(n)] for n in self.robot.joint_names])
-        with self._lock:
-            self._pending = target
-
-    def _apply_command(self) -> None:
-        with self._lock:
-            target, self._pending = self._pending, None
-        if target is None or (self._target is not None and np.allclose(target, self._target, atol=1e-6)):
+        if message.mode not in (POSITION_MODE, TORQUE_MODE) or not set(self.robot.joint_names) <= set(names) \
+                or len(message.command) != len(names):
+            with self._lock:
+                self.commands["ignored"] += 1
             return
-        self._target = target
-        if np.max(np.abs(target - self.sim.data.qpos)) > 0.02:  # a move
-            self.sim.command(target)
-            self.targets_commanded += 1
-            self._reached_current = False
-        else:  # a target the arm is already at (a halt: its measured position) stops it there, and is no move
-            self.sim.halt(target)
-            self._reached_current = True
+        values = np.array([message.command[names.index(n)] for n in self.robot.joint_names], dtype=float)
+        if not np.all(np.isfinite(values)):
+            with self._lock:
+                self.commands["ignored"] += 1
+            return
+        mode = "position" if message.mode == POSITION_MODE else "torque"
+        caller = (getattr(message, "_connection_header", None) or {}).get("callerid", "?")
+        import rospy
 
-    def _scenario_step(self) -> None:
+        with self._lock:
+            self._pending = (mode, values, time.monotonic())
+            self.commands[mode] += 1
+            self.commands_by_caller[caller] = self.commands_by_caller.get(caller, 0) + 1
+            self.last_command_stamp_by_caller[caller] = rospy.get_time()
+
+    def _on_super_stop(self, _message) -> None:
+        with self._lock:
+            self._disable_pending = True
+
+    def _control_tick(self, now: float) -> None:
+        """Baxter's controller at one tick: the last command wins; a stale one holds the arm where it is."""
+        with self._lock:
+            pending, self._pending = self._pending, None
+            disable, self._disable_pending = self._disable_pending, False
         sim = self.sim
-        if self.scenario == "hold_after_move_3" and not self._held and self.targets_reached >= 3 \
-                and self._settled_for >= 0.5:  # reached, and settled: a hand takes hold of a still arm
-            sim.start_hold(self._hold.link, self._hold.point)
-            self._held = True
+        if disable and sim.mode != "disabled":
+            sim.disable()
+            self.disabled_stamp = sim.t
+            log.warning("ros-sim: %s received: the arm's motors are disabled", SUPER_STOP)
+        if sim.mode == "disabled":
+            return
+        if pending is not None:
+            mode, values, wall = pending
+            self._command_wall = wall
+            self._timed_out = False
+            if mode == "torque":
+                sim.torque_mode(values)
+            elif self._command is None or self._command[0] != "position" or \
+                    not np.array_equal(values, self._command[1]) or sim.mode != "position":
+                sim.track(values)
+            self._command = (mode, values)
+        elif not self._timed_out and self._command_wall is not None and \
+                now - self._command_wall > COMMAND_TIMEOUT_S:
+            self._timed_out = True
+            self.timeouts += 1
+            self._command = None
+            sim.halt(sim.data.qpos.copy())  # Baxter holds where the arm is
+
+    def _scenario_step(self, stamp: float) -> None:
+        sim = self.sim
+        if self.scenario == "hold_after_move_3" and not self._held and self.targets_reached >= 3:
+            third = self._reached[2]
+            command = self._command[1] if self._command is not None and self._command[0] == "position" else None
+            moved_on = command is not None and float(np.max(np.abs(command - third))) > ARRIVAL_RAD
+            stayed = self._third_since is not None and stamp - self._third_since >= HOLD_AFTER_STAY_S
+            if stayed or moved_on:  # a hand takes hold where the arm is: 0.3 s at its third target, or as it leaves
+                sim.start_hold(self._hold.link, self._hold.point)
+                self._held = True
+                self.grip_stamp = stamp
         elif self.scenario == "push" and sim.t >= self._next_push:
             from ..sim.scenarios import _random_push
 
             spec = _random_push(self.robot, self._rng, sim.t)
             rotation, _ = sim.true_robot.link_pose(sim.data.qpos.copy(), self.robot.link_names[spec.link])
             sim.push(spec.link, spec.point, rotation @ spec.force, spec.duration)
-            self._next_push += 3.0
+            self._next_push += self.push_every
 
     def spin(self) -> None:
         import rospy
         from sensor_msgs.msg import JointState
+        from std_msgs.msg import Empty
 
         JointCommand = joint_command_class()
         publisher = rospy.Publisher(JOINT_STATES, JointState, queue_size=10, tcp_nodelay=True)
         rospy.Subscriber(_command_topic(self.robot.joint_names[0].split("_", 1)[0]), JointCommand,
-                         self._on_command, queue_size=10)
+                         self._on_command, queue_size=10, tcp_nodelay=True)
+        rospy.Subscriber(SUPER_STOP, Empty, self._on_super_stop, queue_size=1)
         period = 1.0 / self.sim.config.rate_hz
         n_all = len(self.all_joints)
         message = JointState(name=list(self.all_joints))
         start = time.monotonic()
         k = 0
         while not self._stop.is_set() and not rospy.is_shutdown():
-            self._apply_command()
-            self._scenario_step()
+            self._control_tick(time.monotonic())
             sample, truth = self.sim.advance()
             k += 1
             position, velocity, effort = [0.0] * n_all, [0.0] * n_all, [0.0] * n_all
@@ -653,28 +907,70 @@ class SimNode:
             message.position, message.velocity, message.effort = position, velocity, effort
             publisher.publish(message)
             self._account(sample, truth, stamp.to_sec())
+            self._scenario_step(stamp.to_sec())
 
     def _account(self, sample, truth, stamp: float) -> None:
-        if self._target is not None and not self._reached_current and not self.sim.moving and \
-                np.max(np.abs(sample.q - self._target)) <= 0.02:
-            self._reached_current = True
-            self.targets_reached += 1
+        """Targets reached: the arm within ARRIVAL_RAD of a position command that has come to rest (it moved less
+        than RESTING_RAD_S over the last 0.1 s), after having been away from it, and not the target reached last.
+        A command that jumps to where the arm has just been (a halt, a retract: a point of its last 0.5 s of path) is
+        a hold, no target."""
+        command = self._command[1] if self._command is not None and self._command[0] == "position" else None
+        history = self._command_history
+        recent = self._recent_path
+        recent.append((stamp, sample.q.copy()))
+        while len(recent) > 2 and recent[1][0] <= stamp - 0.5:
+            recent.popleft()
+        if command is not None:
+            previous = history[-1][1] if history else self._last_command
+            if previous is not None and not np.array_equal(command, previous):
+                jump = float(np.max(np.abs(command - previous))) > ARRIVAL_RAD
+                on_path = jump and min(float(np.max(np.abs(command - q)))
+                                       for _, q in recent) <= ARRIVAL_RAD
+                if on_path:
+                    self._hold_command, self._departed = command.copy(), False
+                elif self._hold_command is not None and \
+                        float(np.max(np.abs(command - self._hold_command))) > ARRIVAL_RAD:
+                    self._hold_command = None
+            self._last_command = command
+            history.append((stamp, command))
+            while len(history) > 2 and history[1][0] <= stamp - 0.1:
+                history.pop(0)
+            error = float(np.max(np.abs(sample.q - command)))
+            if error > ARRIVAL_RAD and self._hold_command is None:
+                self._departed = True
+            resting = stamp - history[0][0] >= 0.05 and \
+                float(np.max(np.abs(command - history[0][1]))) <= RESTING_RAD_S * (stamp - history[0][0])
+            new = not self._reached or float(np.max(np.abs(command - self._reached[-1]))) > ARRIVAL_RAD
+            if self._departed and resting and error <= ARRIVAL_RAD and new:
+                self._reached.append(command.copy())
+                self.reached_stamps.append(stamp)
+                self.targets_reached += 1
+                self._departed = False
+        else:
+            history.clear()
+        if self.targets_reached >= 3 and self._third_since is None and \
+                float(np.max(np.abs(sample.q - self._reached[2]))) <= ARRIVAL_RAD:
+            self._third_since = stamp
+        elif self._third_since is not None and not self._held and \
+                float(np.max(np.abs(sample.q - self._reached[2]))) > ARRIVAL_RAD:
+            self._third_since = None
         if truth.contact and self.contact_onset_stamp is None:
             self.contact_onset_stamp = stamp
         speed = float(np.max(np.abs(self.sim.data.qvel)))
-        settled = not self.sim.moving and speed < 0.01
-        self._settled_for = self._settled_for + 1.0 / self.sim.config.rate_hz if settled else 0.0
         if speed >= self.still_speed:
-            self._last_fast_stamp = stamp
             self._still_from = None
         elif self._still_from is None:
             self._still_from = stamp
         self.end_stamp = stamp
 
     def summary(self) -> dict:
-        return {"scenario": self.scenario, "targets_commanded": self.targets_commanded,
-                "targets_reached": self.targets_reached, "contact_onset_stamp": self.contact_onset_stamp,
-                "still_from_stamp": self._still_from, "end_stamp": self.end_stamp}
+        return {"scenario": self.scenario, "targets_reached": self.targets_reached,
+                "targets_reached_stamps": list(self.reached_stamps), "grip_stamp": self.grip_stamp,
+                "contact_onset_stamp": self.contact_onset_stamp, "still_from_stamp": self._still_from,
+                "end_stamp": self.end_stamp, "commands": dict(self.commands),
+                "commands_by_caller": dict(self.commands_by_caller),
+                "last_command_stamp_by_caller": dict(self.last_command_stamp_by_caller), "timeouts": self.timeouts,
+                "disabled_stamp": self.disabled_stamp}
 
 
 def run_sim_node(robot, *, summary_path: Path | None = None, master_timeout: float = 5.0,

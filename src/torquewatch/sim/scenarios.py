@@ -1,5 +1,5 @@
 """Scenarios on the simulated arm: timed random moves (the seed's experiment), holds, pushes, obstacles,
-with an optional detector in the loop that halts the arm on alarm."""
+with an optional detector in the loop whose alarm starts a reaction (halt, retract, comply)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import numpy as np
 from ..detect import Decision, Detector
 from ..monitor import Monitor
 from ..model import Robot, random_surface_push, random_targets
+from ..reaction import Reaction
 from ..samples import InputError, SampleLog
 from .mjcf import Obstacle
 from .simulator import ArmSimulator, SimConfig
@@ -81,13 +82,14 @@ class MoveRun:
 
 
 def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0, rest_before: float = 1.0,
-              detector: Detector | None = None, halt_on_alarm: bool = False, hold: HoldSpec | None = None,
-              pushes: tuple[PushSpec, ...] = (), after_halt: float = 1.0, arrival_tolerance: float = 0.02,
-              duration: float | None = None, progress: Callable[[float, float], None] | None = None,
-              keep_on_interrupt: bool = False) -> MoveRun:
+              detector: Detector | None = None, halt_on_alarm: bool = False, reaction: Reaction | None = None,
+              hold: HoldSpec | None = None, pushes: tuple[PushSpec, ...] = (), after_halt: float = 1.0,
+              arrival_tolerance: float = 0.02, duration: float | None = None,
+              progress: Callable[[float, float], None] | None = None, keep_on_interrupt: bool = False) -> MoveRun:
     """Command ``targets`` one every ``move_time`` s after ``rest_before`` s of rest, then rest one more
     ``move_time``; run ``detector`` on every sample (through a :class:`torquewatch.monitor.Monitor`) and, with
-    ``halt_on_alarm``, halt the arm at its first alarm (no further commands; the run ends ``after_halt`` s later)."""
+    ``halt_on_alarm``, react to its first alarm with ``reaction`` (default: halt), its command sent at every
+    sample (no further moves; the run ends ``after_halt`` s after the alarm)."""
     targets = np.atleast_2d(np.asarray(targets, dtype=float))
     n_moves = targets.shape[0]
     command_times = [rest_before + k * move_time for k in range(n_moves)]
@@ -102,7 +104,9 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
             hold_t = command_times[hold.after_move] - HOLD_LEAD_S
     pending_pushes = sorted(pushes, key=lambda p: p.t_start)
     rows = {name: [] for name in ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point", "move")}
-    monitor = Monitor(detector, halt=halt_on_alarm, keep_decisions=True) if detector is not None else None
+    # the controller's gravity model is known here as on Baxter (/robot/limb/<arm>/gravity_compensation_torques)
+    monitor = Monitor(detector, halt=halt_on_alarm, reaction=reaction, keep_decisions=True,
+                      controller_gravity=sim.feedforward_torque) if detector is not None else None
     next_move = 0
     completed = 0
     was_moving = False
@@ -151,10 +155,11 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
                 if step.new_alarm:
                     events.update(detection_t=sample.t, detected_during_move=next_move if next_move > 0 else None,
                                   alarm_qpos=sim.data.qpos.copy(), alarm_decision=step.decision)
-                    if step.halt_position is not None:
-                        sim.halt(step.halt_position)
+                    if step.command is not None:
                         events["halted"] = True
                         halt_t = sample.t
+                if step.command is not None:  # re-sent at every sample, as a live node does
+                    sim.apply(step.command)
             if progress:
                 progress(sim.t, end_t)
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: keep the samples so far (rows cut to the last whole one)
@@ -227,10 +232,13 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
                       move_time: float = 4.0, amplitude: float = 0.3,
                       push_magnitude: tuple[float, float] = (15.0, 40.0),
                       progress: Callable[[float, float], None] | None = None,
-                      keep_on_interrupt: bool = False) -> MoveRun:
+                      keep_on_interrupt: bool = False, detector: Detector | None = None,
+                      reaction: Reaction | None = None, after_alarm_s: float = 2.5) -> MoveRun:
     """Run ``scenario`` (free, hold, push, obstacle, sweep) for ``duration`` s of random moves (±``amplitude`` rad,
     one every ``move_time`` s). ``push``: a 0.3 s push of ``push_magnitude`` N every 3 s on a random link;
-    ``sweep``: a 0.3 s push every 2 s, link after link and force level after level (:data:`SWEEP_FORCES_N`)."""
+    ``sweep``: a 0.3 s push every 2 s, link after link and force level after level (:data:`SWEEP_FORCES_N`).
+    With ``reaction``, ``detector`` runs in the loop and its first alarm starts the reaction; the run then ends
+    ``after_alarm_s`` later."""
     if scenario not in SCENARIOS:
         raise InputError(f"scenario: expected one of {', '.join(SCENARIOS)}, got {scenario!r}")
     config = config or SimConfig()
@@ -265,7 +273,8 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
         obstacles = (placed[0],)
     sim = ArmSimulator(robot, config, obstacles=obstacles, start=start)
     return run_moves(sim, targets, move_time=move_time, hold=hold, pushes=pushes, duration=duration,
-                     progress=progress, keep_on_interrupt=keep_on_interrupt)
+                     progress=progress, keep_on_interrupt=keep_on_interrupt, detector=detector,
+                     halt_on_alarm=reaction is not None, reaction=reaction, after_halt=after_alarm_s)
 
 
 def _register_benchmark() -> None:

@@ -9,7 +9,12 @@ current setpoint (and setpoint velocity) to the target, with a duration set by `
 joint servo tracks it: PD about the setpoint, integral action, and a feed-forward gravity compensation
 computed from the *nominal* model (the URDF, as a real controller only knows its model) less the
 controller's internal model of the parallel springs; the total is clamped to the URDF's effort limits.
-Halting is commanding the current measured position, as Baxter's SDK does.
+Halting is commanding the current measured position, as Baxter's SDK does. Besides planned moves
+(:meth:`ArmSimulator.command`) the controller takes what Baxter's takes on its joint-command topic: a
+position target tracked at Baxter's joint speed limit (:meth:`ArmSimulator.track`, last command wins), torque
+mode (:meth:`ArmSimulator.torque_mode`: the commanded torques on top of the nominal gravity compensation, the
+position servo off; zero torque is Baxter's zero-g) and a disabled arm (:meth:`ArmSimulator.disable`: no motor
+torque at all, as after ``/robot/set_super_stop``).
 
 The arm (what the detectors do not know): the nominal model with ``model_error`` on link masses and
 centres of mass, an optional payload, viscous and Coulomb joint friction that differ from the URDF's,
@@ -36,10 +41,14 @@ from ..samples import InputError, Sample
 from ..trajectory import quintic
 from .mjcf import Obstacle, build_mjcf, servo_gains
 
-__all__ = ["SimConfig", "Truth", "ArmSimulator", "GeometricSpring", "BAXTER_S1_SPRING", "CONTACT_ON_N"]
+__all__ = ["SimConfig", "Truth", "ArmSimulator", "GeometricSpring", "BAXTER_S1_SPRING", "CONTACT_ON_N",
+           "POSITION_SPEED_RATIO"]
 
 #: Ground truth counts a contact from the first instant its force exceeds this (N).
 CONTACT_ON_N = 1.0
+#: Baxter's position mode moves each joint at most at this fraction of its URDF velocity limit (baxter_interface's
+#: default joint position speed, ``set_joint_position_speed(0.3)``).
+POSITION_SPEED_RATIO = 0.3
 
 
 @dataclass(frozen=True)
@@ -231,6 +240,11 @@ class ArmSimulator:
         self._forces: list[_PointForce] = []
         self._jacp = np.zeros((3, self.model.nv))
         self._last_sample: Sample | None = None
+        nq = robot.nq
+        self._servo_gain = self.model.actuator_gainprm[:nq, 0].copy()
+        self._servo_bias = self.model.actuator_biasprm[:nq, :3].copy()
+        self.mode = "position"          # "position", "torque" or "disabled"
+        self._torque_command = np.zeros(nq)
 
     # -- time -------------------------------------------------------------------------------------
     @property
@@ -267,12 +281,31 @@ class ArmSimulator:
         return torque
 
     # -- commands -----------------------------------------------------------------------------------
-    def command(self, q_target: np.ndarray) -> float:
-        """Command a target pose (rad, (nq,)); returns the planned move duration (s)."""
+    def _position_target(self, q_target: np.ndarray) -> np.ndarray:
         q_target = np.asarray(q_target, dtype=float)
         if q_target.shape != (self.robot.nq,) or not np.all(np.isfinite(q_target)):
             raise InputError(f"q_cmd: expected {self.robot.nq} finite joint angles")
-        q_target = np.clip(q_target, self.robot.position_lower, self.robot.position_upper)
+        self._set_mode("position")
+        return np.clip(q_target, self.robot.position_lower, self.robot.position_upper)
+
+    def _set_mode(self, mode: str) -> None:
+        """Switch the servo: position (PD on), torque or disabled (PD off); the integral restarts."""
+        if mode == self.mode:
+            return
+        nq = self.robot.nq
+        on = mode == "position"
+        self.model.actuator_gainprm[:nq, 0] = self._servo_gain if on else 0.0
+        self.model.actuator_biasprm[:nq, :3] = self._servo_bias if on else 0.0
+        self._integral[:] = 0.0
+        if on:  # hold where the arm is until told otherwise
+            q = self.data.qpos.copy()
+            self._setpoints = q[None, :]
+            self._setpoint_index = 0
+        self.mode = mode
+
+    def command(self, q_target: np.ndarray) -> float:
+        """Command a target pose (rad, (nq,)); returns the planned move duration (s)."""
+        q_target = self._position_target(q_target)
         start = self.setpoint
         velocity = self._current_setpoint_velocity()
         distance = float(np.max(np.abs(q_target - start)))
@@ -288,9 +321,45 @@ class ArmSimulator:
         """Command ``position`` (rad, (nq,); default the last measured one: Baxter SDK's stop) and hold it."""
         q = position if position is not None else (
             self._last_sample.q if self._last_sample is not None else self.data.qpos.copy())
-        self._setpoints = np.asarray(q, dtype=float)[None, :].copy()
+        q = self._position_target(q)
+        self._setpoints = q[None, :].copy()
         self._setpoint_index = 0
         self.q_cmd = self._setpoints[0].copy()
+
+    def track(self, q_target: np.ndarray, *, speed_ratio: float = POSITION_SPEED_RATIO) -> None:
+        """Baxter's position mode: move every joint's setpoint straight to ``q_target`` (rad, (nq,)) at most at
+        ``speed_ratio`` × its velocity limit, from where the setpoint is now (the last command wins)."""
+        q_target = self._position_target(q_target)
+        start = self.setpoint
+        step = speed_ratio * self.robot.velocity_limit * self._dt        # rad per physics step, (nq,)
+        distance = q_target - start
+        n = max(1, int(math.ceil(float(np.max(np.abs(distance) / step)))))
+        k = np.arange(1, n + 1)[:, None]
+        self._setpoints = start + np.clip(distance, -step * k, step * k)
+        self._setpoint_index = 0
+        self.q_cmd = q_target.copy()
+
+    def torque_mode(self, torque: np.ndarray) -> None:
+        """Baxter's torque mode: ``torque`` (N·m, (nq,)) on top of the controller's gravity compensation, the
+        position servo off (zero torque: zero-g, the arm floats)."""
+        torque = np.asarray(torque, dtype=float)
+        if torque.shape != (self.robot.nq,) or not np.all(np.isfinite(torque)):
+            raise InputError(f"torque: expected {self.robot.nq} finite joint torques (N·m)")
+        self._set_mode("torque")
+        self._torque_command = np.clip(torque, -self.robot.effort_limit, self.robot.effort_limit)
+        self.q_cmd = self.data.qpos.copy()
+
+    def disable(self) -> None:
+        """No motor torque at all (Baxter after ``/robot/set_super_stop``): the arm falls under gravity against
+        its joint friction, until a new command enables it again."""
+        self._set_mode("disabled")
+
+    def apply(self, command) -> None:
+        """Send a :class:`torquewatch.reaction.ReactionCommand` (position: hold it at once; torque: torque mode)."""
+        if command.mode == "torque":
+            self.torque_mode(command.values)
+        else:
+            self.halt(command.values)
 
     def _current_setpoint_velocity(self) -> np.ndarray:
         i = self._setpoint_index
@@ -395,8 +464,13 @@ class ArmSimulator:
             integral += self._ki_dt * (setpoint - q)
             np.minimum(integral, self._integral_limit, out=integral)
             np.maximum(integral, -self._integral_limit, out=integral)
-        self.data.ctrl[:nq] = setpoint
-        self.data.ctrl[nq:] = self.feedforward_torque(q) + integral
+        if self.mode == "position":
+            self.data.ctrl[:nq] = setpoint
+            self.data.ctrl[nq:] = self.feedforward_torque(q) + integral
+        elif self.mode == "torque":
+            self.data.ctrl[nq:] = self.feedforward_torque(q) + self._torque_command
+        else:
+            self.data.ctrl[:] = 0.0
         self._setpoint_index += 1
         self._apply_forces()
         mujoco.mj_step(self.model, self.data)
