@@ -311,8 +311,13 @@ def test_cli_calibrate_then_replay(tmp_path):
     assert calibration["rms_before_nm"][1] > 1.0 and max(calibration["rms_after_nm"]) < 0.6
     result = json.loads(cli("replay", str(tmp_path / "push.npz"), "--config", str(tmp_path / "det.json"),
                             "--json").stdout)
-    assert set(result) == {"detector", "samples", "duration_s", "first_detection_stamp", "detections"}
+    assert set(result) == {"detector", "samples", "duration_s", "first_detection_stamp", "detections", "contacts"}
     assert result["detector"] == "momentum_observer" and result["samples"] == 2000
+    # every alarm lies in a contact-level episode that reached the collision level (one may hold several)
+    reached = [c for c in result["contacts"] if c["reached_collision"]]
+    assert 0 < len(reached) <= len(result["detections"])
+    for detection in result["detections"]:
+        assert any(c["stamp"] <= detection["stamp"] <= c["stamp"] + c["duration_s"] + 1e-9 for c in reached)
     log, _ = read_log(tmp_path / "push.npz")
     pushes = [(log.t[a], log.t[b - 1]) for a, b in contact_intervals(log.contact)]
     found = [d for d in result["detections"] if any(a <= d["stamp"] <= b + 0.3 for a, b in pushes)]
