@@ -135,3 +135,58 @@ def test_suites(suite):
     assert observer["false_alarms_per_hour"] <= 1.0
     assert observer["detection_rate"] >= 0.8 and observer["auc"] >= 0.95
     assert observer["median_delay_s"] <= 0.05
+
+
+def _crash_on_the_second_hold(robot_name, arm, scenario, configs, reactions=()):
+    """Stands in for the scenario task: the worker of the hold scenario dies as an out-of-memory kill would."""
+    import os
+    import signal
+
+    from torquewatch.evaluate import suite
+
+    if scenario.kind == "hold":  # once the push scenario beside it has finished (a broken pool loses the rest)
+        import time
+
+        time.sleep(6.0)
+        os.kill(os.getpid(), signal.SIGKILL)
+    return suite._real_run_scenario(robot_name, arm, scenario, configs, reactions)
+
+
+def test_a_crashed_worker_is_named_with_its_cause_and_the_finished_scenarios_kept(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from torquewatch.cli import app
+    from torquewatch.evaluate import suite
+
+    monkeypatch.setattr(suite, "_real_run_scenario", suite._run_scenario, raising=False)
+    monkeypatch.setattr(suite, "_run_scenario", _crash_on_the_second_hold)  # forked workers inherit it
+    with pytest.raises(suite.ScenarioFailed) as failure:
+        run_suite("smoke", jobs=2, detectors=("momentum_observer",))
+    assert "scenario 2 of 2 (hold on baxter_3pct" in failure.value.task
+    assert "killed by SIGKILL (out of memory?)" in failure.value.cause
+    kept = failure.value.evaluation
+    assert [r["scenario"]["kind"] for r in kept["results"]] == ["push"]
+    assert kept["metrics"]["failed"]["cause"] == failure.value.cause and kept["metrics"]["scenarios"] == 1
+    result = CliRunner().invoke(app, ["evaluate", "--suite", "smoke", "--out", str(tmp_path), "--jobs", "2",
+                                      "--detector", "momentum_observer"])
+    assert result.exit_code == 1, result.output
+    assert "scenario 2 of 2 (hold on baxter_3pct" in result.output and "SIGKILL" in result.output
+    assert "Traceback" not in result.output and "KeyboardInterrupt" not in result.output
+    assert json.loads((tmp_path / "metrics.json").read_text())["scenarios"] == 1
+    assert "failed" in (tmp_path / "report.md").read_text()
+
+
+def test_a_task_that_raises_is_named_on_every_runner():
+    from torquewatch.evaluate.executors import TaskFailed, make_runner
+
+    for jobs in (1, 2):
+        with make_runner("local", jobs=jobs) as runner:
+            with pytest.raises(TaskFailed) as failure:
+                runner.map(np.sqrt, [(4.0,), ("four",), (9.0,)])
+        assert failure.value.index == 1 and "TypeError" in failure.value.cause
+
+
+def test_negative_jobs_are_a_usage_error():
+    result = subprocess.run([sys.executable, "-m", "torquewatch", "evaluate", "--suite", "smoke", "--out", "x",
+                             "--jobs", "-3"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and "--jobs" in result.stderr and "Traceback" not in result.stderr

@@ -181,19 +181,22 @@ def test_an_interrupted_recording_is_a_readable_bag(ros_env, tmp_path):
 
 
 def test_reset_clears_the_alarm_and_the_detector_restarts(ros_env, tmp_path):
-    """The uncalibrated detector alarms at once on the spring-loaded arm and halts it; a reset on
-    /torquewatch/reset clears the latch, the detector restarts and (the model still wrong) alarms again."""
+    """The uncalibrated detector alarms at once on the spring-loaded arm and reacts (here: comply, Baxter's
+    zero-g, torque mode 3 at every sample); a reset on /torquewatch/reset clears the latch, the detector restarts
+    and (the model still wrong) alarms again."""
     sim = _Sim(ros_env, "free", tmp_path / "sim.json")
-    node = subprocess.Popen(_torquewatch("ros", "--duration", "7", "--json"), env=ros_env,
+    node = subprocess.Popen(_torquewatch("ros", "--duration", "7", "--json", "--reaction", "comply"), env=ros_env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(3.5)
     subprocess.run(["rostopic", "pub", "-1", "/torquewatch/reset", "std_msgs/Empty", "{}"], env=ros_env,
                    capture_output=True, timeout=30)
     out, err = node.communicate(timeout=60)
-    sim.stop()
+    sim_summary = sim.stop()
     assert node.returncode == 0, err
     summary = json.loads(out)
     assert summary["resets"] == 1 and summary["alarms"] == 2 and summary["halted"]
+    assert summary["reaction"] == "comply" and sim_summary["commands"]["torque"] > 300
+    assert sim_summary["commands"]["position"] == 0
 
 
 PROGRAM = str(Path(__file__).resolve().parents[1] / "scripts" / "streaming-user-program.py")

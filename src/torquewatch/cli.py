@@ -412,7 +412,7 @@ def replay(
 def evaluate(
     suite: str = typer.Option("quick", help="Scenario suite: quick (minutes), full (simulated hours) or smoke."),
     out: Path = typer.Option(..., help="Folder for metrics.json, plots and report.md."),
-    jobs: int = typer.Option(0, help="Workers: local processes, or the CPUs of a local Ray instance (0: one per core)."),
+    jobs: int = typer.Option(0, min=0, help="Workers: local processes, or the CPUs of a local Ray instance (0: one per core)."),
     executor: str = typer.Option("local", help="local (processes on this machine) or ray (a Ray cluster)."),
     address: Optional[str] = typer.Option(None, help="With --executor ray: the cluster's address (default: start "
                                           "a local Ray instance for the run)."),
@@ -430,7 +430,7 @@ def evaluate(
     from rich.progress import Progress
 
     from .detect import detector_class
-    from .evaluate.suite import run_suite, suite_tasks, write_report
+    from .evaluate.suite import ScenarioFailed, run_suite, suite_tasks, write_report
 
     from .evaluate.executors import make_runner
 
@@ -454,12 +454,21 @@ def evaluate(
                     err_console.print(f"calibrated {n_arms} arm(s); running {total - n_arms} scenarios on "
                                       f"{executor} ({workers} worker(s))")
 
-            evaluation = run_suite(suite, robot=robot, detectors=tuple(detector) if detector else None,
-                                   jobs=workers, executor=executor, address=address, hours=hours,
-                                   reaction=reaction, progress=report)
+            failure = None
+            try:
+                evaluation = run_suite(suite, robot=robot, detectors=tuple(detector) if detector else None,
+                                       jobs=workers, executor=executor, address=address, hours=hours,
+                                       reaction=reaction, progress=report)
+            except ScenarioFailed as err:
+                failure = err
+                evaluation = err.evaluation
     except KeyboardInterrupt:
         err_console.print("interrupted before any scenario finished: nothing written")
         raise typer.Exit(130) from None
+    if failure is not None and (evaluation is None or not evaluation["results"]):
+        err_console.print(f"[bold red]error:[/] {failure.task} failed: {failure.cause}; no scenario finished: "
+                          "nothing written", highlight=False)
+        raise typer.Exit(1)
     command = (f"torquewatch evaluate --suite {suite} --out {out}" + (f" --hours {hours:g}" if hours else "")
                + "".join(f" --detector {d}" for d in detector or ()) + (f" --reaction {reaction}" if reaction else ""))
     write_report(out, evaluation, command=command)
@@ -468,6 +477,11 @@ def evaluate(
         _print_json(metrics)
     else:
         _print_evaluation_table(metrics, suite, out)
+    if failure is not None:
+        err_console.print(f"[bold red]error:[/] {failure.task} failed: {failure.cause}; the report in {out}/ covers "
+                          f"the {metrics['scenarios']} of {metrics['scenarios_planned']} scenarios that finished",
+                          highlight=False)
+        raise typer.Exit(1)
     if metrics.get("interrupted"):
         err_console.print(f"interrupted: the report covers the {metrics['scenarios']} of "
                           f"{metrics['scenarios_planned']} scenarios that finished")

@@ -18,7 +18,7 @@ from typing import Any, Callable, Sequence
 
 from ..samples import InputError
 
-__all__ = ["Interrupted", "Runner", "make_runner", "run_task", "EXECUTORS"]
+__all__ = ["Interrupted", "TaskFailed", "Runner", "make_runner", "run_task", "EXECUTORS"]
 
 EXECUTORS = ("local", "ray")
 
@@ -40,6 +40,37 @@ class Interrupted(Exception):
         self.finished = finished
 
 
+class TaskFailed(Exception):
+    """A task failed (an exception in it, or its worker process died: out of memory, a segfault); ``index`` is
+    the task's, ``cause`` says what happened in words, ``finished`` the (index, result) of the completed ones."""
+
+    def __init__(self, index: int, cause: str, finished: list[tuple[int, Any]]) -> None:
+        super().__init__(f"task {index} failed: {cause}")
+        self.index, self.cause, self.finished = index, cause, finished
+
+
+def _exception_cause(err: BaseException) -> str:
+    text = str(err).strip().splitlines()[0] if str(err).strip() else ""
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+def _exit_cause(exitcode: int | None) -> str:
+    """A dead worker's exit code in words."""
+    import signal
+
+    if exitcode is None:
+        return "its worker process ended abruptly"
+    if exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        hint = {"SIGKILL": " (out of memory?)", "SIGSEGV": " (a segmentation fault)", "SIGABRT": " (aborted)",
+                "SIGBUS": " (a bus error)"}.get(name, "")
+        return f"its worker process was killed by {name}{hint}"
+    return f"its worker process exited with code {exitcode}"
+
+
 class Runner:
     """Serial runner (jobs = 1): the reference the others must reproduce."""
 
@@ -55,7 +86,12 @@ class Runner:
         results = []
         try:
             for args in arguments:
-                results.append(run_task(function, *args))
+                try:
+                    results.append(run_task(function, *args))
+                except (KeyboardInterrupt, InputError):
+                    raise
+                except Exception as err:
+                    raise TaskFailed(len(results), _exception_cause(err), list(enumerate(results))) from err
                 if on_done:
                     on_done()
         except KeyboardInterrupt:
@@ -72,6 +108,17 @@ def _worker_signals() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
+def _tracked_task(folder: str, index: int, function: Callable, *args) -> Any:
+    """:func:`run_task`, leaving the task's index in ``folder``/<pid> while it runs: if the worker dies, the
+    parent knows which task it was running."""
+    marker = os.path.join(folder, str(os.getpid()))
+    with open(marker, "w") as handle:
+        handle.write(str(index))
+    result = run_task(function, *args)
+    os.unlink(marker)
+    return result
+
+
 class _ProcessRunner(Runner):
     name = "local"
 
@@ -79,13 +126,24 @@ class _ProcessRunner(Runner):
         self.jobs = jobs
 
     def __enter__(self) -> "_ProcessRunner":
+        import tempfile
+
         self._pool = ProcessPoolExecutor(max_workers=self.jobs, initializer=_worker_signals)
         self._interrupted = False
+        self._markers = tempfile.TemporaryDirectory(prefix="torquewatch-tasks-")
         return self
 
     def __exit__(self, *exc) -> bool:
         self._pool.shutdown(wait=not self._interrupted, cancel_futures=self._interrupted)
+        self._markers.cleanup()
         return False
+
+    def _running_task(self, pid: int | None) -> int | None:
+        try:
+            with open(os.path.join(self._markers.name, str(pid))) as handle:
+                return int(handle.read())
+        except (OSError, ValueError):
+            return None
 
     def _stop(self) -> None:
         """Cancel what has not started and end the workers now with SIGTERM (they ignore SIGINT): the tasks
@@ -99,18 +157,44 @@ class _ProcessRunner(Runner):
             process.terminate()
 
     def map(self, function, arguments, on_done=None):
-        futures = [self._pool.submit(run_task, function, *args) for args in arguments]
+        import time
+
+        futures = [self._pool.submit(_tracked_task, self._markers.name, i, function, *args)
+                   for i, args in enumerate(arguments)]
+        workers = list((getattr(self._pool, "_processes", None) or {}).values())
+
+        def finished():
+            return [(i, f.result()) for i, f in enumerate(futures)
+                    if f.done() and not f.cancelled() and f.exception() is None]
+
         results = []
         try:
-            for future in futures:  # in submission order
-                results.append(future.result())
-                if on_done:
-                    on_done()
-        except (KeyboardInterrupt, BrokenProcessPool):  # Ctrl-C, or the workers ended by SIGTERM
-            finished = [(i, f.result()) for i, f in enumerate(futures)
-                        if f.done() and not f.cancelled() and f.exception() is None]
+            try:
+                for future in futures:  # in submission order
+                    results.append(future.result())
+                    if on_done:
+                        on_done()
+            except BrokenProcessPool:  # a worker died: a crash, or SIGTERM to the whole process group
+                time.sleep(0.5)  # a signal to the group reaches this process too, as KeyboardInterrupt
+                workers += list((getattr(self._pool, "_processes", None) or {}).values())
+                dead = [w for w in workers if w.exitcode not in (None, 0)]
+                done = finished()
+                index = next((task for task in (self._running_task(w.pid) for w in dead) if task is not None),
+                             None)
+                if index is None:  # not known: the first task that did not finish
+                    index = next((i for i, f in enumerate(futures) if i not in dict(done)), len(results))
+                self._stop()
+                raise TaskFailed(index, _exit_cause(dead[0].exitcode if dead else None), done) from None
+            except (InputError, TaskFailed):
+                raise
+            except Exception as err:  # the task raised
+                done = finished()
+                self._stop()
+                raise TaskFailed(len(results), _exception_cause(err), done) from err
+        except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (the CLI turns it into KeyboardInterrupt)
+            done = finished()
             self._stop()
-            raise Interrupted(finished) from None
+            raise Interrupted(done) from None
         return results
 
 
@@ -162,7 +246,18 @@ class _RayRunner(Runner):
                 if on_done:
                     for _ in ready:
                         on_done()
-            return ray.get(refs)  # in submission order
+            results, failure = [], None
+            for i, ref in enumerate(refs):  # in submission order
+                try:
+                    results.append(ray.get(ref))
+                except Exception as err:  # the task raised, or its worker died (RayTaskError, WorkerCrashedError)
+                    failure = failure or (i, err)
+                    results.append(None)
+            if failure is not None:
+                i, err = failure
+                raise TaskFailed(i, _exception_cause(getattr(err, "cause", None) or err),
+                                 [(k, r) for k, r in enumerate(results) if k != i and r is not None])
+            return results
         except KeyboardInterrupt:
             for ref in pending:
                 ray.cancel(ref, force=True)

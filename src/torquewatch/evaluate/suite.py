@@ -17,7 +17,16 @@ import numpy as np
 
 from ..samples import InputError
 
-__all__ = ["Arm", "Scenario", "SUITES", "suite_tasks", "run_suite", "detector_metrics"]
+__all__ = ["Arm", "Scenario", "SUITES", "suite_tasks", "run_suite", "detector_metrics", "ScenarioFailed"]
+
+
+class ScenarioFailed(Exception):
+    """A task of the suite failed (``task`` names it, ``cause`` says why); ``evaluation`` is what
+    :func:`run_suite` returns, over the scenarios that finished (None when none could run)."""
+
+    def __init__(self, task: str, cause: str, evaluation: dict | None) -> None:
+        super().__init__(f"{task} failed: {cause}")
+        self.task, self.cause, self.evaluation = task, cause, evaluation
 
 WINDOW_S = 0.5  # ROC: contact windows against contact-free windows of this length
 PUSH_MAGNITUDE_N = (3.0, 40.0)  # pushes from barely felt to firm, to find the smallest detectable force
@@ -326,7 +335,7 @@ def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, .
     import time
 
     from ..detect import available_detectors
-    from .executors import Interrupted, make_runner
+    from .executors import Interrupted, TaskFailed, make_runner
 
     arms, scenarios = suite_tasks(suite, hours=hours)
     detectors = tuple(detectors or available_detectors())
@@ -349,11 +358,15 @@ def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, .
     started = time.perf_counter()
     results: list[dict] = []
     interrupted = False
+    failed = None
     with make_runner(executor, jobs=jobs, address=address) as runner:
         try:
             calibrated = runner.map(_calibrate_arm, [(robot, arm, detectors) for arm in arms], tick)
         except Interrupted:  # no scenario has run yet
             raise KeyboardInterrupt from None
+        except TaskFailed as failure:
+            arm = arms[failure.index]
+            raise ScenarioFailed(f"calibrating arm {arm.name!r}", failure.cause, None) from None
         configs = {arm.name: config for arm, config in zip(arms, calibrated)}
         try:
             results = runner.map(_run_scenario, [(robot, by_name[s.arm], s, configs[s.arm], reactions)
@@ -361,18 +374,28 @@ def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, .
         except Interrupted as stop:
             interrupted = True
             results = [result for _, result in stop.finished]
+        except TaskFailed as failure:
+            s = scenarios[failure.index]
+            failed = (f"scenario {failure.index + 1} of {len(scenarios)} ({s.kind} on {s.arm}, seed {s.seed}, "
+                      f"{s.duration:g} s)", failure.cause)
+            results = [result for _, result in sorted(failure.finished, key=lambda pair: pair[0])]
     if interrupted and not results:
         raise KeyboardInterrupt
     metrics = {"suite": suite, "scenarios": len(results), "sim_hours": sum(r["sim_s"] for r in results) / 3600.0,
                "detectors": {kind: detector_metrics(results, kind) for kind in detectors}}
     if reaction is not None:
         metrics["reaction"] = reaction
-    if interrupted:
+    if interrupted or failed:
         metrics["interrupted"] = True
         metrics["scenarios_planned"] = len(scenarios)
+    if failed:
+        metrics["failed"] = {"task": failed[0], "cause": failed[1]}
     metrics = _rounded(metrics)
-    return {"metrics": metrics, "results": results, "arms": [asdict(a) for a in arms],
-            "wall_s": time.perf_counter() - started, "executor": executor, "jobs": jobs, "robot": robot}
+    evaluation = {"metrics": metrics, "results": results, "arms": [asdict(a) for a in arms],
+                  "wall_s": time.perf_counter() - started, "executor": executor, "jobs": jobs, "robot": robot}
+    if failed:
+        raise ScenarioFailed(failed[0], failed[1], evaluation)
+    return evaluation
 
 
 def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
@@ -407,7 +430,9 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
              + (f" in {wall / 60:.1f} min of wall time on {evaluation.get('executor', 'local')} with "
                 f"{evaluation.get('jobs', 1)} worker(s)" if wall else "") + f". Reproduce with `{command}`.", "",
              *([f"**Interrupted**: only {metrics['scenarios']} of the {metrics['scenarios_planned']} scenarios "
-                "finished; the figures cover those.", ""] if metrics.get("interrupted") else []),
+                "finished; the figures cover those."
+                + (f" {metrics['failed']['task']} failed: {metrics['failed']['cause']}." if metrics.get("failed")
+                   else ""), ""] if metrics.get("interrupted") else []),
              "| detector | false alarms/h | detected | detected ≥ 10 N | median delay | p95 delay | link right "
              "| |F| error median | p90 | min. detectable force | AUC |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for kind, m in metrics["detectors"].items():
