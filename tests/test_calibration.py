@@ -115,6 +115,39 @@ def test_calibrated_detectors_find_mujoco_pushes_and_keep_quiet_without(robot, c
         assert any(a <= push_run.t[i] <= b + 0.3 for a, b in intervals), f"false alarm at {push_run.t[i]:.2f} s"
 
 
+def _weak_push_run(robot, force, duration):
+    """Eight pushes of ``force`` N for ``duration`` s on links 4–7 of the resting arm, 4 s apart."""
+    rng = np.random.default_rng(45)
+    start = robot.named_poses["neutral"]
+    pushes = []
+    for t in WEAK_PUSHES:
+        link = int(rng.integers(3, robot.nq))
+        point, direction = random_surface_push(robot, link, rng, along=(0.3, 0.9))
+        pushes.append(PushSpec(link, point, force * direction, t, duration, link_frame=True))
+    sim = ArmSimulator(robot, SimConfig(seed=5, **ARM), start=start)
+    return run_moves(sim, start[None, :], move_time=40.0, rest_before=40.0, pushes=tuple(pushes),
+                     duration=34.0).log
+
+
+WEAK_PUSHES = tuple(1.0 + 4.0 * k for k in range(8))
+
+
+@pytest.fixture(scope="module")
+def weak_pushes(robot):
+    return {"held": _weak_push_run(robot, 8.0, 2.5), "brief": _weak_push_run(robot, 4.0, 0.5)}
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_calibrated_thresholds_are_no_wider_than_the_data_needs(robot, calibrated, weak_pushes, kind):
+    """Weak pushes the calibrated detectors feel (8 N held 2.5 s; dynamics_pf: 4 N for 0.5 s, its evidence
+    adds up) and would miss with thresholds 10× too wide: a calibration that over-pads fails here."""
+    log = weak_pushes["brief" if kind == "dynamics_pf" else "held"]
+    duration = 0.5 if kind == "dynamics_pf" else 2.5
+    alarms = np.array([d.collision for d in calibrated[kind].run(log)])
+    found = sum(bool(alarms[(log.t >= t) & (log.t <= t + duration)].any()) for t in WEAK_PUSHES)
+    assert found >= 6, f"{kind} found {found} of {len(WEAK_PUSHES)} weak pushes"
+
+
 @pytest.mark.parametrize("kind", DETECTORS)
 def test_save_and_load_keep_every_decision(robot, calibrated, push_run, tmp_path, kind):
     """A saved and reloaded detector decides exactly as the one saved, sample for sample (seed_pf at rest too)."""
@@ -240,3 +273,39 @@ def test_real_trials_calibrate_on_some_and_replay_the_others_quietly(real_trials
         decisions = detector.run(log)
         assert not any(d.fault for d in decisions)
         assert not any(d.collision for d in decisions)
+    if kind == "momentum_observer":  # the s1 spring term is what fits s1 out of sample (measured: 25–27 % less)
+        rigid = tw.make_detector(kind, robot).calibrate(trials[0::2], spring_joints=())
+        assert calibration.rms_after_nm[1] < 0.85 * rigid.rms_after_nm[1]
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+@pytest.mark.parametrize("before", ["uncalibrated", "calibrated"])
+def test_a_failed_calibration_leaves_the_detector_as_it_was(robot, calibration_log, kind, before, monkeypatch):
+    """calibrate is all or nothing: when it raises (here: too few evaluated samples for the thresholds, after the
+    models of every fold were tried), parameters, model, thresholds and calibration are exactly as before, and so
+    is every decision (a dynamics_pf left on a half-identified model once alarmed on 1699 of 1700 samples)."""
+    import json
+
+    detector = tw.make_detector(kind, robot)
+    if before == "calibrated":
+        detector.calibrate(calibration_log.select(slice(0, 3000)))
+    config = json.dumps(detector.config())
+    probe = calibration_log.select(slice(3000, 3400))
+    expected = [(d.collision, d.level, d.score) for d in detector.run(probe)]
+    short = calibration_log.select(slice(0, 600)) if kind != "seed_pf" else calibration_log.select(slice(0, 150))
+    with pytest.raises(tw.InputError):
+        # the thresholds' step fails, after the identification has swapped the models in
+        original = type(detector)._thresholds_from_scores
+
+        def failing(self, values, *args):
+            original(self, values, *args)
+            raise tw.InputError("samples: need at least 200 evaluated collision-free samples to set a threshold")
+
+        monkeypatch.setattr(type(detector), "_thresholds_from_scores", failing)
+        detector.calibrate(short)
+    monkeypatch.undo()
+    assert json.dumps(detector.config()) == config
+    assert (detector.calibration is None) == (before == "uncalibrated")
+    got = [(d.collision, d.level, d.score) for d in detector.run(probe)]
+    np.testing.assert_array_equal(np.array(got, dtype=object)[:, :2], np.array(expected, dtype=object)[:, :2])
+    np.testing.assert_allclose([g[2] for g in got], [e[2] for e in expected], equal_nan=True)
