@@ -193,18 +193,46 @@ def test_truncated_ros1_bag_replays_its_intact_chunks(robot, pushed, tmp_path):
     cut = tmp_path / "cut.bag"
     cut.write_bytes(data[:int(0.6 * len(data))])  # the index (at the end) and the last chunks are gone
     log = read_bag(cut, robot.joint_names)
-    assert 0.3 * len(pushed) < len(log) < 0.65 * len(pushed)
+    assert 0.5 * len(pushed) < len(log) < 0.65 * len(pushed)
     np.testing.assert_array_equal(log.q, pushed.q[:len(log)])
     np.testing.assert_array_equal(log.q_cmd, pushed.q_cmd[:len(log)])
     result = subprocess.run([sys.executable, "-m", "torquewatch", "replay", str(cut), "--json"], capture_output=True,
                             text=True, timeout=600, env={**__import__("os").environ, "COLUMNS": "200"})
     assert result.returncode == 0, result.stderr
-    assert "is truncated" in result.stderr and "intact chunk" in result.stderr
+    assert "is truncated" in result.stderr and "whole chunk(s), then inside chunk" in result.stderr
     garbage = tmp_path / "garbage.bag"
     garbage.write_bytes(b"\x00\x01garbage" * 100)
     result = subprocess.run([sys.executable, "-m", "torquewatch", "replay", str(garbage)], capture_output=True,
                             text=True, timeout=600)
     assert result.returncode == 2 and "not a ROS 1 bag" in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("compression", [None, "bz2", "lz4"])
+def test_a_bag_cut_inside_its_only_chunk_replays_every_whole_message_before_the_cut(robot, pushed, tmp_path,
+                                                                                     compression, caplog):
+    """A copy cut short inside the last (here: the only) chunk: every message record before the cut is read
+    (compressed chunks as far as they decompress), with one warning in words, no Python repr."""
+    import logging
+
+    path = write_bag(tmp_path / "one.bag", pushed, joint_names=robot.joint_names, chunk_bytes=1 << 30,
+                     compression=compression)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[:int(0.7 * len(data))])
+    if compression == "bz2":  # bz2 gives up its data in whole blocks of 900 kB: none of this chunk decompresses
+        with pytest.raises(UnreadableFileError) as failure:
+            read_bag(cut, robot.joint_names)
+        assert "Header could not be read from file" in str(failure.value) and "('" not in str(failure.value)
+        return
+    with caplog.at_level(logging.WARNING, logger="torquewatch.io.bags"):
+        log = read_bag(cut, robot.joint_names)
+    floor = 0.6 if compression is None else 0.3  # lz4 gives up its data in blocks
+    assert floor * len(pushed) < len(log) <= len(pushed)
+    np.testing.assert_array_equal(log.q, pushed.q[:len(log)])
+    warning = " ".join(r.getMessage() for r in caplog.records)
+    assert "inside chunk 1" in warning and "('" not in warning and "',)" not in warning
+    if compression is None:  # every whole record before the cut: only the one it cuts is lost
+        assert len(log) >= int(0.7 * len(pushed)) - 2
 
 
 def test_messages_without_the_arm_are_skipped_velocities_estimated_commands_unknown(robot, tmp_path, caplog):
@@ -266,3 +294,35 @@ def test_unknown_command_before_the_first_one(robot, pushed, tmp_path):
     # seed_pf with the seed's commanded prior does not judge a sample whose command is unknown
     decisions = tw.make_detector("seed_pf", robot, prior="commanded").run(late)
     assert not any(d.evaluated for d in decisions[:50]) and not any(d.fault for d in decisions)
+
+
+def _two_state_topics(path, robot, log, topics):
+    """A bag with the same arm on two JointState topics (the second with the torques doubled), interleaved."""
+    from rosbags.rosbag1 import Writer
+
+    store = typestore()
+    JointState = store.types["sensor_msgs/msg/JointState"]
+    Header = store.types["std_msgs/msg/Header"]
+    Time = store.types["builtin_interfaces/msg/Time"]
+    with Writer(path) as writer:
+        connections = [writer.add_connection(topic, JointState.__msgtype__, typestore=store) for topic in topics]
+        for i in range(len(log)):
+            stamp = 1_700_000_000.0 + float(log.t[i])
+            for k, connection in enumerate(connections):
+                header = Header(seq=i, stamp=Time(sec=int(stamp), nanosec=int(round((stamp % 1) * 1e9))),
+                                frame_id="")
+                message = JointState(header=header, name=list(robot.joint_names), position=log.q[i],
+                                     velocity=log.qd[i], effort=log.tau[i] * (1 + k))
+                writer.write(connection, int(round(stamp * 1e9)), store.serialize_ros1(message, JointState.__msgtype__))
+    return path
+
+
+@pytest.mark.parametrize("topics", [("/robot/joint_states_filtered", "/robot/joint_states"),
+                                    ("/arm/joint_states", "/other/joint_states")])
+def test_of_two_joint_state_topics_with_the_arm_the_reader_takes_the_first(robot, pushed, tmp_path, topics):
+    """/robot/joint_states when it carries the arm, else the first such topic in the bag; never the last."""
+    path = _two_state_topics(tmp_path / "two.bag", robot, pushed, topics)
+    log = read_bag(path, robot.joint_names)
+    expected = 2.0 if topics[1] == JOINT_STATES else 1.0  # the second topic's torques are doubled
+    np.testing.assert_allclose(log.tau, expected * pushed.tau)
+    np.testing.assert_allclose(read_bag(path, robot.joint_names, states_topic=topics[1]).tau, 2.0 * pushed.tau)

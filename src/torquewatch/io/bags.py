@@ -57,10 +57,12 @@ def _stamp(store, t: float):
 
 
 def write_bag(path: str | Path, log: SampleLog, *, joint_names: tuple[str, ...], t0: float = 1_700_000_000.0,
-              all_joints: tuple[str, ...] | None = None) -> Path:
+              all_joints: tuple[str, ...] | None = None, chunk_bytes: int | None = None,
+              compression: str | None = None) -> Path:
     """Write ``log`` as Baxter would publish it: ``/robot/joint_states`` with ``all_joints`` (default: Baxter's
     17 joints for a Baxter arm, else the arm's joints sorted by name; joints not in the log read 0) and the
-    commands on ``/robot/limb/left/joint_command``. Header stamps are ``t0 + t`` (s)."""
+    commands on ``/robot/limb/left/joint_command``. Header stamps are ``t0 + t`` (s). ``chunk_bytes`` (default
+    :data:`CHUNK_BYTES`) and ``compression`` (None, ``"bz2"`` or ``"lz4"``) shape its chunks."""
     from rosbags.rosbag1 import Writer
 
     path = Path(path)
@@ -74,9 +76,14 @@ def write_bag(path: str | Path, log: SampleLog, *, joint_names: tuple[str, ...],
     Header = store.types["std_msgs/msg/Header"]
     JointCommand = store.types["baxter_core_msgs/msg/JointCommand"]
     n_all = len(all_joints)
+    if compression not in (None, "bz2", "lz4"):
+        raise InputError(f"compression: expected none, bz2 or lz4, got {compression!r}")
+    writer = Writer(path)
+    if compression is not None:
+        writer.set_compression(Writer.CompressionFormat[compression.upper()])
+    writer.chunk_threshold = CHUNK_BYTES if chunk_bytes is None else int(chunk_bytes)
     try:
-        with Writer(path) as writer:
-            writer.chunk_threshold = CHUNK_BYTES
+        with writer:
             states = writer.add_connection(JOINT_STATES, JointState.__msgtype__, typestore=store)
             commands = writer.add_connection(command_topic(joint_names), JointCommand.__msgtype__, typestore=store) \
                 if log.q_cmd is not None else None
@@ -103,17 +110,37 @@ def write_bag(path: str | Path, log: SampleLog, *, joint_names: tuple[str, ...],
 
 
 class _Message:
-    """One message as the readers below yield it: topic, message type, receive time (ns), raw bytes."""
+    """One message as the readers below yield it: topic, message type, receive time (ns), raw bytes, and the
+    publisher's caller id where the bag keeps it (ROS 1)."""
 
-    __slots__ = ("topic", "msgtype", "timestamp", "raw")
+    __slots__ = ("topic", "msgtype", "timestamp", "raw", "callerid")
 
-    def __init__(self, topic, msgtype, timestamp, raw):
+    def __init__(self, topic, msgtype, timestamp, raw, callerid=None):
         self.topic, self.msgtype, self.timestamp, self.raw = topic, msgtype, timestamp, raw
+        self.callerid = callerid
+
+
+#: The caller id under which ``torquewatch ros --record`` writes the node's own reaction commands (halts, retracts,
+#: zero-g): they are not the arm's commanded motion, and replay does not take them as q_cmd (as the live node).
+REACTION_CALLERID = "/torquewatch/reaction"
+
+
+def _plain(err: BaseException) -> str:
+    """An error in words on one line: no Python reprs of tuples (rosbags wraps its causes in them)."""
+    import re
+
+    text = " ".join(str(err).split()) or type(err).__name__
+    previous = None
+    while previous != text:
+        previous = text
+        text = re.sub(r"\(\s*['\"]([^'\"]*)['\"],?\s*\)", r"\1", text)
+    return text.rstrip(".")
 
 
 def _scan_ros1_chunks(path: Path, store) -> tuple[list[tuple[str, str]], list[_Message], str]:
-    """The intact chunks of a ROS 1 bag whose index is missing (a recording cut off): its connections and
-    messages, and where the scan stopped. Uncompressed, bz2 and lz4 chunks are read."""
+    """The messages of a ROS 1 bag whose index is missing or damaged (a recording cut off, a copy cut short):
+    its connections and every complete message record, also those of a chunk cut in the middle (uncompressed,
+    or bz2/lz4 as far as it decompresses), and where the scan stopped."""
     import bz2
     import struct
 
@@ -122,7 +149,18 @@ def _scan_ros1_chunks(path: Path, store) -> tuple[list[tuple[str, str]], list[_M
     if not data.startswith(magic):
         raise UnreadableFileError(f"bag: {str(path)!r} is not a ROS 1 bag (no #ROSBAG V2.0 header)")
 
-    def records(buffer: bytes, offset: int):
+    def header_fields(buffer: bytes, start: int, end: int) -> dict[str, bytes]:
+        fields, cursor = {}, start
+        while cursor + 4 <= end:
+            (field_len,) = struct.unpack_from("<I", buffer, cursor)
+            name, _, value = buffer[cursor + 4:cursor + 4 + field_len].partition(b"=")
+            fields[name.decode(errors="replace")] = value
+            cursor += 4 + field_len
+        return fields
+
+    def records(buffer: bytes, offset: int, *, partial: bool = False):
+        """(fields, payload, end, whole) of each record; with ``partial`` also a last record whose header is whole
+        but whose data is cut (``whole`` False, the data as far as it goes)."""
         while offset + 4 <= len(buffer):
             (header_len,) = struct.unpack_from("<I", buffer, offset)
             header_end = offset + 4 + header_len
@@ -130,60 +168,71 @@ def _scan_ros1_chunks(path: Path, store) -> tuple[list[tuple[str, str]], list[_M
                 return
             (data_len,) = struct.unpack_from("<I", buffer, header_end)
             data_end = header_end + 4 + data_len
+            fields = header_fields(buffer, offset + 4, header_end)
             if data_end > len(buffer):
+                if partial:
+                    yield fields, buffer[header_end + 4:], len(buffer), False
                 return
-            fields, cursor = {}, offset + 4
-            while cursor < header_end:
-                (field_len,) = struct.unpack_from("<I", buffer, cursor)
-                name, _, value = buffer[cursor + 4:cursor + 4 + field_len].partition(b"=")
-                fields[name.decode()] = value
-                cursor += 4 + field_len
-            yield fields, buffer[header_end + 4:data_end], data_end
+            yield fields, buffer[header_end + 4:data_end], data_end, True
             offset = data_end
 
-    connections: dict[int, tuple[str, str]] = {}
+    connections: dict[int, tuple[str, str, str | None]] = {}
     messages: list[_Message] = []
-    chunks, end = 0, len(magic)
+    chunks, end, cut = 0, len(magic), None
 
     def take(fields, payload):
         op = fields.get("op", b"\0")[0]
-        if op == 0x07:  # connection: its own header carries type and definition
+        if op == 0x07:  # connection: its own header carries type, definition and the publisher's caller id
             conn = struct.unpack("<I", fields["conn"])[0]
-            inner = {}
-            cursor = 0
-            while cursor < len(payload):
-                (field_len,) = struct.unpack_from("<I", payload, cursor)
-                name, _, value = payload[cursor + 4:cursor + 4 + field_len].partition(b"=")
-                inner[name.decode()] = value
-                cursor += 4 + field_len
+            inner = header_fields(payload, 0, len(payload))
             msgtype = inner["type"].decode()
             package, name = msgtype.split("/")
-            connections[conn] = (fields["topic"].decode(), f"{package}/msg/{name}")
+            callerid = inner["callerid"].decode() if "callerid" in inner else None
+            connections[conn] = (fields["topic"].decode(), f"{package}/msg/{name}", callerid)
         elif op == 0x02:  # message data
             conn = struct.unpack("<I", fields["conn"])[0]
             sec, nsec = struct.unpack("<II", fields["time"])
             if conn in connections:
-                topic, msgtype = connections[conn]
-                messages.append(_Message(topic, msgtype, sec * 1_000_000_000 + nsec, bytes(payload)))
+                topic, msgtype, callerid = connections[conn]
+                messages.append(_Message(topic, msgtype, sec * 1_000_000_000 + nsec, bytes(payload), callerid))
 
-    for fields, payload, record_end in records(data, len(magic)):
+    def decompress(compression: str, payload: bytes, whole: bool) -> bytes:
+        if compression == "bz2":
+            return bz2.decompress(payload) if whole else bz2.BZ2Decompressor().decompress(payload)
+        if compression == "lz4":
+            import lz4.frame
+
+            if whole:
+                return lz4.frame.decompress(payload)
+            try:
+                return lz4.frame.LZ4FrameDecompressor().decompress(payload)
+            except RuntimeError:
+                return b""
+        return payload
+
+    for fields, payload, record_end, whole in records(data, len(magic), partial=True):
         op = fields.get("op", b"\0")[0]
         if op == 0x05:  # chunk
             compression = fields.get("compression", b"none").decode()
-            if compression == "bz2":
-                payload = bz2.decompress(payload)
-            elif compression == "lz4":
-                import lz4.frame
-
-                payload = lz4.frame.decompress(payload)
-            for inner_fields, inner_payload, _ in records(payload, 0):
+            try:
+                payload = decompress(compression, payload, whole)
+            except (OSError, ValueError, EOFError):
+                payload = b""
+            before = len(messages)
+            for inner_fields, inner_payload, _, _ in records(payload, 0):
                 take(inner_fields, inner_payload)
-            chunks += 1
-        else:
+            if whole:
+                chunks += 1
+            else:
+                cut = f"inside chunk {chunks + 1} ({compression}), {len(messages) - before} of its messages whole"
+        elif whole:
             take(fields, payload)
         end = record_end
-    stopped = f"after {chunks} intact chunk(s), at byte {end} of {len(data)}"
-    return list(connections.values()), messages, stopped
+        if not whole:
+            break
+    stopped = (f"{len(messages)} message(s): {chunks} whole chunk(s)" + (f", then {cut}" if cut else "")
+               + f"; the file ends at byte {len(data)}")
+    return [(topic, msgtype) for topic, msgtype, _ in connections.values()], messages, stopped
 
 
 def _messages(path: Path, store):
@@ -198,11 +247,11 @@ def _messages(path: Path, store):
         if path.is_file():
             connections, messages, stopped = _scan_ros1_chunks(path, store)
             if not messages:
-                raise UnreadableFileError(f"bag: {str(path)!r} is not a readable bag ({err})") from err
+                raise UnreadableFileError(f"bag: {str(path)!r} is not a readable bag ({_plain(err)})") from err
             return connections, (lambda wanted: (m for m in messages if m.topic in wanted)), \
                 lambda raw, msgtype: store.deserialize_ros1(raw, msgtype), \
-                f"bag: {str(path)!r} is truncated (no index: {err}); replayed {stopped}"
-        raise UnreadableFileError(f"bag: {str(path)!r} is not a readable bag ({err})") from err
+                f"bag: {str(path)!r} is truncated or its index damaged ({_plain(err)}): read {stopped}"
+        raise UnreadableFileError(f"bag: {str(path)!r} is not a readable bag ({_plain(err)})") from err
 
     connections = [(c.topic, c.msgtype) for c in reader.connections]
 
@@ -210,7 +259,8 @@ def _messages(path: Path, store):
         try:
             chosen = [c for c in reader.connections if c.topic in wanted]
             for connection, timestamp, raw in reader.messages(connections=chosen):
-                yield _Message(connection.topic, connection.msgtype, timestamp, raw)
+                yield _Message(connection.topic, connection.msgtype, timestamp, raw,
+                               getattr(connection.ext, "callerid", None))
         finally:
             reader.close()
 
@@ -231,8 +281,9 @@ def read_bag(path: str | Path, joint_names: tuple[str, ...], *, states_topic: st
       qd = the measured velocity, estimated from q (central differences on the stamps) for the samples whose
       message has none (None when no message has any).
     - A message without all of ``joint_names`` is skipped and counted (a warning at the end).
-    - q_cmd from ``command_topic`` (position mode): each sample takes the latest command at or before its
-      time; before the first command it is unknown (NaN in the log, ``None`` in its samples), never q.
+    - q_cmd from ``command_topic`` (position mode; not the monitor's own reactions, recorded under
+      :data:`REACTION_CALLERID`): each sample takes the latest command at or before its time; before the first
+      command it is unknown (NaN in the log, ``None`` in its samples), never q.
     - A ROS 1 bag cut off before its index was written replays its intact chunks, with a warning.
 
     Raises
@@ -279,7 +330,8 @@ def read_bag(path: str | Path, joint_names: tuple[str, ...], *, states_topic: st
             rows[message.topic].append((stamp if stamp > 0 else message.timestamp * 1e-9,
                                         np.asarray(decoded.position)[order], np.asarray(decoded.effort)[order],
                                         velocity[order] if len(velocity) == len(names) else None))
-        elif getattr(decoded, "mode", None) == POSITION_MODE and set(joint_names) <= set(decoded.names):
+        elif getattr(decoded, "mode", None) == POSITION_MODE and set(joint_names) <= set(decoded.names) \
+                and message.callerid != REACTION_CALLERID:
             names = list(decoded.names)
             commands.append((message.timestamp * 1e-9, np.asarray(decoded.command)[[names.index(n) for n in joint_names]]))
     topic = next((t for t in candidates if rows[t]), None)

@@ -38,6 +38,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..samples import InputError, Sample
+from .bags import REACTION_CALLERID
 
 __all__ = ["ros_available", "joint_command_class", "MonitorNode", "SimNode", "run_monitor_node", "run_sim_node"]
 
@@ -168,16 +169,16 @@ class _BagRecorder:
         self._lock = threading.Lock()
         self.messages = 0
 
-    def write(self, topic: str, message, stamp_s: float) -> None:
+    def write(self, topic: str, message, stamp_s: float, callerid: str | None = None) -> None:
         with self._lock:
             if self._writer is None:
                 return
-            connection = self._connections.get(topic)
+            connection = self._connections.get((topic, callerid))
             if connection is None:
                 package, name = message._type.split("/")
                 connection = self._writer.add_connection(topic, f"{package}/msg/{name}", msgdef=message._full_text,
-                                                         md5sum=message._md5sum)
-                self._connections[topic] = connection
+                                                         md5sum=message._md5sum, callerid=callerid)
+                self._connections[(topic, callerid)] = connection
             chunks_before = len(self._writer.chunks)
             self._writer.write(connection, int(round(stamp_s * 1e9)), _serialize(message))
             if len(self._writer.chunks) != chunks_before:
@@ -332,11 +333,11 @@ class MonitorNode:
                              tcp_nodelay=True)
         rospy.Subscriber(RESET, Empty, self._on_reset, queue_size=10)
 
-    def _record(self, topic: str, message, stamp: float | None = None) -> None:
+    def _record(self, topic: str, message, stamp: float | None = None, callerid: str | None = None) -> None:
         if self._recorder is not None:
             import rospy
 
-            self._recorder.write(topic, message, rospy.get_time() if stamp is None else stamp)
+            self._recorder.write(topic, message, rospy.get_time() if stamp is None else stamp, callerid)
 
     # -- callbacks (rospy threads) -------------------------------------------------------------------------
     def _arm_index(self, names: tuple[str, ...]) -> list[int] | None:
@@ -363,6 +364,7 @@ class MonitorNode:
         header = getattr(message, "_connection_header", None) or {}
         if header.get("callerid") == self._name:
             return
+        self._record(_command_topic(self.arm), message, callerid=header.get("callerid"))
         position = self._command_position(message)
         if position is not None and not self.gate:
             with self._lock:
@@ -379,10 +381,11 @@ class MonitorNode:
                 self._summary.forwarded_commands += 1
                 if position is not None:
                     self._q_cmd = position
-        self._record(_gate_topic(self.arm), message)
+        caller = (getattr(message, "_connection_header", None) or {}).get("callerid")
+        self._record(_gate_topic(self.arm), message, callerid=caller)
         if not latched:
             self._pub_command.publish(message)
-            self._record(_command_topic(self.arm), message)
+            self._record(_command_topic(self.arm), message, callerid=caller)
 
     def _on_reset(self, _message) -> None:
         with self._lock:
@@ -531,7 +534,7 @@ class MonitorNode:
         mode = TORQUE_MODE if command.mode == "torque" else POSITION_MODE
         message = self.JointCommand(mode=mode, command=command.values.tolist(), names=list(self.names))
         self._pub_command.publish(message)
-        self._record(_command_topic(self.arm), message, stamp)
+        self._record(_command_topic(self.arm), message, stamp, REACTION_CALLERID)
 
     def _publish_diagnostic(self, text: str, *, level: int) -> None:
         from diagnostic_msgs.msg import DiagnosticStatus
@@ -650,7 +653,7 @@ class MonitorNode:
         if target is not None:  # re-sent while driving, as Baxter's SDK streams commands
             message = self.JointCommand(mode=POSITION_MODE, command=target.tolist(), names=list(self.names))
             self._pub_command.publish(message)
-            self._record(_command_topic(self.arm), message)
+            self._record(_command_topic(self.arm), message, callerid=self._name)
             with self._lock:
                 self._q_cmd = target.copy()
 
