@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from torquewatch.io.ros_live import ros_available
@@ -270,3 +271,80 @@ def test_a_user_program_that_moves_on_at_once_still_gets_the_grip(ros_env, tmp_p
     assert sim_summary["targets_reached"] >= 3 and sim_summary["grip_stamp"] is not None
     assert summary["collision_detected"] and summary["detection_stamp"] >= sim_summary["grip_stamp"]
     assert summary["gated_commands"] > 0 and not summary["halt_overridden"]
+
+
+LISTENER = """
+import json, signal, sys, threading, rospy
+from std_msgs.msg import Bool, UInt8
+counts = {"collision": 0, "collision_true": 0, "level": {}}
+lock = threading.Lock()
+def on_collision(m):
+    with lock:
+        counts["collision"] += 1
+        counts["collision_true"] += bool(m.data)
+def on_level(m):
+    with lock:
+        counts["level"][str(m.data)] = counts["level"].get(str(m.data), 0) + 1
+rospy.init_node("listener", anonymous=True, disable_signals=True)
+rospy.Subscriber("/torquewatch/collision", Bool, on_collision, queue_size=1000)
+rospy.Subscriber("/torquewatch/level", UInt8, on_level, queue_size=1000)
+stop = threading.Event()
+signal.signal(signal.SIGINT, lambda *_: stop.set())
+print("ready", flush=True)
+stop.wait(120)
+rospy.signal_shutdown("done")
+print(json.dumps(counts), flush=True)
+"""
+
+
+def test_started_before_the_robot_it_waits_records_everything_and_replays_as_it_ran(ros_env, tmp_path):
+    """A lab starts the node before the robot: it waits (WARN, naming the topic), then monitors from the first
+    joint state; /torquewatch/collision and /torquewatch/level come at every sample; the recording holds the
+    node's reactions, decisions, levels, contact and diagnostics, and replaying it gives the live alarm onsets."""
+    from rosbags.highlevel import AnyReader
+
+    from torquewatch.io.bags import REACTION_CALLERID, typestore
+
+    listener = subprocess.Popen([sys.executable, "-c", LISTENER], env=ros_env, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    assert listener.stdout.readline().strip() == "ready"
+    bag = tmp_path / "live.bag"
+    node = subprocess.Popen(_torquewatch("ros", "--duration", "9", "--json", "--record", str(bag)), env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)  # no robot yet
+    sim = _Sim(ros_env, "free", tmp_path / "sim.json")
+    out, err = node.communicate(timeout=60)
+    sim.stop()
+    listener.send_signal(signal.SIGINT)
+    heard = json.loads(listener.communicate(timeout=30)[0].strip().splitlines()[-1])
+    assert node.returncode == 0, err
+    summary = json.loads(out)
+    assert "waiting for /robot/joint_states" in err
+    assert summary["samples"] > 300 and summary["collision_detected"]  # uncalibrated: the s1 spring alarms
+    # published at every sample (a listener may miss the first few while it connects)
+    assert summary["samples"] - 20 <= heard["collision"] <= summary["samples"]
+    assert sum(heard["level"].values()) == heard["collision"] and heard["level"].get("2", 0) >= heard["collision_true"]
+    # latency: a real callback takes time; the header stamp is earlier than the receipt
+    assert 0.02 < summary["latency_ms"]["median"] <= summary["stamp_latency_ms"]["median"]
+    assert summary["latency_ms"]["p99"] <= 5.0 and summary["stamp_latency_ms"]["p99"] <= 10.0
+    with AnyReader([bag], default_typestore=typestore()) as reader:
+        topics = {c.topic for c in reader.connections}
+        assert {"/robot/joint_states", "/torquewatch/collision", "/torquewatch/level", "/torquewatch/contact",
+                "/torquewatch/diagnostics", "/robot/limb/left/joint_command"} <= topics
+        reactions = [c for c in reader.connections if c.topic == "/robot/limb/left/joint_command"
+                     and c.ext.callerid == REACTION_CALLERID]
+        assert reactions and sum(c.msgcount for c in reactions) > 100
+        live = []
+        previous = False
+        states = [c for c in reader.connections if c.topic == "/torquewatch/collision"]
+        for _, timestamp, raw in reader.messages(connections=states):
+            value = bool(reader.deserialize(raw, "std_msgs/msg/Bool").data)
+            if value and not previous:
+                live.append(timestamp * 1e-9)
+            previous = value
+    replay = subprocess.run(_torquewatch("replay", str(bag), "--json"), env=ros_env, capture_output=True, text=True,
+                            timeout=120)
+    assert replay.returncode == 0, replay.stderr
+    replayed = [d["stamp"] for d in json.loads(replay.stdout)["detections"]]
+    assert summary["alarms"] == 1 and len(live) >= 1
+    np.testing.assert_allclose(replayed, live, atol=1e-6)
