@@ -104,10 +104,9 @@ def live_config(live_run):
     return live_run[3]
 
 
-def test_free_run_calibrate_then_the_hold_is_caught_and_the_arm_halted(ros_env, tmp_path, live_run):
-    """The seed's experiment live: record a free run (--no-halt), calibrate on the bag, then the hand holds the
-    arm after its third target: the alarm comes during move 4, the arm is still within 0.5 s, target 4 is
-    never reached, and the node's receive → publish latency stays under 5 ms (p99)."""
+def test_a_free_run_is_recorded_and_calibrates(ros_env, tmp_path, live_run):
+    """The seed's experiment live, first half: a free run (--no-halt) reaches its 8 targets and is recorded as a
+    readable bag, on which `calibrate` runs (the fixture)."""
     free_summary, sim_free, bag, config = live_run
     assert free_summary["moves_commanded"] == 8 and free_summary["moves_completed"] == 8
     assert free_summary["halted"] is False
@@ -120,8 +119,14 @@ def test_free_run_calibrate_then_the_hold_is_caught_and_the_arm_halted(ros_env, 
         assert {"/robot/joint_states", "/torquewatch/collision", "/torquewatch/external_torque"} <= topics
         assert reader.message_count > 3 * 2500
 
-    sim = _Sim(ros_env, "hold_after_move_3", tmp_path / "sim_hold.json")
-    hold = _monitor(ros_env, "--moves", "10", "--seed", "1", "--config", str(config))
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_hold_is_caught_during_move_4_and_the_arm_halted(ros_env, tmp_path, live_run, seed):
+    """ros-sim's hand grips after the third target (the node drives the moves); the alarm comes during move 4,
+    the arm is still within 0.5 s, target 4 is never reached; two seeds of moves, noise and grip."""
+    config = live_run[3]
+    sim = _Sim(ros_env, "hold_after_move_3", tmp_path / "sim_hold.json", "--seed", str(seed))
+    hold = _monitor(ros_env, "--moves", "10", "--seed", str(seed), "--config", str(config))
     sim_hold = sim.stop()
     assert hold.returncode == 0, hold.stderr
     summary = json.loads(hold.stdout)
@@ -348,3 +353,36 @@ def test_started_before_the_robot_it_waits_records_everything_and_replays_as_it_
     replayed = [d["stamp"] for d in json.loads(replay.stdout)["detections"]]
     assert summary["alarms"] == 1 and len(live) >= 1
     np.testing.assert_allclose(replayed, live, atol=1e-6)
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+@pytest.mark.slow
+def test_soak_ten_minutes_at_1khz_in_bounded_memory(ros_env, tmp_path):
+    """The node against ros-sim at 1 kHz for 10 minutes, its resident memory sampled every 10 s: after the first
+    minute it grows by at most 5 MB (no per-sample list anywhere in the live path)."""
+    minutes = float(os.environ.get("TORQUEWATCH_SOAK_MINUTES", "10"))
+    sim = _Sim(ros_env, "push", tmp_path / "sim.json", "--rate", "1000")
+    node = subprocess.Popen(_torquewatch("ros", "--json", "--no-halt", "--duration", str(60 * minutes + 5)),
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    samples = []
+    started = time.monotonic()
+    while node.poll() is None and time.monotonic() - started < 60 * minutes:
+        time.sleep(10.0)
+        if node.poll() is None:
+            samples.append((time.monotonic() - started, _rss_mb(node.pid)))
+    out, err = node.communicate(timeout=120)
+    sim.stop()
+    assert node.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["samples"] > 0.5 * 1000 * 60 * minutes  # it kept up with most of the stream
+    after_first_minute = [rss for t, rss in samples if t >= 60.0]
+    growth = max(after_first_minute) - after_first_minute[0]
+    print(f"soak: {summary['samples']} samples, RSS {after_first_minute[0]:.1f} -> {max(after_first_minute):.1f} MB; "
+          f"latency {summary['latency_ms']}, stamp latency {summary['stamp_latency_ms']}")
+    assert growth <= 5.0, samples

@@ -583,6 +583,7 @@ def ros_sim(
     summary: Optional[Path] = typer.Option(None, help="JSON summary written on exit (SIGINT/SIGTERM)."),
     push_every: float = typer.Option(3.0, help="With --scenario push: seconds between pushes."),
     push_start: float = typer.Option(2.0, help="With --scenario push: the first push (s after the start)."),
+    rate: float = typer.Option(100.0, help="Joint-state publication rate (Hz, dividing 1000), as Baxter's 100 Hz."),
 ) -> None:
     """The simulated Baxter behind its ROS topics, in real time, until SIGINT/SIGTERM; it obeys joint commands as
     Baxter's controller does (last command wins, 0.2 s command timeout, torque mode, /robot/set_super_stop)."""
@@ -593,7 +594,7 @@ def ros_sim(
         raise InputError(f"arm: expected left or right, got {arm!r}")
     _log_to_stderr()
     result = run_sim_node(load_robot(f"baxter_{arm}"), summary_path=summary, scenario=scenario, seed=seed,
-                          arm_seed=arm_seed, push_every=push_every, push_start=push_start)
+                          arm_seed=arm_seed, push_every=push_every, push_start=push_start, rate_hz=rate)
     err_console.print(f"ros-sim {scenario}: {result['targets_reached']} targets reached, "
                       f"{result['timeouts']} command timeouts"
                       + (f"; wrote {summary}" if summary else ""))

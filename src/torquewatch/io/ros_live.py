@@ -755,7 +755,8 @@ class SimNode:
     SCENARIOS = ("free", "hold_after_move_3", "push")
 
     def __init__(self, robot, *, scenario: str = "free", seed: int = 0, arm_seed: int = 0,
-                 still_speed: float = 0.05, push_every: float = 3.0, push_start: float = 2.0) -> None:
+                 still_speed: float = 0.05, push_every: float = 3.0, push_start: float = 2.0,
+                 rate_hz: float = 100.0) -> None:
         from ..sim import ArmSimulator, SimConfig, default_hold
         from .bags import BAXTER_JOINT_ORDER
 
@@ -765,7 +766,7 @@ class SimNode:
             raise InputError(f"robot: ros-sim simulates a Baxter arm, got {robot.name}")
         self.robot = robot
         self.scenario = scenario
-        self.sim = ArmSimulator(robot, SimConfig(seed=seed, arm_seed=arm_seed))
+        self.sim = ArmSimulator(robot, SimConfig(seed=seed, arm_seed=arm_seed, rate_hz=rate_hz))
         self.all_joints = BAXTER_JOINT_ORDER
         self._arm_index = [BAXTER_JOINT_ORDER.index(n) for n in robot.joint_names]
         self._hold = default_hold(robot)
