@@ -10,8 +10,9 @@ STAMP  := $(VENV)/.torquewatch-installed
 demo: $(STAMP)
 	$(BIN)/torquewatch demo --out demo-output
 
+# two workers (the machine's 2 cores); the live-ROS tests stay together on one of them (xdist_group "ros")
 test: $(STAMP) ros-path
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -m slow

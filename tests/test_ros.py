@@ -24,7 +24,10 @@ from torquewatch.io.ros_live import ros_available
 PROBLEM = ros_available() or (None if shutil.which("roscore") else "ros: roscore not found (install ros-core)")
 if PROBLEM and os.environ.get("CI", "").lower() == "true":
     raise RuntimeError(f"CI must run the live-ROS tests: {PROBLEM}")
-pytestmark = pytest.mark.skipif(PROBLEM is not None, reason=PROBLEM or "")
+# one xdist worker runs them all (`make test`: -n 2 --dist loadgroup): one roscore and the live run's calibration
+# for the session (fixtures of session scope: the worker interleaves other modules), and real-time processes
+# that do not compete with each other
+pytestmark = [pytest.mark.skipif(PROBLEM is not None, reason=PROBLEM or ""), pytest.mark.xdist_group("ros")]
 
 
 def _free_port() -> int:
@@ -33,7 +36,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def ros_env(tmp_path_factory):
     home = tmp_path_factory.mktemp("ros_home")
     port = _free_port()
@@ -84,7 +87,7 @@ def _monitor(env, *args, timeout=180):
     return result
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def live_run(ros_env, tmp_path_factory):
     """A recorded free run of the simulated arm (--no-halt) and a detector calibrated on the bag, as a lab would
     on its own Baxter: (free summary, ros-sim's summary, bag, configuration)."""
@@ -99,7 +102,7 @@ def live_run(ros_env, tmp_path_factory):
     return json.loads(free.stdout), sim_free, folder / "free.bag", folder / "live.json"
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def live_config(live_run):
     return live_run[3]
 
