@@ -263,3 +263,20 @@ def test_calibration_rates_are_checked(baxter, level_logs):
         detector.calibrate(level_logs[0], false_alarms_per_hour=1.0, contact_alarms_per_hour=0.5)
     with pytest.raises(tw.InputError, match="contact_alarms_per_hour"):
         detector.calibrate(level_logs[0], contact_alarms_per_hour=float("inf"))
+
+
+def test_an_alarm_raised_by_a_sensor_fault_holds_the_last_measured_position(baxter):
+    """A NaN sample is a fault, and a fail-safe alarm: the halt must not command NaN, but where the arm was
+    last measured."""
+    monitor = Monitor(tw.make_detector("momentum_observer", baxter))
+    q = baxter.named_poses["neutral"]
+    tau = baxter.gravity(q)
+    for k in range(5):
+        assert monitor.step(tw.Sample(t=0.01 * k, q=q, qd=np.zeros(7), tau=tau)).command is None
+    broken = q.copy()
+    broken[2] = np.nan
+    step = monitor.step(tw.Sample(t=0.05, q=broken, qd=np.zeros(7), tau=tau))
+    assert step.new_alarm and step.decision.fault and step.decision.level == "collision"
+    np.testing.assert_array_equal(step.command.values, q)
+    later = monitor.step(tw.Sample(t=0.06, q=broken, qd=np.zeros(7), tau=tau))
+    assert np.all(np.isfinite(later.command.values))

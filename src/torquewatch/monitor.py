@@ -35,7 +35,8 @@ __all__ = ["Monitor", "MonitorStep", "Alarm", "LatencyStats"]
 @dataclass(frozen=True)
 class Alarm:
     """The first alarm since the last reset: the sample's time (s), the decision, the measured joint angles
-    the arm is halted at (rad, (nq,)) and the index of the sample in this monitor's stream."""
+    the arm is halted at (rad, (nq,); the last finite ones when a sensor fault brought the alarm, None when none
+    was ever measured) and the index of the sample in this monitor's stream."""
 
     t: float
     decision: Decision
@@ -98,6 +99,7 @@ class Monitor:
         self.stamp_latency = LatencyStats()
         self.alarm: Alarm | None = None
         self.reaction_state: ReactionState | None = None
+        self._last_finite_q: np.ndarray | None = None
         self.controller_gravity = controller_gravity
         detector.reset()
 
@@ -116,15 +118,21 @@ class Monitor:
         if self.decisions is not None:
             self.decisions.append(decision)
         q = sample.q
+        finite = q is not None and bool(np.all(np.isfinite(q)))
+        if finite:
+            self._last_finite_q = q
         if self._path is not None and self.alarm is None and decision.fault is None:
             self._path.add(sample.t, q)
         new_alarm = False
         if decision.collision and self.alarm is None:
-            position = np.array(q, dtype=float)
+            # a sensor fault may bring the alarm with NaN angles: the arm is held where it was last measured
+            held = q if finite else self._last_finite_q
+            position = None if held is None else np.array(held, dtype=float)
             self.alarm = Alarm(t=decision.t, decision=decision, position=position, index=self.samples)
-            self.reaction_state = self.reaction.begin(
-                decision.t, position, self._path,
-                None if self.controller_gravity is None else self._zero_g_torque)
+            if position is not None:  # nothing measured yet: nothing to hold (the caller's watchdog speaks)
+                self.reaction_state = self.reaction.begin(
+                    decision.t, position, self._path,
+                    None if self.controller_gravity is None else self._zero_g_torque)
             new_alarm = True
         onset = decision.collision and not self._previous_collision
         in_contact = decision.level != "none"
@@ -134,7 +142,7 @@ class Monitor:
         self.samples += 1
         command = None
         if self.reaction_state is not None and self.halt:
-            command = self.reaction_state.command(sample.t, q if np.all(np.isfinite(q)) else self.alarm.position)
+            command = self.reaction_state.command(sample.t, q if finite else self.alarm.position)
         return MonitorStep(decision, new_alarm, onset, command, contact_onset)
 
     def reset(self) -> None:
