@@ -389,3 +389,19 @@ def test_soak_ten_minutes_at_1khz_in_bounded_memory(ros_env, tmp_path):
     print(f"soak: {summary['samples']} samples, RSS {after_first_minute[0]:.1f} -> {max(after_first_minute):.1f} MB; "
           f"latency {summary['latency_ms']}, stamp latency {summary['stamp_latency_ms']}")
     assert growth <= 5.0, samples
+
+
+def test_comply_lets_go_of_the_hand_live(ros_env, tmp_path, live_run):
+    """The hold after move 3 with --reaction comply: the node floats the arm in Baxter's torque mode, on its
+    calibrated model against Baxter's own gravity compensation (/robot/limb/left/gravity_compensation_torques),
+    and what the hand feels falls to a fraction of the force at the alarm."""
+    sim = _Sim(ros_env, "hold_after_move_3", tmp_path / "sim.json")
+    node = _monitor(ros_env, "--moves", "10", "--seed", "0", "--config", str(live_run[3]), "--reaction", "comply")
+    sim_summary = sim.stop()
+    assert node.returncode == 0, node.stderr
+    summary = json.loads(node.stdout)
+    assert summary["collision_detected"] and summary["detected_during_move"] == 4 and summary["reaction"] == "comply"
+    assert sim_summary["commands"]["torque"] > 100
+    print(f"comply live: max {sim_summary['max_contact_force_n']:.1f} N, at the end {sim_summary['contact_force_n']:.1f} N")
+    assert sim_summary["max_contact_force_n"] > 3.0
+    assert sim_summary["contact_force_n"] <= max(1.0, 0.2 * sim_summary["max_contact_force_n"])

@@ -72,8 +72,9 @@ class Monitor:
     detector : Detector, reset when the monitor is built and on :meth:`reset`
     halt : bool, react to the alarm until reset (False: only monitor, never command)
     reaction : Reaction, what to command after the alarm (default: ``halt``)
-    controller_gravity : q (rad, (nq,)) -> the arm controller's own gravity compensation (N·m), when known: then
-        ``comply`` floats the arm on the detector's calibrated model (see :mod:`torquewatch.reaction`)
+    controller_gravity : q (rad, (nq,)) -> the arm controller's own gravity compensation (N·m; None while unknown),
+        e.g. Baxter's ``gravity_model_effort``: then ``comply`` floats the arm on the detector's calibrated model
+        (see :mod:`torquewatch.reaction`)
     keep_decisions : bool, keep every decision (``decisions``) — for offline runs; a live node keeps none
 
     Attributes (read-only)
@@ -104,9 +105,14 @@ class Monitor:
         detector.reset()
 
     def _zero_g_torque(self, q: np.ndarray) -> np.ndarray:
-        """The detector's model's static actuator torque (gravity less parallel springs) less the controller's."""
+        """The calibrated model's static actuator torque (gravity less parallel springs) less the controller's
+        compensation (zero while that is unknown, and for an uncalibrated detector: the URDF knows no better than
+        the controller, and knows nothing of its springs)."""
+        controller = self.controller_gravity(q)
+        if controller is None or self.detector.calibration is None:
+            return np.zeros_like(q)
         robot = self.detector.robot
-        return robot.gravity(q) - robot.spring_torque(q) - self.controller_gravity(q)
+        return robot.gravity(q) - robot.spring_torque(q) - controller
 
     @property
     def latched(self) -> bool:

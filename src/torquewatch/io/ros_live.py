@@ -83,6 +83,11 @@ def _command_topic(arm: str) -> str:
     return f"/robot/limb/{arm}/joint_command"
 
 
+def _gravity_topic(arm: str) -> str:
+    """Baxter's gravity compensation: ``baxter_core_msgs/SEAJointState``, ``gravity_model_effort`` per joint."""
+    return f"/robot/limb/{arm}/gravity_compensation_torques"
+
+
 def _gate_topic(arm: str) -> str:
     """Where a user's program publishes its commands behind ``--gate`` (remapped from Baxter's topic)."""
     return f"/torquewatch/limb/{arm}/joint_command"
@@ -115,6 +120,19 @@ def joint_command_class():
 
     text = (resources.files("torquewatch") / "data" / "msgs" / "JointCommand.msg").read_text()
     return genpy.dynamic.generate_dynamic("baxter_core_msgs/JointCommand", text)["baxter_core_msgs/JointCommand"]
+
+
+_HEADER_DEFINITION = "uint32 seq\ntime stamp\nstring frame_id\n"
+
+
+def sea_joint_state_class():
+    """``baxter_core_msgs/SEAJointState`` (``/robot/limb/<arm>/gravity_compensation_torques``: Baxter's own
+    gravity model, ``gravity_model_effort``) generated from the shipped definition (genpy.dynamic)."""
+    import genpy.dynamic
+
+    text = (resources.files("torquewatch") / "data" / "msgs" / "SEAJointState.msg").read_text()
+    text += "\n" + "=" * 80 + "\nMSG: std_msgs/Header\n" + _HEADER_DEFINITION
+    return genpy.dynamic.generate_dynamic("baxter_core_msgs/SEAJointState", text)["baxter_core_msgs/SEAJointState"]
 
 
 def _check_master(master_timeout: float) -> None:
@@ -273,7 +291,9 @@ class MonitorNode:
         self.detector = detector
         self.arm = arm
         self.reaction = reaction or Reaction()
-        self.monitor = Monitor(detector, halt=halt, reaction=self.reaction)
+        self._controller_gravity: np.ndarray | None = None  # Baxter's gravity_model_effort, the latest
+        self.monitor = Monitor(detector, halt=halt, reaction=self.reaction,
+                               controller_gravity=lambda _q: self._controller_gravity)
         self.halt = halt
         self.gate = gate
         self.escalate = escalate
@@ -332,6 +352,14 @@ class MonitorNode:
             rospy.Subscriber(_gate_topic(self.arm), self.JointCommand, self._on_gated_command, queue_size=10,
                              tcp_nodelay=True)
         rospy.Subscriber(RESET, Empty, self._on_reset, queue_size=10)
+        rospy.Subscriber(_gravity_topic(self.arm), sea_joint_state_class(), self._on_gravity, queue_size=1,
+                         tcp_nodelay=True)
+
+    def _on_gravity(self, message) -> None:
+        """Baxter's own gravity compensation, for comply's zero-g on the calibrated model (see the Monitor)."""
+        names = list(message.name)
+        if set(self.names) <= set(names) and len(message.gravity_model_effort) == len(names):
+            self._controller_gravity = np.array([message.gravity_model_effort[names.index(n)] for n in self.names])
 
     def _record(self, topic: str, message, stamp: float | None = None, callerid: str | None = None) -> None:
         if self._recorder is not None:
@@ -799,6 +827,8 @@ class SimNode:
         self.push_every = push_every
         self.still_speed = still_speed
         self.contact_onset_stamp: float | None = None
+        self.contact_force_n = 0.0
+        self.max_contact_force_n = 0.0
         self._still_from: float | None = None
         self.end_stamp: float | None = None
         self._stop = threading.Event()
@@ -886,7 +916,11 @@ class SimNode:
         from std_msgs.msg import Empty
 
         JointCommand = joint_command_class()
+        SEAJointState = sea_joint_state_class()
         publisher = rospy.Publisher(JOINT_STATES, JointState, queue_size=10, tcp_nodelay=True)
+        arm = self.robot.joint_names[0].split("_", 1)[0]
+        gravity_publisher = rospy.Publisher(_gravity_topic(arm), SEAJointState, queue_size=1, tcp_nodelay=True)
+        gravity = SEAJointState(name=list(self.robot.joint_names))
         rospy.Subscriber(_command_topic(self.robot.joint_names[0].split("_", 1)[0]), JointCommand,
                          self._on_command, queue_size=10, tcp_nodelay=True)
         rospy.Subscriber(SUPER_STOP, Empty, self._on_super_stop, queue_size=1)
@@ -910,6 +944,10 @@ class SimNode:
             message.header.stamp = stamp
             message.position, message.velocity, message.effort = position, velocity, effort
             publisher.publish(message)
+            gravity.header.stamp = stamp
+            gravity.actual_position, gravity.actual_effort = sample.q.tolist(), sample.tau.tolist()
+            gravity.gravity_model_effort = self.sim.feedforward_torque(self.sim.data.qpos).tolist()
+            gravity_publisher.publish(gravity)
             self._account(sample, truth, stamp.to_sec())
             self._scenario_step(stamp.to_sec())
 
@@ -960,6 +998,8 @@ class SimNode:
             self._third_since = None
         if truth.contact and self.contact_onset_stamp is None:
             self.contact_onset_stamp = stamp
+        self.contact_force_n = float(np.linalg.norm(truth.force))
+        self.max_contact_force_n = max(self.max_contact_force_n, self.contact_force_n)
         speed = float(np.max(np.abs(self.sim.data.qvel)))
         if speed >= self.still_speed:
             self._still_from = None
@@ -970,7 +1010,8 @@ class SimNode:
     def summary(self) -> dict:
         return {"scenario": self.scenario, "targets_reached": self.targets_reached,
                 "targets_reached_stamps": list(self.reached_stamps), "grip_stamp": self.grip_stamp,
-                "contact_onset_stamp": self.contact_onset_stamp, "still_from_stamp": self._still_from,
+                "contact_onset_stamp": self.contact_onset_stamp, "contact_force_n": self.contact_force_n,
+                "max_contact_force_n": self.max_contact_force_n, "still_from_stamp": self._still_from,
                 "end_stamp": self.end_stamp, "commands": dict(self.commands),
                 "commands_by_caller": dict(self.commands_by_caller),
                 "last_command_stamp_by_caller": dict(self.last_command_stamp_by_caller), "timeouts": self.timeouts,
