@@ -253,6 +253,8 @@ def simulate(
     model = load_robot(robot)
     config = SimConfig(rate_hz=rate, torque_noise=noise, model_error=model_error, payload_kg=payload, seed=seed,
                        arm_seed=arm_seed)
+    err_console.print(f"simulating {scenario} for {duration:g} s at {rate:g} Hz (Ctrl-C keeps the samples so far)",
+                      highlight=False)
     with Progress(console=err_console, transient=True) as progress, _TerminateAsInterrupt():
         task = progress.add_task(f"simulating {scenario}", total=1.0)
         run = simulate_scenario(model, scenario, duration=duration, config=config, keep_on_interrupt=True,
