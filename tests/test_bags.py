@@ -326,3 +326,38 @@ def test_of_two_joint_state_topics_with_the_arm_the_reader_takes_the_first(robot
     expected = 2.0 if topics[1] == JOINT_STATES else 1.0  # the second topic's torques are doubled
     np.testing.assert_allclose(log.tau, expected * pushed.tau)
     np.testing.assert_allclose(read_bag(path, robot.joint_names, states_topic=topics[1]).tau, 2.0 * pushed.tau)
+
+
+def test_replay_does_not_take_the_monitors_own_reactions_as_commands(robot, pushed, tmp_path):
+    """A recording of the live node holds its reactions on Baxter's command topic under REACTION_CALLERID: they are
+    not the arm's commanded motion, and q_cmd comes from the other commands only (as the live node reads it)."""
+    from rosbags.rosbag1 import Writer
+
+    from torquewatch.io.bags import REACTION_CALLERID
+
+    store = typestore()
+    JointState = store.types["sensor_msgs/msg/JointState"]
+    JointCommand = store.types["baxter_core_msgs/msg/JointCommand"]
+    Header = store.types["std_msgs/msg/Header"]
+    Time = store.types["builtin_interfaces/msg/Time"]
+    path = tmp_path / "live.bag"
+    with Writer(path) as writer:
+        states = writer.add_connection(JOINT_STATES, JointState.__msgtype__, typestore=store)
+        user = writer.add_connection("/robot/limb/left/joint_command", JointCommand.__msgtype__, typestore=store,
+                                     callerid="/user_program")
+        reaction = writer.add_connection("/robot/limb/left/joint_command", JointCommand.__msgtype__,
+                                         typestore=store, callerid=REACTION_CALLERID)
+        for i in range(200):
+            stamp = 1_700_000_000.0 + 0.01 * i
+            ns = int(round(stamp * 1e9))
+            header = Header(seq=i, stamp=Time(sec=int(stamp), nanosec=int(round((stamp % 1) * 1e9))), frame_id="")
+            writer.write(states, ns, store.serialize_ros1(JointState(
+                header=header, name=list(robot.joint_names), position=pushed.q[i], velocity=pushed.qd[i],
+                effort=pushed.tau[i]), JointState.__msgtype__))
+            writer.write(user, ns, store.serialize_ros1(JointCommand(
+                mode=1, command=np.full(7, 0.1), names=list(robot.joint_names)), JointCommand.__msgtype__))
+            if i >= 100:  # the node's halt from sample 100 on
+                writer.write(reaction, ns + 1, store.serialize_ros1(JointCommand(
+                    mode=1, command=np.full(7, -0.5), names=list(robot.joint_names)), JointCommand.__msgtype__))
+    log = read_bag(path, robot.joint_names)
+    np.testing.assert_array_equal(log.q_cmd, np.full((200, 7), 0.1))

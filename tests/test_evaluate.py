@@ -190,3 +190,24 @@ def test_negative_jobs_are_a_usage_error():
     result = subprocess.run([sys.executable, "-m", "torquewatch", "evaluate", "--suite", "smoke", "--out", "x",
                              "--jobs", "-3"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and "--jobs" in result.stderr and "Traceback" not in result.stderr
+
+
+def _sleep_then(seconds, crash):
+    import os
+    import signal
+    import time
+
+    if crash:
+        os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(seconds)
+    return seconds
+
+
+def test_the_crashed_task_is_the_one_its_dead_worker_ran():
+    """Task 1 dies while task 0, submitted first, still runs: the failure names task 1, not the first unfinished."""
+    from torquewatch.evaluate.executors import TaskFailed, make_runner
+
+    with make_runner("local", jobs=2) as runner:
+        with pytest.raises(TaskFailed) as failure:
+            runner.map(_sleep_then, [(3.0, False), (0.0, True)])
+    assert failure.value.index == 1 and "SIGKILL" in failure.value.cause

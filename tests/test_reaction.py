@@ -280,3 +280,22 @@ def test_an_alarm_raised_by_a_sensor_fault_holds_the_last_measured_position(baxt
     np.testing.assert_array_equal(step.command.values, q)
     later = monitor.step(tw.Sample(t=0.06, q=broken, qd=np.zeros(7), tau=tau))
     assert np.all(np.isfinite(later.command.values))
+
+
+@pytest.mark.parametrize("kind", ["momentum_observer", "residual", "seed_pf", "dynamics_pf"])
+def test_the_contact_level_is_never_above_the_collision_level(baxter, kind):
+    """Thresholds loaded with a contact level above the collision level (a hand-edited file): it is clamped."""
+    detector = tw.make_detector(kind, baxter)
+    thresholds = dict(detector._thresholds)
+    if kind in ("momentum_observer", "residual"):
+        thresholds["contact_joint_thresholds"] = [10.0 * v for v in thresholds["joint_thresholds"]]
+        detector._set_thresholds(thresholds)
+        assert np.all(detector.contact_joint_thresholds <= detector.joint_thresholds)
+    elif kind == "seed_pf":
+        thresholds["contact_threshold"] = 10.0 * thresholds["threshold"]
+        detector._set_thresholds(thresholds)
+        assert detector.contact_threshold <= detector.threshold
+    else:
+        thresholds["contact_log_contact_prior"] = 10.0 * thresholds["log_contact_prior"]  # needs more evidence
+        detector._set_thresholds(thresholds)
+        assert detector._contact_log_prior >= detector.log_contact_prior

@@ -247,6 +247,8 @@ def test_behind_the_gate_the_halt_holds_while_the_user_program_streams(ros_env, 
     halted_for = sim_summary["last_command_stamp_by_caller"]["/torquewatch"] - summary["detection_stamp"]
     assert halted_for > 3.0 and node_commands >= 0.8 * 100 * halted_for
     assert "/user_program" not in sim_summary["commands_by_caller"]  # it only ever spoke to the gate
+    # once the node has stopped, nothing commands the arm: Baxter's 0.2 s command timeout holds it
+    assert sim_summary["timeouts"] >= 1
 
 
 def test_without_the_gate_the_other_commander_is_named_and_the_override_reported(ros_env, tmp_path, live_config):

@@ -308,6 +308,10 @@ def test_cli_calibrate_then_replay(tmp_path):
         "--out", str(tmp_path / "push.npz"))
     calibration = json.loads(cli("calibrate", str(tmp_path / "cal.npz"), "--out", str(tmp_path / "det.json"),
                                  "--json").stdout)
+    assert calibration["false_alarms_per_hour"] == 0.1 and calibration["contact_alarms_per_hour"] == 10.0
+    loose = json.loads(cli("calibrate", str(tmp_path / "cal.npz"), "--out", str(tmp_path / "loose.json"),
+                           "--false-alarms-per-hour", "20", "--json").stdout)  # the contact level follows
+    assert loose["contact_alarms_per_hour"] == 20.0
     assert calibration["rms_before_nm"][1] > 1.0 and max(calibration["rms_after_nm"]) < 0.6
     result = json.loads(cli("replay", str(tmp_path / "push.npz"), "--config", str(tmp_path / "det.json"),
                             "--json").stdout)

@@ -292,7 +292,10 @@ def calibrate(
                                            "the robot in use: one or several trials (filters restart at each)."),
     out: Path = typer.Option(..., help="Detector configuration to write (.json)."),
     detector: str = typer.Option("momentum_observer", help="Detector: seed_pf, residual, momentum_observer or dynamics_pf."),
-    false_alarms_per_hour: float = typer.Option(0.1, help="Target false-alarm rate (1/h)."),
+    false_alarms_per_hour: float = typer.Option(0.1, help="Target false-alarm rate (1/h) of the collision level."),
+    contact_alarms_per_hour: Optional[float] = typer.Option(None, help="Target rate (1/h) of the contact level, "
+                                                            "reported, not reacted to (default: max(10, the "
+                                                            "false-alarm rate))."),
     identify: bool = typer.Option(True, help="Identify link parameters, friction, sensor offsets and springs "
                                   "before setting thresholds."),
     spring_joint: Optional[list[str]] = typer.Option(None, help="A joint with a parallel spring (repeatable; "
@@ -322,7 +325,8 @@ def calibrate(
             trials.append(_load_log(path, model, topic))
             progress.update(task, advance=1)
         progress.update(task, description=f"calibrating {detector} on {len(trials)} trial(s)", total=None)
-        calibration = det.calibrate(trials, false_alarms_per_hour=false_alarms_per_hour, identify=identify,
+        calibration = det.calibrate(trials, false_alarms_per_hour=false_alarms_per_hour,
+                                    contact_alarms_per_hour=contact_alarms_per_hour, identify=identify,
                                     spring_joints=springs)
     det.save(out)
     if as_json:
@@ -519,7 +523,8 @@ def ros_node(
     robot: Optional[str] = typer.Option(None, help="Robot model (default: baxter_<arm>)."),
     moves: int = typer.Option(0, help="Also drive the seed's experiment: N random moves ±0.3 rad around neutral."),
     seed: int = typer.Option(0, help="Random seed of the driven moves (as `demo`)."),
-    no_halt: bool = typer.Option(False, "--no-halt", help="Only monitor: never command the arm."),
+    no_halt: bool = typer.Option(False, "--no-halt", help="Only monitor: never command the arm (with --gate, the "
+                                 "user's commands are forwarded always)."),
     reaction: str = typer.Option("halt", help="After an alarm: halt (hold the measured position), retract (back "
                                  "along the path to where the arm was --retract-s before) or comply (zero-g)."),
     retract_s: float = typer.Option(0.3, help="With --reaction retract: how far back along the path (s)."),

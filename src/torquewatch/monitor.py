@@ -181,8 +181,10 @@ class Monitor:
 
 class LatencyStats:
     """Latency statistics in constant memory: a fixed histogram of 0.01 ms bins up to ``max_ms`` (beyond: one
-    overflow bin, reported as the largest value seen). Median and p99 are within half a bin (0.005 ms) of the
-    exact ones below ``max_ms``."""
+    overflow bin, reported as the largest value seen; below 0, e.g. a robot clock ahead of this one: the first
+    bin). A quantile is the centre of the bin of the sample at its rank (nearest-rank), so within half a bin
+    (0.005 ms) of that sample below ``max_ms``; against an interpolated quantile the difference is that plus the
+    gap between neighbouring samples (on a few samples, e.g. [1, 3], it can be large)."""
 
     BIN_MS = 0.01
 

@@ -335,7 +335,7 @@ class Detector(ABC):
         self.reset()
 
     def calibrate(self, samples: SampleLog | Iterable[SampleLog] | Iterable[Sample],
-                  false_alarms_per_hour: float = 0.1, *, contact_alarms_per_hour: float = 10.0,
+                  false_alarms_per_hour: float = 0.1, *, contact_alarms_per_hour: float | None = None,
                   identify: bool = True, spring_joints: Iterable[str] | None = None,
                   torque_noise: float | np.ndarray | None = None) -> Calibration:
         """Learn from collision-free samples: identify the joint-torque model, then set both levels' thresholds.
@@ -351,7 +351,7 @@ class Detector(ABC):
             Target rate of false alarm onsets (1/h) of the collision level (the one reactions act on).
         contact_alarms_per_hour : float
             Target rate of contact-level onsets (1/h) in collision-free operation (reported, not reacted to);
-            at least ``false_alarms_per_hour``.
+            at least ``false_alarms_per_hour`` (default: max(10, ``false_alarms_per_hour``)).
         identify : bool
             Identify link inertial parameters, joint friction, sensor offsets and parallel springs first
             (regularized least squares on Pinocchio's joint-torque regressor). With False, the nominal model
@@ -364,6 +364,8 @@ class Detector(ABC):
         trial) are split into cross-validation folds, each scored with a model identified on the others;
         the model kept is then identified on all the data. ``rms_after_nm`` is the out-of-fold error.
         """
+        if contact_alarms_per_hour is None and isinstance(false_alarms_per_hour, (int, float)):
+            contact_alarms_per_hour = max(10.0, float(false_alarms_per_hour))
         for name, rate in (("false_alarms_per_hour", false_alarms_per_hour),
                            ("contact_alarms_per_hour", contact_alarms_per_hour)):
             if not (isinstance(rate, (int, float)) and rate > 0 and math.isfinite(rate)):

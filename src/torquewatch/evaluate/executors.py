@@ -177,7 +177,11 @@ class _ProcessRunner(Runner):
             except BrokenProcessPool:  # a worker died: a crash, or SIGTERM to the whole process group
                 time.sleep(0.5)  # a signal to the group reaches this process too, as KeyboardInterrupt
                 workers += list((getattr(self._pool, "_processes", None) or {}).values())
-                dead = [w for w in workers if w.exitcode not in (None, 0)]
+                import signal
+
+                # the pool ends the other workers with SIGTERM once one has died: the one that died first is not them
+                dead = sorted((w for w in workers if w.exitcode not in (None, 0)),
+                              key=lambda w: w.exitcode == -signal.SIGTERM)
                 done = finished()
                 index = next((task for task in (self._running_task(w.pid) for w in dead) if task is not None),
                              None)

@@ -284,7 +284,9 @@ def read_bag(path: str | Path, joint_names: tuple[str, ...], *, states_topic: st
     - q_cmd from ``command_topic`` (position mode; not the monitor's own reactions, recorded under
       :data:`REACTION_CALLERID`): each sample takes the latest command at or before its time; before the first
       command it is unknown (NaN in the log, ``None`` in its samples), never q.
-    - A ROS 1 bag cut off before its index was written replays its intact chunks, with a warning.
+    - A ROS 1 bag cut off before its index was written (or with its index damaged) replays every whole message
+      record before the cut, also those of a chunk cut in the middle (as far as it decompresses), with a warning
+      saying where it stopped.
 
     Raises
     ------

@@ -320,6 +320,7 @@ class MonitorNode:
         self._missing_seen: set[str] = set()
         self._commanders_pending = True   # ask the master for other commanders (at start and at every alarm)
         self._overridden_pending = False  # an override to report from the spin loop
+        self._override_reported = False   # this alarm's override was reported
         self._previous_level = "none"
         self.stop_reason: str | None = None
 
@@ -341,7 +342,8 @@ class MonitorNode:
         self._pub_marker = rospy.Publisher(CONTACT_MARKER, Marker, queue_size=10, latch=True)
         self._pub_diagnostics = rospy.Publisher(DIAGNOSTICS, DiagnosticArray, queue_size=10)
         self._pub_command = rospy.Publisher(_command_topic(self.arm), self.JointCommand, queue_size=10)
-        self._pub_stop = rospy.Publisher(SUPER_STOP, Empty, queue_size=1, latch=True) if self.escalate else None
+        # not latched: a robot-side node that connects later must not be stopped again
+        self._pub_stop = rospy.Publisher(SUPER_STOP, Empty, queue_size=1) if self.escalate else None
         self._msg = {"Bool": Bool, "UInt8": UInt8, "JointState": JointState, "WrenchStamped": WrenchStamped,
                      "Marker": Marker, "DiagnosticArray": DiagnosticArray, "Empty": Empty}
         if self.record_path is not None:
@@ -401,18 +403,19 @@ class MonitorNode:
     def _on_gated_command(self, message) -> None:
         """The user's program behind the gate: forwarded while no alarm is latched, dropped from the alarm."""
         position = self._command_position(message)
-        with self._lock:
-            latched = self.monitor.alarm is not None or self._stalled
+        caller = (getattr(message, "_connection_header", None) or {}).get("callerid")
+        with self._lock:  # decided and published under the lock: no user command after the reaction's first
+            # only a node that reacts drops commands (--no-halt only monitors: the gate stays open)
+            latched = self.halt and (self.monitor.alarm is not None or self._stalled)
             if latched:
                 self._summary.gated_commands += 1
             else:
                 self._summary.forwarded_commands += 1
                 if position is not None:
                     self._q_cmd = position
-        caller = (getattr(message, "_connection_header", None) or {}).get("callerid")
+                self._pub_command.publish(message)
         self._record(_gate_topic(self.arm), message, callerid=caller)
         if not latched:
-            self._pub_command.publish(message)
             self._record(_command_topic(self.arm), message, callerid=caller)
 
     def _on_reset(self, _message) -> None:
@@ -445,11 +448,13 @@ class MonitorNode:
                 self.monitor.reset()
                 self._halt_wall = None
                 self._reset_pending = False
+                self._override_reported = False  # a new alarm's override is reported (and escalated) again
                 self._summary.resets += 1
             sample = Sample(t=stamp, q=q, qd=qd, tau=tau, q_cmd=self._q_cmd)
             step = self.monitor.step(sample)
             decision = step.decision
-            self._last_q = q
+            if np.all(np.isfinite(q)):  # the watchdog holds the last finite measurement, never NaN
+                self._last_q = q
             self._last_receipt = time.monotonic()
             if self._first_wall is None:
                 self._first_wall = self._last_receipt
@@ -468,8 +473,9 @@ class MonitorNode:
         self._pub_level.publish(level)
         if step.command is not None:
             self._publish_command(step.command, stamp)
-        self.monitor.record_latency(received)
-        self.monitor.stamp_latency.add(1000.0 * (rospy.get_time() - stamp))
+        with self._lock:  # rospy runs one callback thread per publisher
+            self.monitor.record_latency(received)
+            self.monitor.stamp_latency.add(1000.0 * (rospy.get_time() - stamp))
         external = self._msg["JointState"]()
         external.header.stamp = message.header.stamp
         external.name = list(self.names)
@@ -507,7 +513,8 @@ class MonitorNode:
         if since >= SETTLE_S:
             summary = self._summary
             summary.max_deviation_after_alarm_rad = max(summary.max_deviation_after_alarm_rad or 0.0, deviation)
-        if since >= OVERRIDE_AFTER_S and deviation > OVERRIDE_RAD and not self._summary.halt_overridden:
+        if since >= OVERRIDE_AFTER_S and deviation > OVERRIDE_RAD and not self._override_reported:
+            self._override_reported = True
             self._summary.halt_overridden = True
             self._overridden_pending = True
 
@@ -680,10 +687,12 @@ class MonitorNode:
             target = moves.targets[moves.commanded - 1] if moves.commanded else None
         if target is not None:  # re-sent while driving, as Baxter's SDK streams commands
             message = self.JointCommand(mode=POSITION_MODE, command=target.tolist(), names=list(self.names))
-            self._pub_command.publish(message)
-            self._record(_command_topic(self.arm), message, callerid=self._name)
-            with self._lock:
+            with self._lock:  # not after an alarm that came in the meantime
+                if moves.stopped:
+                    return
+                self._pub_command.publish(message)
                 self._q_cmd = target.copy()
+            self._record(_command_topic(self.arm), message, callerid=self._name)
 
     def _watch(self, now: float, last: float, last_q: np.ndarray, max_gap: float) -> None:
         if now - last <= max_gap:
@@ -773,7 +782,8 @@ class SimNode:
     last command received wins; a position target (mode 1) is tracked at Baxter's joint speed limit; torque mode
     (mode 3) applies the commanded torques on top of the controller's gravity compensation (nominal model); a
     command older than :data:`COMMAND_TIMEOUT_S` makes the arm hold where it is; ``/robot/set_super_stop``
-    disables the motors.
+    disables the motors for good (a real Baxter needs ``/robot/set_super_enable`` and a person; ros-sim has no
+    enable: restart it).
 
     ``scenario``: ``free``; ``hold_after_move_3`` (a hand grips the forearm once the arm has reached its third
     target — within 0.02 rad of a command that has come to rest — and stayed there 0.3 s, or at once when the
