@@ -407,3 +407,18 @@ def test_comply_lets_go_of_the_hand_live(ros_env, tmp_path, live_run):
     print(f"comply live: max {sim_summary['max_contact_force_n']:.1f} N, at the end {sim_summary['contact_force_n']:.1f} N")
     assert sim_summary["max_contact_force_n"] > 3.0
     assert sim_summary["contact_force_n"] <= max(1.0, 0.2 * sim_summary["max_contact_force_n"])
+
+
+def test_only_monitoring_behind_the_gate_forwards_every_command(ros_env, tmp_path, live_config):
+    """--no-halt only monitors: the gate stays open after the alarm (nothing else would command the arm)."""
+    sim = _Sim(ros_env, "push", tmp_path / "sim.json", "--push-every", "100", "--push-start", "5")
+    program = _UserProgram(ros_env, "--targets", "20", "--duration", "30", GATE_REMAP)
+    node = _monitor(ros_env, "--config", str(live_config), "--gate", "--no-halt", "--duration", "7")
+    program.stop()
+    sim_summary = sim.stop()
+    assert node.returncode == 0, node.stderr
+    summary = json.loads(node.stdout)
+    assert summary["collision_detected"] and not summary["halted"]
+    assert summary["gated_commands"] == 0 and summary["forwarded_commands"] > 300
+    # all of them reached the arm (but the last few in flight when the node shut down)
+    assert sim_summary["commands_by_caller"]["/torquewatch"] >= 0.95 * summary["forwarded_commands"]
