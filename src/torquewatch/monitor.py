@@ -57,12 +57,6 @@ class MonitorStep(NamedTuple):
     command: ReactionCommand | None
     contact_onset: bool = False
 
-    @property
-    def halt_position(self) -> np.ndarray | None:
-        """The commanded position (rad, (nq,)) while the reaction holds the arm in position mode."""
-        command = self.command
-        return command.values if command is not None and command.mode == "position" else None
-
 
 class Monitor:
     """Runs a detector on a stream of samples, latches its first alarm and holds the halt until reset.

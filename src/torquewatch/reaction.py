@@ -58,6 +58,15 @@ class PathHistory:
     def clear(self) -> None:
         self._points.clear()
 
+    def __iter__(self):
+        """The (t, q) pairs, oldest first."""
+        return iter(self._points)
+
+    @property
+    def oldest(self) -> tuple[float, np.ndarray]:
+        """The oldest (t, q) kept (IndexError when empty)."""
+        return self._points[0]
+
     def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
         """(times (T,) s, joint angles (T, nq) rad), oldest first."""
         if not self._points:
@@ -145,10 +154,9 @@ class ReactionState:
         if policy.kind == "halt":
             return ReactionCommand("position", self.alarm_position)
         since = t - self.t_alarm
-        if policy.kind == "retract":  # the path in reverse, at the speed it was travelled
+        if policy.kind == "retract":  # the path in reverse, at the speed it was travelled, to retract_target
             back = min(max(since, 0.0), policy.retract_s)
-            target = self.retract_target if back >= policy.retract_s else self._path_at(self.t_alarm - back)
-            return ReactionCommand("position", target)
+            return ReactionCommand("position", self._path_at(self.t_alarm - back))
         if self._hold is None and policy.comply_s is not None and since >= policy.comply_s:
             self._hold = np.array(q, dtype=float)
         if self._hold is not None:
@@ -159,8 +167,6 @@ class ReactionState:
 
     def expected_position(self, t: float) -> np.ndarray | None:
         """Where the command holds the arm at ``t`` (rad), or None while it floats it (``comply``)."""
-        if self.complying:
-            return None
-        if self._hold is not None:
+        if self.policy.kind == "comply":  # its hold starts at the first command after comply_s
             return self._hold
         return self.command(t, self.alarm_position).values

@@ -12,6 +12,8 @@ carrying the results that did finish (in submission order, with their indices).
 from __future__ import annotations
 
 import os
+import signal
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Sequence
@@ -56,8 +58,6 @@ def _exception_cause(err: BaseException) -> str:
 
 def _exit_cause(exitcode: int | None) -> str:
     """A dead worker's exit code in words."""
-    import signal
-
     if exitcode is None:
         return "its worker process ended abruptly"
     if exitcode < 0:
@@ -102,8 +102,6 @@ class Runner:
 def _worker_signals() -> None:
     """In a worker process: Ctrl-C is the parent's to handle (it stops the workers), and SIGTERM ends the
     worker (not the parent's handler, inherited through fork, that would only abort the current task)."""
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
@@ -157,8 +155,6 @@ class _ProcessRunner(Runner):
             process.terminate()
 
     def map(self, function, arguments, on_done=None):
-        import time
-
         futures = [self._pool.submit(_tracked_task, self._markers.name, i, function, *args)
                    for i, args in enumerate(arguments)]
         workers = list((getattr(self._pool, "_processes", None) or {}).values())
@@ -177,8 +173,6 @@ class _ProcessRunner(Runner):
             except BrokenProcessPool:  # a worker died: a crash, or SIGTERM to the whole process group
                 time.sleep(0.5)  # a signal to the group reaches this process too, as KeyboardInterrupt
                 workers += list((getattr(self._pool, "_processes", None) or {}).values())
-                import signal
-
                 # the pool ends the other workers with SIGTERM once one has died: the one that died first is not them
                 dead = sorted((w for w in workers if w.exitcode not in (None, 0)),
                               key=lambda w: w.exitcode == -signal.SIGTERM)

@@ -29,7 +29,6 @@ import math
 import signal
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -37,6 +36,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..detect.base import LEVELS
+from ..reaction import PathHistory
 from ..samples import InputError, Sample
 from .bags import REACTION_CALLERID
 
@@ -56,8 +57,8 @@ SUPER_STOP = "/robot/set_super_stop"
 POSITION_MODE = 1
 TORQUE_MODE = 3
 BASE_FRAME = "base"
-#: ``/torquewatch/level``'s codes (std_msgs/UInt8)
-LEVEL_CODES = {"none": 0, "contact": 1, "collision": 2}
+#: ``/torquewatch/level``'s codes (std_msgs/UInt8): 0 none, 1 contact, 2 collision
+LEVEL_CODES = {level: code for code, level in enumerate(LEVELS)}
 #: After an alarm, the arm this far (rad, any joint) from where the reaction holds it: the halt is overridden.
 OVERRIDE_RAD = 0.05
 #: Baxter's controller holds the arm where it is when its last command is older than this (s).
@@ -77,6 +78,15 @@ OVERRIDE_AFTER_S = 1.0
 SETTLE_S = 2.0
 #: The node asks the master for other commanders this long (s) after it starts (publishers register late).
 COMMANDERS_SETTLE_S = 1.0
+
+
+def _by_name(names, values, wanted) -> np.ndarray | None:
+    """``values`` (one per name of ``names``) in the order of ``wanted``; None when a wanted name is missing or
+    the lengths differ."""
+    names = list(names)
+    if len(values) != len(names) or not set(wanted) <= set(names):
+        return None
+    return np.array([values[names.index(n)] for n in wanted], dtype=float)
 
 
 def _command_topic(arm: str) -> str:
@@ -359,9 +369,9 @@ class MonitorNode:
 
     def _on_gravity(self, message) -> None:
         """Baxter's own gravity compensation, for comply's zero-g on the calibrated model (see the Monitor)."""
-        names = list(message.name)
-        if set(self.names) <= set(names) and len(message.gravity_model_effort) == len(names):
-            self._controller_gravity = np.array([message.gravity_model_effort[names.index(n)] for n in self.names])
+        gravity = _by_name(message.name, message.gravity_model_effort, self.names)
+        if gravity is not None:
+            self._controller_gravity = gravity
 
     def _record(self, topic: str, message, stamp: float | None = None, callerid: str | None = None) -> None:
         if self._recorder is not None:
@@ -384,10 +394,7 @@ class MonitorNode:
 
     def _command_position(self, message) -> np.ndarray | None:
         """The arm's commanded joint angles of a position-mode JointCommand (None for other modes or joints)."""
-        if message.mode != POSITION_MODE or not set(self.names) <= set(message.names):
-            return None
-        names = list(message.names)
-        return np.array([message.command[names.index(n)] for n in self.names])
+        return _by_name(message.names, message.command, self.names) if message.mode == POSITION_MODE else None
 
     def _on_command(self, message) -> None:
         """Commands on Baxter's topic (the node's own are not q_cmd: they are its reaction, or forwarded)."""
@@ -824,10 +831,10 @@ class SimNode:
         self._reached: list[np.ndarray] = []
         self.reached_stamps: list[float] = []
         self._departed = False
-        self._command_history: list[tuple[float, np.ndarray]] = []
+        self._command_history = PathHistory(0.1)   # the position commands of the last 0.1 s
         self._last_command: np.ndarray | None = None
         self._hold_command: np.ndarray | None = None
-        self._recent_path: deque[tuple[float, np.ndarray]] = deque()
+        self._recent_path = PathHistory(0.5)       # the arm's measured path of the last 0.5 s
         self._held = False
         self.grip_stamp: float | None = None
         self._third_since: float | None = None
@@ -847,14 +854,9 @@ class SimNode:
         self._stop.set()
 
     def _on_command(self, message) -> None:
-        names = list(message.names)
-        if message.mode not in (POSITION_MODE, TORQUE_MODE) or not set(self.robot.joint_names) <= set(names) \
-                or len(message.command) != len(names):
-            with self._lock:
-                self.commands["ignored"] += 1
-            return
-        values = np.array([message.command[names.index(n)] for n in self.robot.joint_names], dtype=float)
-        if not np.all(np.isfinite(values)):
+        values = _by_name(message.names, message.command, self.robot.joint_names) \
+            if message.mode in (POSITION_MODE, TORQUE_MODE) else None
+        if values is None or not np.all(np.isfinite(values)):
             with self._lock:
                 self.commands["ignored"] += 1
             return
@@ -931,8 +933,7 @@ class SimNode:
         arm = self.robot.joint_names[0].split("_", 1)[0]
         gravity_publisher = rospy.Publisher(_gravity_topic(arm), SEAJointState, queue_size=1, tcp_nodelay=True)
         gravity = SEAJointState(name=list(self.robot.joint_names))
-        rospy.Subscriber(_command_topic(self.robot.joint_names[0].split("_", 1)[0]), JointCommand,
-                         self._on_command, queue_size=10, tcp_nodelay=True)
+        rospy.Subscriber(_command_topic(arm), JointCommand, self._on_command, queue_size=10, tcp_nodelay=True)
         rospy.Subscriber(SUPER_STOP, Empty, self._on_super_stop, queue_size=1)
         period = 1.0 / self.sim.config.rate_hz
         n_all = len(self.all_joints)
@@ -969,11 +970,9 @@ class SimNode:
         command = self._command[1] if self._command is not None and self._command[0] == "position" else None
         history = self._command_history
         recent = self._recent_path
-        recent.append((stamp, sample.q.copy()))
-        while len(recent) > 2 and recent[1][0] <= stamp - 0.5:
-            recent.popleft()
+        recent.add(stamp, sample.q)
         if command is not None:
-            previous = history[-1][1] if history else self._last_command
+            previous = self._last_command
             if previous is not None and not np.array_equal(command, previous):
                 jump = float(np.max(np.abs(command - previous))) > ARRIVAL_RAD
                 on_path = jump and min(float(np.max(np.abs(command - q)))
@@ -984,14 +983,13 @@ class SimNode:
                         float(np.max(np.abs(command - self._hold_command))) > ARRIVAL_RAD:
                     self._hold_command = None
             self._last_command = command
-            history.append((stamp, command))
-            while len(history) > 2 and history[1][0] <= stamp - 0.1:
-                history.pop(0)
+            history.add(stamp, command)
             error = float(np.max(np.abs(sample.q - command)))
             if error > ARRIVAL_RAD and self._hold_command is None:
                 self._departed = True
-            resting = stamp - history[0][0] >= 0.05 and \
-                float(np.max(np.abs(command - history[0][1]))) <= RESTING_RAD_S * (stamp - history[0][0])
+            since, before = history.oldest
+            resting = stamp - since >= 0.05 and \
+                float(np.max(np.abs(command - before))) <= RESTING_RAD_S * (stamp - since)
             new = not self._reached or float(np.max(np.abs(command - self._reached[-1]))) > ARRIVAL_RAD
             if self._departed and resting and error <= ARRIVAL_RAD and new:
                 self._reached.append(command.copy())
