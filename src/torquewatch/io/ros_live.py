@@ -1032,8 +1032,8 @@ def run_sim_node(robot, *, summary_path: Path | None = None, master_timeout: flo
     _require_ros()
     import rospy
 
+    node = SimNode(robot, **options)  # bad options fail before the master is asked for
     _check_master(master_timeout)
-    node = SimNode(robot, **options)
     _init_node("torquewatch_sim")
     _install_stop_signals(node.request_stop)
     try:
