@@ -515,6 +515,120 @@ def _print_evaluation_table(metrics: dict, suite: str, out: Path) -> None:
     out_console.print(f"wrote metrics.json, report.md and plots to {out}/")
 
 
+def _parse_pose(text: str, model) -> "np.ndarray":
+    """A pose given on the command line: a named pose of the robot, or nq numbers (rad) split by commas or spaces."""
+    import numpy as np
+
+    from .samples import as_joint_vector
+
+    if text in model.named_poses:
+        return model.named_poses[text].copy()
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise InputError(f"pose: expected a named pose ({', '.join(model.named_poses)}) or {model.nq} angles (rad), "
+                         f"got {text!r}") from None
+    return as_joint_vector(np.array(values), "pose", model.nq)
+
+
+@app.command()
+def sensitivity(
+    config: Optional[Path] = typer.Option(None, help="Calibrated detector configuration (from `calibrate`)."),
+    detector: Optional[str] = typer.Option(None, help="Detector, calibrated here on a collision-free run of the "
+                                           "simulated arm (default: the default detector; ignored with --config)."),
+    robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    pose: Optional[list[str]] = typer.Option(None, help="Pose: a named pose (neutral, zero, mid_range) or the joint "
+                                             "angles in rad, comma-separated; repeat for several (default: neutral)."),
+    log_file: Optional[Path] = typer.Option(None, "--log", help="Every pose of this log (npz, ROS bag), one every "
+                                            "--every s."),
+    every: float = typer.Option(0.5, help="With --log: the time between the poses taken (s)."),
+    topic: Optional[str] = typer.Option(None, help="With a bag: its joint-state topic."),
+    friction: float = typer.Option(0.5, help="Friction coefficient of the cone of push directions."),
+    rate: float = typer.Option(100.0, help="Sample rate the detector runs at (Hz; matters for dynamics_pf)."),
+    seed: int = typer.Option(0, help="Without --config: the simulated arm's seed (model error, calibration moves)."),
+    model_error: float = typer.Option(0.03, help="Without --config: the simulated arm's model error."),
+    payload: float = typer.Option(0.0, help="Without --config: the simulated arm's payload (kg)."),
+    no_calibrate: bool = typer.Option(False, "--no-calibrate", help="Without --config: keep the detector's "
+                                      "uncalibrated default thresholds."),
+    out: Path = typer.Option(Path("sensitivity-output"), help="Folder for sensitivity.json and sensitivity.png."),
+    as_json: bool = typer.Option(False, "--json", help="Print sensitivity.json on stdout."),
+) -> None:
+    """The smallest push each point of the arm can feel: per link, along the normal and in the worst direction."""
+    import math
+
+    import numpy as np
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .detect import DEFAULT_DETECTOR, detector_class, load_detector, make_detector
+    from .evaluate.sensitivity import run_sensitivity
+    from .model import load_robot
+
+    if config is not None and detector is not None:
+        raise InputError("detector, config: give one of them")
+    if log_file is not None and pose:
+        raise InputError("pose, log: give one of them")
+    if not (math.isfinite(every) and every > 0):
+        raise InputError(f"every: expected a positive time (s), got {every}")
+    if not (math.isfinite(rate) and rate > 0):
+        raise InputError(f"rate: expected a positive rate (Hz), got {rate}")
+    model = load_robot(robot)
+    kind = detector or DEFAULT_DETECTOR
+    if config is None:
+        detector_class(kind)
+    if log_file is not None:
+        log = _load_log(log_file, model, topic)
+        take = np.unique(np.searchsorted(log.t, np.arange(log.t[0], log.t[-1] + 1e-9, every)))
+        poses = log.q[take[take < len(log)]]
+        label: str | list = f"{log_file.name}: {len(poses)} poses, every {every:g} s"
+    else:
+        names = pose or ["neutral" if "neutral" in model.named_poses else "mid_range"]
+        poses = np.array([_parse_pose(text, model) for text in names])
+        label = names[0] if len(names) == 1 and names[0] in model.named_poses else \
+            (poses[0].tolist() if len(poses) == 1 else [p.tolist() for p in poses])
+    _log_to_stderr()
+    if config is not None:
+        det = load_detector(config, model)
+        if det.calibration is None:
+            err_console.print(f"warning: {config} is not calibrated: the map shows the default thresholds")
+    else:
+        det = make_detector(kind, model)
+        if no_calibrate:
+            err_console.print("calibration skipped (--no-calibrate): the map shows the default thresholds")
+        else:
+            from .evaluate.demo import calibrate_on_simulated_arm
+            from .sim import SimConfig
+
+            err_console.print(f"calibrating {kind} on a collision-free run of the simulated arm (seed {seed}, model "
+                              f"error {model_error:g}, payload {payload:g} kg); give --config for your own arm's")
+            calibrate_on_simulated_arm(det, SimConfig(seed=seed, model_error=model_error, payload_kg=payload),
+                                       seed=seed)
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), console=err_console, transient=True) as progress:
+        task = progress.add_task(f"mapping {det.kind}", total=len(poses))
+        try:
+            with _TerminateAsInterrupt():
+                result = run_sensitivity(det, poses, pose_label=label, out=out, friction=friction, rate_hz=rate,
+                                         progress=lambda done, total: progress.update(task, completed=done))
+        except KeyboardInterrupt:
+            progress.stop()
+            err_console.print("interrupted: nothing was written")
+            raise typer.Exit(130) from None
+    summary = result.summary
+    if as_json:
+        _print_json(summary)
+        return
+    table = Table(title=f"{det.kind}: minimum detectable force (N) over each link's surface "
+                  f"({'calibrated' if summary['calibrated'] else 'uncalibrated'}, {len(poses)} pose(s))")
+    for column in ("link", "normal median", "normal p90", "worst median", "worst p90", f"> {summary['unfelt_n']:g} N"):
+        table.add_column(column, justify="left" if column == "link" else "right")
+    for link, entry in summary["links"].items():
+        table.add_row(link, *(_number(entry[d][q]) for d in ("normal", "worst") for q in ("median_n", "p90_n")),
+                      f"{100 * entry['unfelt_share']:.0f} %")
+    out_console.print(table)
+    out_console.print(f"method: {summary['method']}", highlight=False)
+    out_console.print(f"wrote {', '.join(str(f) for f in result.files)}")
+
+
 @app.command("ros")
 def ros_node(
     detector: Optional[str] = typer.Option(None, help="Detector with default parameters (default: momentum_observer)."),

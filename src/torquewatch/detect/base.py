@@ -19,7 +19,7 @@ import numpy as np
 from ..model import SPRING_BASIS_SIZE, Robot
 from ..samples import InputError, Sample, SampleLog
 
-__all__ = ["Decision", "Detector", "Parameter", "Calibration", "LEVELS", "level_of", "CONTACT_FRACTION"]
+__all__ = ["Decision", "Detector", "Parameter", "Calibration", "LEVELS", "level_of", "CONTACT_FRACTION", "DetectionRule"]
 
 #: The levels of a decision, as Franka's lower and upper thresholds: ``contact`` is reported, ``collision`` is
 #: reacted to (``collision`` <=> ``level == "collision"``).
@@ -31,6 +31,37 @@ CONTACT_FRACTION = 0.6
 def level_of(collision: bool, contact: bool) -> str:
     """The decision level: ``collision`` wins over ``contact``."""
     return "collision" if collision else ("contact" if contact else "none")
+
+
+@dataclass(frozen=True)
+class DetectionRule:
+    """How a detector's collision level reads a constant external joint torque τ_ext (nq,) N·m at rest: the
+    sensitivity map's (``torquewatch.sensitivity``) view of its thresholds.
+
+    ``kind="per_joint"``: detected when some |τ_ext,j| ≥ level · scale_j (the joint-torque detectors' per-joint
+    thresholds); ``kind="quadratic"``: detected when ‖τ_ext / scale‖ ≥ level (the particle filters' likelihoods).
+    ``method`` says how the rule was obtained (computed from the thresholds, or how it was approximated)."""
+
+    kind: str
+    scale: np.ndarray   # (nq,) N·m
+    level: float
+    method: str
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("per_joint", "quadratic"):
+            raise InputError(f"kind: expected per_joint or quadratic, got {self.kind!r}")
+        scale = np.asarray(self.scale, dtype=float)
+        if scale.ndim != 1 or not np.all(scale > 0) or not np.all(np.isfinite(scale)):
+            raise InputError("scale: expected positive finite values (N·m)")
+        object.__setattr__(self, "scale", scale)
+
+    def min_force(self, torque_per_newton: np.ndarray) -> np.ndarray:
+        """The smallest detectable force (N) of pushes whose joint torque per newton is ``torque_per_newton``
+        (..., nq) N·m/N (Jᵀd for a unit direction d): shape (...); inf where the push moves no joint."""
+        ratio = np.abs(np.asarray(torque_per_newton, dtype=float)) / self.scale
+        size = ratio.max(axis=-1) if self.kind == "per_joint" else np.linalg.norm(ratio, axis=-1)
+        with np.errstate(divide="ignore"):
+            return np.where(size > 0, self.level / np.maximum(size, 1e-300), np.inf)
 
 
 class Decision(NamedTuple):
@@ -296,6 +327,11 @@ class Detector(ABC):
     @abstractmethod
     def _step(self, sample: Sample, dt: float) -> Decision:
         """Advance by one well-formed sample, ``dt`` s after the previous one."""
+
+    def detection_rule(self, q: np.ndarray, *, rate_hz: float = 100.0) -> DetectionRule:
+        """The collision level's :class:`DetectionRule` for a constant push at rest at ``q`` (nq,) rad, samples at
+        ``rate_hz`` Hz (the sensitivity map, DESIGN §4)."""
+        raise NotImplementedError(f"{self.kind}: no detection rule for the sensitivity map")
 
     # -- thresholds and calibration ------------------------------------------------------------------
     @property

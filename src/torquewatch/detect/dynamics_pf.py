@@ -34,7 +34,7 @@ import numpy as np
 
 from ..bench import register_benchmark
 from ..samples import InputError, Sample, SampleLog
-from .base import CONTACT_FRACTION, Decision, Detector, Parameter, level_of
+from .base import CONTACT_FRACTION, Decision, DetectionRule, Detector, Parameter, level_of
 from .calibration import threshold_for_rate
 from .contact import ContactFitSettings, ContactLocator, ContactTracker, filter_autocorrelation, tempered_noise
 from .momentum_observer import GeneralizedMomentumResidual
@@ -101,6 +101,22 @@ class DynamicsParticleFilter(Detector):
     def log_contact_prior(self) -> float:
         """log κ, the log prior odds of a contact (π = 0.5 where the accumulated evidence L = −log κ)."""
         return self._log_prior
+
+    def detection_rule(self, q: np.ndarray, *, rate_hz: float = 100.0) -> DetectionRule:
+        """From the evidence threshold: a constant contact that the particles have found brings ℓ ≈ ‖r/σ̃‖²/2 per
+        update (its fit cost ≈ 0), so L settles at ℓ / (1 − e^(−Δt/T)); the alarm needs L ≥ −log κ, i.e.
+        ‖τ_ext/σ‖ ≥ √(2 (−log κ)(1 − e^(−Δt/T))) · σ̃/σ. At rest, with the particles' spread over the surface
+        paid once (measured against the running filter in the tests)."""
+        if not rate_hz > 0:
+            raise InputError(f"rate_hz: expected a positive rate, got {rate_hz!r}")
+        dt = 1.0 / rate_hz
+        rho = filter_autocorrelation(1.0 / self._params["gain"], dt)
+        tempering = math.sqrt((1.0 + rho) / (1.0 - rho))
+        settle = 1.0 - math.exp(-dt / self._params["memory"])
+        level = math.sqrt(2.0 * max(-self._log_prior, 0.0) * settle) * tempering
+        return DetectionRule("quadratic", self._sigma, level,
+                             f"computed from the evidence threshold (−log κ = {-self._log_prior:.2f}) at {rate_hz:g} Hz: "
+                             "‖Jᵀd F / σ‖ ≥ √(2 (−log κ)(1 − e^(−Δt/T))) σ̃/σ, the steady state of a found contact")
 
     # -- state ----------------------------------------------------------------------------------------
     def _on_model_change(self) -> None:

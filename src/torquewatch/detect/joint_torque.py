@@ -14,7 +14,7 @@ from abc import abstractmethod
 import numpy as np
 
 from ..samples import InputError, Sample, SampleLog
-from .base import CONTACT_FRACTION, Decision, Detector, Parameter, level_of
+from .base import CONTACT_FRACTION, Decision, DetectionRule, Detector, Parameter, level_of
 from .calibration import threshold_for_rate
 from .contact import ContactTracker, filter_autocorrelation, tempered_noise
 
@@ -59,6 +59,12 @@ class JointTorqueDetector(Detector):
     def contact_joint_thresholds(self) -> np.ndarray:
         """Per-joint |τ_ext| thresholds (nq,) N·m of the contact level (never above the collision level's)."""
         return self._contact_thresholds.copy()
+
+    def detection_rule(self, q: np.ndarray, *, rate_hz: float = 100.0) -> DetectionRule:
+        """Per joint: a constant push is detected when some |τ_ext,j| reaches θ_j (at rest the estimate τ̂_ext
+        settles on τ_ext; ``debounce`` only delays it)."""
+        return DetectionRule("per_joint", self._joint_thresholds, 1.0,
+                             "computed: min over joints of θ_j / |(Jᵀd)_j|, θ the collision level's per-joint thresholds")
 
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])

@@ -21,7 +21,7 @@ import numpy as np
 from ..bench import register_benchmark
 from ..model import spring_torque_at
 from ..samples import InputError, Sample, SampleLog
-from .base import CONTACT_FRACTION, Decision, Detector, Parameter, level_of
+from .base import CONTACT_FRACTION, Decision, DetectionRule, Detector, Parameter, level_of
 from .calibration import threshold_for_rate
 from .contact import ContactTracker
 from .filters import lowpass_gain
@@ -65,6 +65,22 @@ class SeedParticleFilter(Detector):
     def contact_threshold(self) -> float:
         """The contact level's score threshold (−log η; never above :attr:`threshold`)."""
         return self._contact_threshold
+
+    def detection_rule(self, q: np.ndarray, *, rate_hz: float = 100.0) -> DetectionRule:
+        """At rest the score of a constant τ_ext is ≈ score₀ + ‖τ_ext/σ_τ‖²/2, score₀ the score of the model's own
+        torque at ``q`` (computed here with the compiled update, particles about q): detected when
+        ‖τ_ext/σ_τ‖ ≥ √(2 (threshold − score₀))."""
+        q = np.asarray(q, dtype=float)
+        n, nq = self._params["n_particles"], self.robot.nq
+        model_torque = self.robot.gravity(q)  # the measured torque less offsets and springs, without a contact
+        work = [np.empty((n, nq)), np.empty(n), np.empty((n, nq)), np.empty(nq), np.empty(nq)]
+        score0 = float(np.mean([-self.robot.kernels.seed_pf_step(
+            q, model_torque, self._params["sigma_q"], self._params["sigma_tau"], self._params["seed"], step, *work)
+            for step in range(4)]))
+        level = math.sqrt(2.0 * max(self.threshold - score0, 0.0))
+        return DetectionRule("quadratic", np.full(nq, self._params["sigma_tau"]), level,
+                             f"computed from the score threshold ({self.threshold:.3g}) less the score of the "
+                             f"model's own torque at this pose ({score0:.3g}): ‖Jᵀd F / σ_τ‖ ≥ √(2 (threshold − score₀))")
 
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])

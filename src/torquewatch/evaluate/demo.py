@@ -24,7 +24,7 @@ from ..model import load_robot
 from ..reaction import Reaction
 from ..sim import ArmSimulator, HoldSpec, MoveRun, SimConfig, default_hold, random_targets, run_moves
 
-__all__ = ["DemoResult", "run_demo", "expected_outcome"]
+__all__ = ["DemoResult", "run_demo", "expected_outcome", "calibrate_on_simulated_arm"]
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +63,20 @@ def _run_summary(name: str, run: MoveRun, robot, reaction: Reaction) -> dict:
             "detection_t": run.detection_t, "force_after_alarm_n": force_after_alarm(run.log, run.detection_t),
             "true_force_n": true_force, "estimated_force_n": estimated_force, "true_link": true_link,
             "estimated_link": estimated_link}
+
+
+def calibrate_on_simulated_arm(detector: Detector, config: SimConfig, *, seed: int = 0,
+                               progress: Callable[[float, float], None] | None = None) -> Calibration:
+    """Calibrate ``detector`` as a user would on their own robot: on a collision-free run of the simulated arm
+    ``config`` (15 random moves of ±0.3 rad about the neutral pose, 4 s each, drawn from ``seed``), for 0.1 false
+    alarms per hour. ``progress(t, end)`` follows the simulation."""
+    model = detector.nominal_robot
+    start = model.named_poses.get("neutral", model.named_poses["mid_range"])
+    targets = random_targets(model, np.random.default_rng([seed, 11]), 15, start=start, amplitude=AMPLITUDE)
+    run = run_moves(ArmSimulator(model, config, start=start), targets, move_time=MOVE_TIME, progress=progress)
+    calibration = detector.calibrate(run.log, false_alarms_per_hour=0.1)
+    log.info("calibrated %s on %.0f s of collision-free motion", detector.kind, calibration.duration_s)
+    return calibration
 
 
 def expected_outcome(summary: dict) -> list[str]:
@@ -104,12 +118,7 @@ def run_demo(*, detector: str = DEFAULT_DETECTOR, seed: int = 0, calibrate: bool
 
     calibration = None
     if calibrate:
-        calibration_targets = random_targets(model, np.random.default_rng([seed, 11]), 15, start=start,
-                                             amplitude=AMPLITUDE)
-        calibration_run = run_moves(ArmSimulator(model, config, start=start), calibration_targets,
-                                    move_time=MOVE_TIME, progress=stage("calibration run"))
-        calibration = det.calibrate(calibration_run.log, false_alarms_per_hour=0.1)
-        log.info("calibrated %s on %.0f s of collision-free motion", detector, calibration.duration_s)
+        calibration = calibrate_on_simulated_arm(det, config, seed=seed, progress=stage("calibration run"))
     hold_spec = default_hold(model)
     runs: dict[str, MoveRun] = {}
     sim = None

@@ -9,7 +9,8 @@ import numpy as np
 from ..detect import Decision
 from ..samples import SampleLog
 
-__all__ = ["plot_torques", "plot_scores", "save_alarm_image", "plot_roc", "plot_delays"]
+__all__ = ["plot_torques", "plot_scores", "save_alarm_image", "plot_roc", "plot_delays", "force_colours",
+           "save_sensitivity_image"]
 
 
 def _pyplot():
@@ -154,5 +155,43 @@ def plot_detection_by_force(by_link: dict[str, dict[str, dict[str, float | None]
     axes[0][-1].legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def force_colours(force_n: np.ndarray, *, low_n: float = 1.0, high_n: float = 150.0) -> np.ndarray:
+    """RGBA (P, 4) of minimum detectable forces (P,) N on a log colour scale from ``low_n`` (green: a light touch
+    is felt) to ``high_n`` (red); points above ``high_n`` (unfelt) black."""
+    import matplotlib
+
+    from matplotlib.colors import LogNorm
+
+    rgba = matplotlib.colormaps["RdYlGn_r"](LogNorm(low_n, high_n, clip=True)(np.asarray(force_n, dtype=float)))
+    rgba = np.asarray(rgba, dtype=float)
+    rgba[np.asarray(force_n) > high_n] = (0.05, 0.05, 0.05, 1.0)
+    return rgba
+
+
+def save_sensitivity_image(images: dict[str, np.ndarray], path: Path, *, title: str, low_n: float = 1.0,
+                           high_n: float = 150.0) -> Path:
+    """The rendered sensitivity maps (one panel per entry of ``images``: caption -> RGB image) side by side, with
+    their colour scale in N (:func:`force_colours`) and the unfelt points' marker explained."""
+    import matplotlib
+    from matplotlib.colors import LogNorm
+
+    plt = _pyplot()
+    panels = list(images.items())
+    height, width = panels[0][1].shape[:2]
+    fig, axes = plt.subplots(1, len(panels), figsize=(len(panels) * width / 100 + 1.2, height / 100 + 0.9), dpi=100,
+                             squeeze=False)
+    for ax, (caption, image) in zip(axes[0], panels):
+        ax.imshow(image)
+        ax.set_title(caption, fontsize=10)
+        ax.axis("off")
+    mappable = matplotlib.cm.ScalarMappable(norm=LogNorm(low_n, high_n), cmap=matplotlib.colormaps["RdYlGn_r"])
+    bar = fig.colorbar(mappable, ax=axes[0].tolist(), fraction=0.025, pad=0.01)
+    bar.set_label(f"minimum detectable force (N); black: over {high_n:g} N", fontsize=9)
+    fig.suptitle(title, fontsize=11)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

@@ -26,9 +26,12 @@ def _check_gl_backend() -> None:
 def render_state(model: mujoco.MjModel, qpos: np.ndarray, *, true_point: np.ndarray | None = None,
                  estimated_point: np.ndarray | None = None, estimated_force: np.ndarray | None = None,
                  true_force: np.ndarray | None = None, width: int = 800, height: int = 600,
-                 force_scale: float = 0.02) -> np.ndarray:
+                 force_scale: float = 0.02, points: np.ndarray | None = None, point_rgba: np.ndarray | None = None,
+                 point_size: np.ndarray | float = 0.008, distance: float = 1.9) -> np.ndarray:
     """An RGB image (height, width, 3) of the arm at ``qpos`` with markers: the true contact point (green)
-    and force (green arrow), the estimated point (red) and force (red arrow, ``force_scale`` m per N)."""
+    and force (green arrow), the estimated point (red) and force (red arrow, ``force_scale`` m per N); and
+    coloured dots ``points`` (P, 3) m world, colours ``point_rgba`` (P, 4), radius ``point_size`` m ((P,) or one)
+    (the sensitivity map). The camera looks at the arm's centre from ``distance`` m."""
     _check_gl_backend()
     data = mujoco.MjData(model)
     saved_rgba = model.geom_rgba.copy()
@@ -38,10 +41,11 @@ def render_state(model: mujoco.MjModel, qpos: np.ndarray, *, true_point: np.ndar
     mujoco.mj_forward(model, data)
     camera = mujoco.MjvCamera()
     camera.lookat[:] = np.mean(data.xpos[1:], axis=0)
-    camera.distance = 1.9
+    camera.distance = distance
     camera.azimuth = 150.0
     camera.elevation = -20.0
-    renderer = mujoco.Renderer(model, height, width)
+    extra = 0 if points is None else len(points)
+    renderer = mujoco.Renderer(model, height, width, max_geom=10000 + extra)
     try:
         renderer.update_scene(data, camera)
         scene = renderer.scene
@@ -60,6 +64,10 @@ def render_state(model: mujoco.MjModel, qpos: np.ndarray, *, true_point: np.ndar
             mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_ARROW, 0.02, np.asarray(tail, float),
                                  np.asarray(point, float))
 
+        if points is not None:
+            sizes = np.broadcast_to(np.asarray(point_size, dtype=float), (len(points),))
+            for point, rgba, size in zip(np.asarray(points, dtype=float), np.asarray(point_rgba, dtype=float), sizes):
+                add(mujoco.mjtGeom.mjGEOM_SPHERE, [size, 0, 0], point, rgba)
         if true_point is not None:
             add(mujoco.mjtGeom.mjGEOM_SPHERE, [0.035, 0, 0], true_point, [0.1, 0.8, 0.2, 1.0])
             if true_force is not None and np.linalg.norm(true_force) > 0:
