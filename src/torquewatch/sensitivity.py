@@ -25,7 +25,8 @@ from .model import Robot
 from .samples import InputError, as_joint_vector
 
 __all__ = ["SurfaceSamples", "SensitivityMap", "surface_samples", "sensitivity_map", "combine_maps",
-           "point_torque_per_newton", "min_detectable_force", "simulated_min_force", "torque_signature", "UNFELT_N", "SIGNATURE_BINS",
+           "point_torque_per_newton", "min_detectable_force", "simulated_min_force", "simulated_level_factor",
+           "map_rule", "torque_signature", "UNFELT_N", "SIGNATURE_BINS",
            "signature_bin"]
 
 #: Points whose minimum detectable force exceeds this (N) are marked on the map: a push there goes unnoticed
@@ -235,6 +236,23 @@ def _simulated_level_factor(detector: Detector, rule: DetectionRule, pose: np.nd
                                        guess_n=expected)
         ratios.append(measured / expected)
     return float(np.median(ratios)) if ratios else 1.0
+
+
+def simulated_level_factor(detector: Detector, q: np.ndarray, *, rate_hz: float = 100.0, points: int = 3) -> float:
+    """The median ratio of the running detector's minimum detectable force (:func:`simulated_min_force`) to its
+    rule's, at ``points`` surface points at the pose ``q`` (nq,) rad (see :func:`sensitivity_map`)."""
+    robot = detector.robot
+    q = as_joint_vector(q, "q", robot.nq)
+    frames = ContactSurface(robot).frames(q, robot.pin_model.createData())
+    return _simulated_level_factor(detector, detector.detection_rule(q, rate_hz=rate_hz), q, frames,
+                                   surface_samples(robot), points, rate_hz)
+
+
+def map_rule(detector: Detector, q: np.ndarray, *, rate_hz: float = 100.0, factor: float = 1.0) -> DetectionRule:
+    """The rule the map uses at ``q``: the detector's, its level scaled by ``factor`` (from
+    :func:`simulated_level_factor`; 1 where the rule is exact)."""
+    rule = detector.detection_rule(q, rate_hz=rate_hz)
+    return rule if factor == 1.0 else DetectionRule(rule.kind, rule.scale, rule.level * factor, rule.method)
 
 
 def sensitivity_map(detector: Detector, q: np.ndarray, *, friction: float = 0.5, rate_hz: float = 100.0,

@@ -230,6 +230,8 @@ class Detector(ABC):
     kind: ClassVar[str]
     summary: ClassVar[str]
     PARAMETERS: ClassVar[dict[str, Parameter]]
+    #: False for a detector that judges the arm at rest only (its decisions in motion are ``evaluated=False``)
+    judges_motion: ClassVar[bool] = True
 
     def __init__(self, robot: Robot, **params: Any) -> None:
         if not isinstance(robot, Robot):

@@ -32,6 +32,7 @@ __all__ = ["SeedParticleFilter", "reference_step"]
 class SeedParticleFilter(Detector):
     kind = "seed_pf"
     summary = "the seed's particle filter (gravity-only, corrected): at rest only"
+    judges_motion = False
     PARAMETERS = {
         "n_particles": Parameter(1000, "", "number of particles", kind=int, minimum=1),
         "sigma_q": Parameter(0.0087, "rad", "joint-angle prior standard deviation (Baxter's 0.5° tolerance)",

@@ -45,24 +45,60 @@ class DemoResult:
     files: list[Path]
 
 
+ESTIMATE_AFTER_S = 0.1  # the estimate a reaction would act on: the last one this long after the alarm
+
+
+def estimate_after_alarm(run: MoveRun, after_s: float = ESTIMATE_AFTER_S):
+    """The last decision with a contact estimate (link, force) from the alarm to ``after_s`` s after it (the
+    locator's posterior has then seen the contact for that long), or None."""
+    decision = run.alarm_decision
+    if decision is None or not run.decisions:
+        return None
+    best = decision if decision.force is not None else None
+    for later in run.decisions:
+        if decision.t < later.t <= decision.t + after_s + 1e-9 and later.force is not None and later.link is not None:
+            best = later
+    return best
+
+
+def _short(link: str | None) -> str:
+    """A link name without its arm's prefix, for captions."""
+    if link is None:
+        return "—"
+    return link.split("_", 1)[1] if link.startswith(("left_", "right_")) else link
+
+
+def _truth_at(run: MoveRun, robot, t: float) -> tuple[str | None, float | None]:
+    index = min(int(np.searchsorted(run.log.t, t - 1e-9)), len(run.log) - 1)
+    if not run.log.contact[index]:
+        return None, None
+    return robot.link_names[int(run.log.link[index])], float(np.linalg.norm(run.log.force[index]))
+
+
 def _run_summary(name: str, run: MoveRun, robot, reaction: Reaction) -> dict:
-    """One run's entry of summary.json; at the alarm, the true contact (link, |F| N) and the detector's estimate."""
+    """One run's entry of summary.json; at the alarm and :data:`ESTIMATE_AFTER_S` later, the true contact (link,
+    |F| N) and the detector's estimate."""
     true_force = true_link = estimated_force = estimated_link = None
+    later: dict = {"t": None, "estimated_link": None, "estimated_force_n": None, "true_link": None,
+                   "true_force_n": None}
     decision = run.alarm_decision
     if decision is not None:
-        index = int(np.searchsorted(run.log.t, decision.t))
-        if run.log.contact[index]:
-            true_force = float(np.linalg.norm(run.log.force[index]))
-            true_link = robot.link_names[int(run.log.link[index])]
+        true_link, true_force = _truth_at(run, robot, decision.t)
         if decision.force is not None:
             estimated_force = float(np.linalg.norm(decision.force))
         estimated_link = decision.link
+        settled = estimate_after_alarm(run)
+        t_later = decision.t + ESTIMATE_AFTER_S
+        link_later, force_later = _truth_at(run, robot, t_later)
+        later = {"t": t_later, "estimated_link": None if settled is None else settled.link,
+                 "estimated_force_n": None if settled is None else float(np.linalg.norm(settled.force)),
+                 "true_link": link_later, "true_force_n": force_later}
     return {"name": name, "moves_commanded": run.moves_commanded, "moves_completed": run.moves_completed,
             "collision_detected": run.detection_t is not None, "detected_during_move": run.detected_during_move,
             "halted": run.halted, "reaction": reaction.kind, "contact_onset_t": run.contact_onset_t,
             "detection_t": run.detection_t, "force_after_alarm_n": force_after_alarm(run.log, run.detection_t),
             "true_force_n": true_force, "estimated_force_n": estimated_force, "true_link": true_link,
-            "estimated_link": estimated_link}
+            "estimated_link": estimated_link, "estimate_after_100ms": later}
 
 
 def calibrate_on_simulated_arm(detector: Detector, config: SimConfig, *, seed: int = 0,
@@ -161,14 +197,21 @@ def _write_outputs(out: Path, summary: dict, runs: dict[str, MoveRun], det: Dete
             from ..sim.render import render_state
 
             decision = hold.alarm_decision
+            settled = estimate_after_alarm(hold) or decision
             index = int(np.searchsorted(hold.log.t, decision.t))
-            image = render_state(sim.model, hold.alarm_qpos, true_point=hold.log.point[index],
-                                 true_force=hold.log.force[index], estimated_point=decision.contact_point,
-                                 estimated_force=decision.force)
-            force = np.linalg.norm(decision.force) if decision.force is not None else float("nan")
-            true_force = np.linalg.norm(hold.log.force[index])
-            caption = (f"{det.kind}: alarm at t = {decision.t:.2f} s\nestimated: {decision.link}, |F| = {force:.1f} N "
-                       f"(red)   true: {model.link_names[hold.log.link[index]]}, |F| = {true_force:.1f} N (green)")
+            later = min(int(np.searchsorted(hold.log.t, decision.t + ESTIMATE_AFTER_S - 1e-9)), len(hold.log) - 1)
+            image = render_state(sim.model, hold.alarm_qpos, true_point=hold.log.point[later],
+                                 true_force=hold.log.force[later], estimated_point=settled.contact_point,
+                                 estimated_force=settled.force)
+
+            def described(d, i) -> str:
+                force = np.linalg.norm(d.force) if d.force is not None else float("nan")
+                true = (f"{_short(model.link_names[hold.log.link[i]])} {np.linalg.norm(hold.log.force[i]):.1f} N"
+                        if hold.log.contact[i] else "no contact")
+                return f"estimated {_short(d.link)} {force:.1f} N, true {true}"
+
+            caption = (f"{det.kind}, alarm at t = {decision.t:.2f} s: {described(decision, index)}\n"
+                       f"+{1000 * ESTIMATE_AFTER_S:.0f} ms (drawn: estimate red, truth green): {described(settled, later)}")
             files.append(save_alarm_image(image, out / "alarm.png", caption=caption))
         except Exception as err:  # no OpenGL on this machine: everything else is still written
             log.warning("could not render the alarm image (%s: %s); set MUJOCO_GL=egl or osmesa",

@@ -92,7 +92,7 @@ def save_alarm_image(image: np.ndarray, path: Path, *, caption: str) -> Path:
     ax = fig.add_axes([0, 0, 1, image.shape[0] / (image.shape[0] + band)])
     ax.imshow(image)
     ax.axis("off")
-    fig.text(0.5, 1 - band / 2 / (image.shape[0] + band), caption, ha="center", va="center", fontsize=10)
+    fig.text(0.5, 1 - band / 2 / (image.shape[0] + band), caption, ha="center", va="center", fontsize=9)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

@@ -30,6 +30,7 @@ class ScenarioFailed(Exception):
 
 WINDOW_S = 0.5  # ROC: contact windows against contact-free windows of this length
 PUSH_MAGNITUDE_N = (3.0, 40.0)  # pushes from barely felt to firm, to find the smallest detectable force
+REST_BEFORE_S = 0.3  # a rest-only detector (seed_pf) can judge a push only if the arm was still this long before it
 FIRM_CONTACT_N = 10.0  # `detection_rate_10n_and_above`: the share of the contacts of at least this force detected
 #: `--reaction`: the scenarios whose contacts persist (a hand holds the arm, the arm drives into a box), rerun with
 #: each detector in the loop, are judged by the true force the reaction leaves
@@ -114,12 +115,41 @@ def _calibrate_arm(robot_name: str, arm: Arm, detectors: tuple[str, ...]) -> dic
     start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
     targets = random_targets(robot, np.random.default_rng([arm.seed, 11]), 15, start=start)
     log = run_moves(ArmSimulator(robot, config, start=start), targets).log
+    from ..sensitivity import simulated_level_factor
+
     configs = {}
     for kind in detectors:
         detector = make_detector(kind, robot)
         detector.calibrate(log, false_alarms_per_hour=0.1)
         configs[kind] = detector.config()
+        # the sensitivity map's check of its rule against the running detector (dynamics_pf), as `sensitivity` does
+        configs[kind]["map_level_factor"] = simulated_level_factor(detector, start) if kind == "dynamics_pf" else 1.0
     return configs
+
+
+def _contact_physics(robot, log, intervals: list[tuple[int, int]], model_error_nm: np.ndarray,
+                     detectors: dict) -> list[dict]:
+    """Per contact episode, at its sample of largest force: the torque signature s = max_j |(JᵀF)_j| / σ_j and,
+    per detector, the sensitivity map's minimum detectable force along that push (N)."""
+    from ..sensitivity import map_rule, min_detectable_force, torque_signature
+
+    physics = []
+    for start, stop in intervals:
+        forces = np.linalg.norm(log.force[start:stop], axis=1)
+        i = start + int(np.argmax(forces))
+        link, point, force, q = int(log.link[i]), log.point[i], log.force[i], log.q[i]
+        entry = {"signature": torque_signature(robot, q, link, point, force, model_error_nm), "map_min_force_n": {}}
+        # the arm's largest joint speed from REST_BEFORE_S before the contact to its peak (the map is at rest)
+        before = int(np.searchsorted(log.t, log.t[start] - REST_BEFORE_S))
+        speed = float(np.abs(log.qd[before:i + 1]).max()) if log.qd is not None else 0.0
+        for kind, (detector, factor) in detectors.items():
+            if not detector.judges_motion and speed > detector.params.get("settle_velocity", 0.05):
+                entry["map_min_force_n"][kind] = float("inf")  # it does not judge a push in motion at all
+                continue
+            rule = map_rule(detector, q, factor=factor)
+            entry["map_min_force_n"][kind] = min_detectable_force(rule, robot, q, link, point, force)
+        physics.append(entry)
+    return physics
 
 
 def _configured(robot, saved: dict):
@@ -163,9 +193,16 @@ def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[s
                             push_magnitude=PUSH_MAGNITUDE_N)
     log = run.log
     intervals = episodes(log)
-    result = {"scenario": asdict(scenario), "sim_s": log.duration, "detectors": {}}
+    # σ of the torque signature: the arm's calibrated out-of-sample model error (the same identification for all)
+    model_error_nm = np.median([saved["calibration"]["rms_after_nm"] for saved in configs.values()], axis=0)
+    configured = {kind: _configured(robot, saved) for kind, saved in configs.items()}
+    physics = _contact_physics(robot, log, intervals, model_error_nm,
+                               {kind: (configured[kind], saved.get("map_level_factor", 1.0))
+                                for kind, saved in configs.items()})
+    result = {"scenario": asdict(scenario), "sim_s": log.duration, "detectors": {},
+              "model_error_nm": model_error_nm.tolist()}
     for kind, saved in configs.items():
-        detector = _configured(robot, saved)
+        detector = configured[kind]
         monitor = Monitor(detector, halt=False, keep_decisions=True)  # the scenario ran without halting
         for sample in log.samples():
             monitor.step(sample)
@@ -175,8 +212,10 @@ def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[s
         positives = [float(ratio[a:b].max()) for a, b in intervals]
         negatives = _free_window_maxima(log, ratio)
         outcomes = [asdict(o) for o in metrics.outcomes]
-        for outcome in outcomes:  # a sweep's pushes are constant: their level is the force
+        for outcome, contact in zip(outcomes, physics):  # a sweep's pushes are constant: their level is the force
             outcome["force_level_n"] = _nearest_level(outcome["force_true_n"]) if scenario.kind == "sweep" else None
+            outcome["signature"] = contact["signature"]
+            outcome["map_min_force_n"] = contact["map_min_force_n"][kind]
         result["detectors"][kind] = {
             "contact_free_s": metrics.contact_free_s, "false_alarm_onsets": metrics.false_alarm_onsets,
             "outcomes": outcomes, "positives": positives, "negatives": negatives}
@@ -283,6 +322,8 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
         levels = [level for level in SWEEP_FORCES_N if rates[f"{level:g}"] is not None]
         min_by_link[str(link)] = next((level for i, level in enumerate(levels)
                                        if all(rates[f"{l:g}"] >= 0.9 for l in levels[i:])), None)
+    by_signature, signature_counts, signature_10 = _by_signature(outcomes)
+    map_by_link = _map_check_by_link(swept, min_by_link)
     # a sweep's push counts at its level (its measured peak may fall a hair short of it); others at their peak
     firm = [o["detected"] for o in outcomes
             if (o["force_level_n"] if o.get("force_level_n") is not None else o["force_true_n"]) >= FIRM_CONTACT_N]
@@ -307,6 +348,10 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
         "detection_by_force": by_force,
         "detection_by_force_and_link": by_link,
         "min_detectable_force_by_link_n": min_by_link,
+        "detection_by_signature": by_signature,
+        "contacts_by_signature": signature_counts,
+        "detection_rate_signature_10_and_above": signature_10,
+        "sensitivity_map_check_by_link": map_by_link,
         "detection_rate": float(np.mean([o["detected"] for o in outcomes])) if outcomes else None,
         "detection_rate_10n_and_above": _rate(firm),
         "median_delay_s": float(np.median(delays)) if delays.size else None,
@@ -318,6 +363,41 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
         "min_detectable_force_n": min_force,
         "auc": _auc(positives, negatives),
     }
+
+
+def _by_signature(outcomes: list[dict]) -> tuple[dict, dict, float | None]:
+    """Detection rate and number of contacts per torque-signature bin (:data:`torquewatch.sensitivity.SIGNATURE_BINS`),
+    and the rate over s ≥ 10."""
+    from ..sensitivity import SIGNATURE_BINS, signature_bin
+
+    judged = [o for o in outcomes if o.get("signature") is not None]
+    rates = {label: _rate([o["detected"] for o in judged if signature_bin(o["signature"]) == label])
+             for label, _, _ in SIGNATURE_BINS}
+    counts = {label: sum(signature_bin(o["signature"]) == label for o in judged) for label, _, _ in SIGNATURE_BINS}
+    return rates, counts, _rate([o["detected"] for o in judged if o["signature"] >= 10.0])
+
+
+def _map_check_by_link(swept: list[dict], measured_by_link: dict) -> dict:
+    """Per link of the sweeps: the minimum detectable force level the sensitivity map predicts (the same rule as the
+    measured one: the smallest level from which every level's pushes are at least 90 % detectable, a push being
+    detectable when its level reaches the map's minimum along it) beside the measured one, and whether they agree
+    within one level (None on both sides agrees)."""
+    from ..sim.scenarios import SWEEP_FORCES_N
+
+    check = {}
+    for link, measured in measured_by_link.items():
+        pushes = [o for o in swept if str(o["link_true"]) == link and o.get("map_min_force_n") is not None]
+        rates = {level: _rate([o["force_level_n"] >= o["map_min_force_n"] for o in pushes if o["force_level_n"] == level])
+                 for level in SWEEP_FORCES_N}
+        levels = [level for level in SWEEP_FORCES_N if rates[level] is not None]
+        predicted = next((level for i, level in enumerate(levels) if all(rates[l] >= 0.9 for l in levels[i:])), None)
+        index = {level: i for i, level in enumerate(SWEEP_FORCES_N)}
+        # None (not detectable up to the largest level) sits one level above it
+        position = [len(SWEEP_FORCES_N) if v is None else index[v] for v in (measured, predicted)]
+        agreement = _rate([o["detected"] == (o["force_level_n"] >= o["map_min_force_n"]) for o in pushes])
+        check[link] = {"measured_n": measured, "map_n": predicted, "agrees": abs(position[0] - position[1]) <= 1,
+                       "push_agreement": agreement}
+    return check
 
 
 def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, ...] | None = None,
@@ -458,6 +538,37 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
             lines.append(f"| {kind} | " + " | ".join(fmt(m["detection_by_force"][level], " %", 100, 0) for level in levels)
                          + f" | {by_link} |")
         lines += ["", "![detection by force](detection_by_force.png)"]
+    from ..sensitivity import SIGNATURE_BINS
+
+    labels = [label for label, _, _ in SIGNATURE_BINS]
+    if any(m.get("detection_by_signature") for m in metrics["detectors"].values()):
+        first = next(iter(metrics["detectors"].values()))
+        counts = first.get("contacts_by_signature", {})
+        lines += ["", "Detection by torque signature s = max_j |(JᵀF)_j| / σ_j (σ: the arm's calibrated out-of-sample "
+                  "model error; all contacts, at their largest force; contacts per bin: "
+                  + ", ".join(f"{label}: {counts.get(label, 0)}" for label in labels) + "):", "",
+                  "| detector | " + " | ".join(f"s {label}" for label in labels) + " | s ≥ 10 |",
+                  "|---|" + "---|" * (len(labels) + 1)]
+        for kind, m in metrics["detectors"].items():
+            by = m.get("detection_by_signature", {})
+            lines.append(f"| {kind} | " + " | ".join(fmt(by.get(label), " %", 100, 0) for label in labels)
+                         + f" | {fmt(m.get('detection_rate_signature_10_and_above'), ' %', 100, 0)} |")
+    checks = {kind: m.get("sensitivity_map_check_by_link") for kind, m in metrics["detectors"].items()
+              if m.get("sensitivity_map_check_by_link")}
+    if checks:
+        link_names = load_robot(evaluation.get("robot", "baxter_left")).link_names
+        lines += ["", "Minimum detectable force by link (N; the sweeps' levels): measured against the sensitivity map "
+                  "at the pushes' own poses and directions (`torquewatch sensitivity`); ✓ within one level. "
+                  "Agreement: the share of pushes whose outcome the map predicts.", "",
+                  "| detector | " + " | ".join(link_names) + " | agreement |", "|---|" + "---|" * (len(link_names) + 1)]
+        for kind, check in checks.items():
+            cells = []
+            for k in range(len(link_names)):
+                c = check.get(str(k))
+                cells.append("—" if c is None else f"{fmt(c['measured_n'], digits=0)} / {fmt(c['map_n'], digits=0)} "
+                             + ("✓" if c["agrees"] else "✗"))
+            shares = [c["push_agreement"] for c in check.values() if c["push_agreement"] is not None]
+            lines.append(f"| {kind} | " + " | ".join(cells) + f" | {fmt(float(np.mean(shares)) if shares else None, ' %', 100, 0)} |")
     reacted = {kind: m["force_after_alarm_by_reaction_n"] for kind, m in metrics["detectors"].items()
                if m.get("force_after_alarm_by_reaction_n")}
     if reacted:
