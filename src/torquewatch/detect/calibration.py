@@ -9,8 +9,10 @@ with 10 inertial parameters per link (mass, first moments, inertia about the joi
 damping D and Coulomb friction F_c per joint, a constant sensor offset o per joint, and for each
 spring-loaded joint s (``Robot.spring_joints``; Baxter's s1) the torque of its parallel spring on the
 basis φ (:func:`torquewatch.model.spring_basis`), which the joint-torque sensor does not see. The prior
-is physical: link masses within ~10 %, centres of mass within ~2 cm, and the last link may carry an
-unmodelled gripper or payload (~1 kg within 0.15 m). It keeps what the data cannot see (e.g. rotational
+is physical: the URDF's links are close to the truth (masses within ~1 %, centres of mass within ~2 mm:
+``LINK_PRIOR_SCALE`` of a CAD model's ~10 % and ~2 cm, since on real Baxter recordings a looser prior fitted
+the poses it saw and missed others by up to 5 N·m), and the last link may carry an unmodelled gripper or
+payload (~1 kg within 0.15 m, its mass ~10 %). It keeps what the data cannot see (e.g. rotational
 inertia in static poses) at the URDF's values. Masses stay above a fifth of their URDF value
 (active-set re-solve). Each joint's rows are weighted by its torque noise, estimated from the data
 (:func:`torquewatch.detect.filters.torque_noise`).
@@ -47,6 +49,8 @@ OFFSET_STD = 2.0            # joint-torque sensor offsets (N·m)
 TRIAL_OFFSET_STD = 0.5      # ... and how far they drift from one trial to the next (N·m)
 SPRING_STD = (30.0, 30.0, 3.0, 3.0)  # spring torque coefficients (N·m per basis function): a smooth spring,
                                      # mostly its first harmonic (a geometric spring's torque is near-sinusoidal)
+LINK_PRIOR_SCALE = 0.1      # the prior of every link but the last (which carries what the URDF lacks) is this much
+                            # tighter: on real Baxter recordings the URDF's links held better across poses than a fit
 MIN_MASS_FRACTION = 0.2     # identified masses stay above this fraction of the URDF's
 NOISE_FLOOR = 0.02          # the estimated torque noise is at least this (N·m): a weight, not a claim
 MAX_FOLDS = 5               # cross-validation folds at most
@@ -62,6 +66,7 @@ def prior_std(robot: Robot) -> np.ndarray:
     std[:, 0] = MASS_RELATIVE_STD * mass
     std[:, 1:4] = (mass * COM_STD_M + MASS_RELATIVE_STD * np.abs(params[:, 1:4]).max(axis=1))[:, None]
     std[:, 4:] = INERTIA_RELATIVE_STD * np.maximum(np.abs(params[:, 4:]), 0.01)
+    std[:-1] *= LINK_PRIOR_SCALE
     std[-1, 0] = np.hypot(std[-1, 0], PAYLOAD_STD_KG)
     std[-1, 1:4] = np.hypot(std[-1, 1:4], PAYLOAD_STD_KG * PAYLOAD_REACH_M)
     std[-1, 4:] = np.hypot(std[-1, 4:], PAYLOAD_STD_KG * PAYLOAD_REACH_M ** 2)
@@ -282,30 +287,54 @@ def threshold_for_rate(values: np.ndarray, *, false_alarms_per_hour: float, samp
                        tail_fraction: float = 0.05, margin: float = 0.2) -> float:
     """A threshold that collision-free ``values`` exceed at about ``false_alarms_per_hour`` onsets per hour.
 
-    The exceedance probability per sample is extrapolated from an exponential fit to the top
-    ``tail_fraction`` of the values (a peaks-over-threshold model; conservative for Gaussian-like
-    tails), each exceedance counted as an alarm onset (conservative for correlated scores). The result
-    is never below the largest value seen, plus ``margin`` times its distance from the median.
+    Peaks over threshold: the values above their ``1 − tail_fraction`` quantile u are fitted by a generalized
+    Pareto distribution (probability-weighted moments; its shape ξ kept in [−0.5, 0]: lighter than exponential
+    where the data say so, never heavier, so spikes do not make it explode), and the exceedance probability is
+    extrapolated from it. Onsets, not samples, are counted: the rate of exceedance runs is the extremal index
+    θ (runs of the values over u per value over u) times the rate of exceedances. The result is never below
+    the largest value seen, plus ``margin`` times its distance from the median.
 
     Parameters
     ----------
-    values : (T,) array, the detector's score on collision-free samples (NaN = not evaluated, ignored)
+    values : (T,) array, the detector's score on collision-free samples in time order (NaN = not evaluated,
+        ignored; it ends a run)
     false_alarms_per_hour : float, target rate (1/h)
     samples_per_hour : float, evaluated samples per hour of operation
     """
     x = np.asarray(values, dtype=float)
-    x = x[np.isfinite(x)]
-    if x.size < 200:
+    finite = np.isfinite(x)
+    values_seen = x[finite]
+    if values_seen.size < 200:
         raise InputError(f"samples: need at least 200 evaluated collision-free samples to set a threshold, "
-                         f"got {x.size}")
-    p_target = false_alarms_per_hour / samples_per_hour
-    u = float(np.quantile(x, 1.0 - tail_fraction))
-    excess = x[x > u] - u
-    p_u = excess.size / x.size
-    beta = float(np.mean(excess)) if excess.size else 0.0
-    if p_target < p_u and beta > 0:
-        threshold = u + beta * math.log(p_u / p_target)
+                         f"got {values_seen.size}")
+    u = float(np.quantile(values_seen, 1.0 - tail_fraction))
+    over = finite & (x > np.where(finite, u, np.inf))
+    excess = np.sort(values_seen[values_seen > u] - u)
+    p_u = excess.size / values_seen.size
+    runs = int(np.sum(over & ~np.concatenate([[False], over[:-1]])))
+    extremal_index = runs / max(int(over.sum()), 1)
+    p_target = false_alarms_per_hour / (samples_per_hour * max(extremal_index, 1e-6))
+    scale, shape = _generalized_pareto_pwm(excess)
+    if p_target < p_u and scale > 0:
+        ratio = p_u / p_target
+        threshold = u + (scale * math.log(ratio) if abs(shape) < 1e-9 else scale / shape * (ratio ** shape - 1.0))
     else:
-        threshold = float(np.quantile(x, 1.0 - min(p_target, 1.0)))
-    largest, median = float(x.max()), float(np.median(x))
+        threshold = float(np.quantile(values_seen, 1.0 - min(p_target, 1.0)))
+    largest, median = float(values_seen.max()), float(np.median(values_seen))
     return max(threshold, largest + margin * (largest - median))
+
+
+def _generalized_pareto_pwm(excess: np.ndarray) -> tuple[float, float]:
+    """Scale σ and shape ξ (clipped to [−0.5, 0]) of a generalized Pareto fit to ``excess`` (sorted, ≥ 0) by
+    probability-weighted moments (Hosking & Wallis 1987); (mean, 0) — exponential — for fewer than 10 values."""
+    n = excess.size
+    if n < 10:
+        return (float(np.mean(excess)) if n else 0.0), 0.0
+    a0 = float(np.mean(excess))
+    a1 = float(np.mean(excess * (n - np.arange(1, n + 1)) / (n - 1)))
+    if a0 - 2.0 * a1 <= 0:
+        return a0, 0.0
+    k = a0 / (a0 - 2.0 * a1) - 2.0   # Hosking's k = −ξ
+    shape = float(np.clip(-k, -0.5, 0.0))
+    scale = a0 * (1.0 - shape)       # the mean excess of a GPD is σ / (1 − ξ)
+    return scale, shape

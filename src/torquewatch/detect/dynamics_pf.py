@@ -44,6 +44,10 @@ __all__ = ["DynamicsParticleFilter", "reference_update", "MIN_EVIDENCE"]
 TRACK_FROM = 0.05  # P(contact) from which the contact's own posterior (the estimate) follows it
 MIN_EVIDENCE = math.log(100.0)  # calibrated log κ is at most −this: a contact needs at least 100:1 evidence
 MIN_CONTACT_EVIDENCE = math.log(10.0)  # the contact level's log κ is at most −this (10:1)
+#: Calibrated σ is at least this (N·m): the sensor offsets' drift from one session to the next (half of
+#: ``calibration.TRIAL_OFFSET_STD``), which one session's data cannot show, must stay within the bias' gate (2 σ)
+#: and limit (3 σ) (measured on real Baxter wrists: 0.3–0.5 N·m at the start of a session of another day)
+MIN_SIGMA_NM = 0.25
 
 
 class DynamicsParticleFilter(Detector):
@@ -52,6 +56,8 @@ class DynamicsParticleFilter(Detector):
     PARAMETERS = {
         "n_particles": Parameter(500, "", "number of contact hypotheses", kind=int, minimum=1),
         "gain": Parameter(25.0, "1/s", "momentum-observer gain K_O of the measurement", minimum=1e-3),
+        "velocity_filter": Parameter(0.02, "s", "time constant of the low-pass on the measured joint velocity of the "
+                                     "measurement (0: none)", minimum=0.0),
         "sigma_nm": Parameter(0.5, "N·m", "per-joint residual noise σ before calibration", minimum=1e-6),
         "log_contact_prior": Parameter(-6.0, "", "log κ before calibration: the log prior odds of a contact "
                                        "(more negative: fewer false alarms)"),
@@ -128,7 +134,7 @@ class DynamicsParticleFilter(Detector):
 
     def reset(self) -> None:
         super().reset()
-        self._observer = GeneralizedMomentumResidual(self._params["gain"])
+        self._observer = GeneralizedMomentumResidual(self._params["gain"], velocity_filter=self._params["velocity_filter"])
         self._locator.reset()
         self._tracker.reset()
         self._bias = np.zeros(self.nominal_robot.nq)
@@ -220,7 +226,7 @@ class DynamicsParticleFilter(Detector):
         residual = values[usable, :nq]
         # σ: the residual's spread about its slowly drifting level, per joint (floored at 2 % of the largest)
         sigma = np.sqrt(np.mean((residual - np.median(residual, axis=0)) ** 2, axis=0))
-        sigma = np.maximum(sigma, max(0.02 * float(sigma.max()), 1e-3))
+        sigma = np.maximum(sigma, max(0.02 * float(sigma.max()), MIN_SIGMA_NM))
         thresholds = {"threshold": 0.5, "sigma_nm": sigma.tolist(), "log_contact_prior": 0.0,
                       "contact_log_contact_prior": 0.0}
         self._set_thresholds(thresholds)

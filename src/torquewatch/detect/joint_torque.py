@@ -4,7 +4,10 @@ isolation/identification at alarm (the shared contact locator, ``contact.py``), 
 threshold calibration.
 
 score = maxᵢ |τ̂_ext,ᵢ| / θᵢ with threshold 1; a collision needs ``debounce`` consecutive samples over it. The
-contact level is the same test against its own (lower) per-joint thresholds.
+contact level is the same test against its own (lower) per-joint thresholds. τ̂_ext is taken less a slowly
+drifting per-joint bias (time constant ``bias_time``, at most ``bias_limit`` N·m, frozen while a collision is
+declared): Baxter's joint-torque sensor offsets move between sessions by more than its wrist thresholds.
+Calibrated thresholds are at least :data:`MIN_JOINT_THRESHOLD_NM`.
 """
 
 from __future__ import annotations
@@ -18,7 +21,12 @@ from .base import CONTACT_FRACTION, Decision, DetectionRule, Detector, Parameter
 from .calibration import threshold_for_rate
 from .contact import ContactTracker, filter_autocorrelation, tempered_noise
 
-__all__ = ["JointTorqueDetector"]
+__all__ = ["JointTorqueDetector", "MIN_JOINT_THRESHOLD_NM"]
+
+#: Calibrated per-joint thresholds (both levels) are at least this (N·m): twice the sensor offsets' drift from one
+#: session to the next (``calibration.TRIAL_OFFSET_STD``), which data of one session cannot show (measured on real
+#: Baxter wrists: 0.3–0.5 N·m at the start of a session recorded on another day).
+MIN_JOINT_THRESHOLD_NM = 1.0
 
 JOINT_PARAMETERS = {
     "threshold_nm": Parameter(2.5, "N·m", "per-joint |τ_ext| threshold before calibration", minimum=1e-6),
@@ -26,6 +34,10 @@ JOINT_PARAMETERS = {
                           minimum=1),
     "isolation_interval": Parameter(0.01, "s", "during an alarm, the contact locator is updated at most this "
                                     "often (its particle posterior starts at the alarm onset)", minimum=0.0),
+    "bias_time": Parameter(10.0, "s", "time constant of a slowly drifting per-joint bias of τ̂_ext (sensor offsets "
+                           "that change between sessions; 0: none); frozen while a collision is declared",
+                           minimum=0.0),
+    "bias_limit": Parameter(1.0, "N·m", "bound of that bias: the most of a contact it can ever absorb", minimum=0.0),
 }
 
 
@@ -69,8 +81,11 @@ class JointTorqueDetector(Detector):
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])
 
+    _collision_free = False
+
     def reset(self) -> None:
         super().reset()
+        self._bias = np.zeros(self.nominal_robot.nq)
         self._over_count = 0
         self._contact_count = 0
         self._tracker.reset()
@@ -81,6 +96,13 @@ class JointTorqueDetector(Detector):
 
     def _step(self, sample: Sample, dt: float) -> Decision:
         external, predicted = self._estimate(sample, dt)
+        if self._params["bias_time"] > 0.0:
+            if self._adapting():
+                a = 1.0 - np.exp(-dt / self._params["bias_time"])
+                limit = self._params["bias_limit"]
+                self._bias = np.clip(self._bias + a * (external - self._bias), -limit, limit)
+            external = external - self._bias
+            predicted = predicted - self._bias  # both detectors: τ̂_ext = predicted − measured
         ratio = np.abs(external) / self._joint_thresholds
         score = float(ratio.max())
         debounce = self._params["debounce"]
@@ -112,11 +134,20 @@ class JointTorqueDetector(Detector):
     def _calibration_scores(self, log: SampleLog) -> np.ndarray:
         self.reset()
         values = np.full((len(log), self.nominal_robot.nq), np.nan)
-        for i, sample in enumerate(log.samples()):
-            decision = self.update(sample)
-            if decision.evaluated and decision.external_torque is not None:
-                values[i] = decision.external_torque
+        self._collision_free = True  # known collision-free: what follows the load follows it at every sample
+        try:
+            for i, sample in enumerate(log.samples()):
+                decision = self.update(sample)
+                if decision.evaluated and decision.external_torque is not None:
+                    values[i] = decision.external_torque
+        finally:
+            self._collision_free = False
         return values
+
+    def _adapting(self) -> bool:
+        """Whether the slowly drifting bias may follow this sample: not while a collision is
+        declared (the last sample's), so a contact is not learnt as a bias; always on known collision-free data."""
+        return self._collision_free or self._over_count < self._params["debounce"]
 
     def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float, false_alarms_per_hour: float,
                                 contact_alarms_per_hour: float) -> dict:
@@ -126,8 +157,9 @@ class JointTorqueDetector(Detector):
         nq = self.nominal_robot.nq
 
         def joint_levels(rate: float, margin: float) -> list[float]:  # Bonferroni over joints
-            return [threshold_for_rate(values[:, j], false_alarms_per_hour=rate / nq,
-                                       samples_per_hour=samples_per_hour, margin=margin) for j in range(nq)]
+            return [max(threshold_for_rate(values[:, j], false_alarms_per_hour=rate / nq,
+                                           samples_per_hour=samples_per_hour, margin=margin), MIN_JOINT_THRESHOLD_NM)
+                    for j in range(nq)]
 
         joint = joint_levels(false_alarms_per_hour, 0.2)
         contact = np.minimum(joint_levels(contact_alarms_per_hour, 0.0), joint)

@@ -27,19 +27,29 @@ class GeneralizedMomentumResidual:
     """The observer's state and update (per run): r (nq,) N·m ≈ τ_ext, the exact discretization above.
     Shared by ``momentum_observer`` and ``dynamics_pf`` (its measurement)."""
 
-    def __init__(self, gain: float) -> None:
+    def __init__(self, gain: float, *, velocity_filter: float = 0.0) -> None:
         self.gain = gain
+        self.velocity_filter = velocity_filter
         self.residual: np.ndarray | None = None
         self._momentum: np.ndarray | None = None
         self._beta: np.ndarray | None = None
         self._q_prev: np.ndarray | None = None
+        self._qd_filtered: np.ndarray | None = None
 
     def _velocity(self, sample: Sample, dt: float | None) -> np.ndarray:
         if sample.qd is not None:
-            return sample.qd
-        if dt is None or self._q_prev is None:
-            return np.zeros_like(sample.q)
-        return (sample.q - self._q_prev) / dt
+            raw = sample.qd
+        elif dt is None or self._q_prev is None:
+            raw = np.zeros_like(sample.q)
+        else:
+            raw = (sample.q - self._q_prev) / dt
+        if self.velocity_filter <= 0.0:
+            return raw
+        if dt is None or self._qd_filtered is None:
+            self._qd_filtered = raw.copy()
+        else:  # first-order low-pass: Baxter's measured velocities are noisy, and p = M q̇ amplifies it
+            self._qd_filtered = self._qd_filtered + (1.0 - np.exp(-dt / self.velocity_filter)) * (raw - self._qd_filtered)
+        return self._qd_filtered
 
     @staticmethod
     def _momentum_and_beta(robot, sample: Sample, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -49,6 +59,7 @@ class GeneralizedMomentumResidual:
     def restart(self, robot, sample: Sample) -> None:
         """Start from ``sample`` with r = 0."""
         self._q_prev = sample.q.copy()
+        self._qd_filtered = None
         self._momentum, self._beta = self._momentum_and_beta(robot, sample, self._velocity(sample, None))
         self.residual = np.zeros(robot.nq)
 
@@ -73,11 +84,14 @@ class MomentumObserver(JointTorqueDetector):
         "gain": Parameter(25.0, "1/s", "observer gain K_O (bandwidth of r; time constant 1/K_O)", minimum=1e-3),
         "debounce": Parameter(2, "samples", "consecutive samples over the threshold before a collision", kind=int,
                               minimum=1),
+        "velocity_filter": Parameter(0.02, "s", "time constant of a low-pass on the measured joint velocity "
+                                     "(0: none): p = M q̇ carries the velocity's noise into r, K_O-fold", minimum=0.0),
     }
 
     def reset(self) -> None:
         super().reset()
-        self._observer = GeneralizedMomentumResidual(self._params["gain"])
+        self._observer = GeneralizedMomentumResidual(self._params["gain"],
+                                                     velocity_filter=self._params["velocity_filter"])
 
     @property
     def residual(self) -> np.ndarray | None:
