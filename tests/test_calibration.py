@@ -309,3 +309,82 @@ def test_a_failed_calibration_leaves_the_detector_as_it_was(robot, calibration_l
     got = [(d.collision, d.level, d.score) for d in detector.run(probe)]
     np.testing.assert_array_equal(np.array(got, dtype=object)[:, :2], np.array(expected, dtype=object)[:, :2])
     np.testing.assert_allclose([g[2] for g in got], [e[2] for e in expected], equal_nan=True)
+
+
+def _day(name: str) -> str:
+    return name.split("_")[0]
+
+
+@pytest.fixture(scope="module")
+def right_trials_by_name():
+    from torquewatch.io import load_samples
+
+    robot = tw.load_robot("baxter_right")
+    return {f.name: load_samples(f, robot.joint_names) for f in sorted(REAL.glob("*.bag"))}
+
+
+@real_data
+@pytest.mark.parametrize("day", ["20170908", "20170909", "20170914"])
+def test_real_right_arm_calibrated_on_one_day_is_quiet_on_the_others_with_tight_thresholds(right_trials_by_name, day):
+    """The working right arm (gripper, F/T sensor, a box picked up): calibrated on one day's collision-free trials,
+    replayed on the other days' — no alarm, and thresholds ≤ 4.0 N·m on s0, e0, e1 and ≤ 7.0 N·m on s1 (the
+    exponential-tail thresholds of before were 6.8 / 10.3 / 5.2 / 5.7 against held-out maxima of 4.4 / 6.5 / 2.9 /
+    5.5: velocity noise through p = M q̇ on s0, the unusual start pose of one trial on e1, session-to-session
+    offsets on the wrists)."""
+    robot = tw.load_robot("baxter_right")
+    calibration_trials = [log for name, log in right_trials_by_name.items() if _day(name) == day]
+    others = {name: log for name, log in right_trials_by_name.items() if _day(name) != day}
+    detector = tw.make_detector("momentum_observer", robot)
+    calibration = detector.calibrate(calibration_trials)
+    thresholds = detector.joint_thresholds
+    assert np.all(thresholds[[0, 2, 3]] <= 4.0) and thresholds[1] <= 7.0, thresholds
+    assert calibration.link_prior_scale == 0.1  # the URDF's links trusted; the last carries the gripper
+    assert np.all(thresholds / calibration.rms_after_nm < 20.0)
+    for name, log in others.items():
+        decisions = detector.run(log)
+        assert not any(d.collision for d in decisions), name
+
+
+@real_data
+def test_real_pushes_on_held_out_trials_are_caught_with_no_alarm_outside(right_trials_by_name):
+    """Short pushes (largest joint torque 3–9 N·m, 0.3–0.6 s) added to the measured torques of the other days'
+    trials: no alarm outside them, every push of ≥ 7 N·m caught (measured 100 % for momentum_observer, 93 % for
+    dynamics_pf; 3–5 N·m: 39 % / 33 %, under s1's 6.4 N·m threshold that the box and the grasp require)."""
+    from torquewatch.evaluate.metrics import score_stream
+    from torquewatch.evaluate.synthetic import add_pushes
+
+    robot = tw.load_robot("baxter_right")
+    detector = tw.make_detector("momentum_observer", robot)
+    detector.calibrate([log for name, log in right_trials_by_name.items() if _day(name) == "20170909"])
+    rng = np.random.default_rng(0)
+    caught, strong = [], []
+    for name, log in right_trials_by_name.items():
+        if _day(name) == "20170909":
+            continue
+        pushed = add_pushes(robot, log, rng)
+        metrics = score_stream(pushed, detector.run(pushed), robot=robot)
+        assert metrics.false_alarm_onsets == 0, name
+        for outcome in metrics.outcomes:
+            caught.append(outcome.detected)
+            inside = np.flatnonzero((pushed.t >= outcome.onset_t) & (pushed.t <= outcome.end_t))
+            i = inside[np.argmax(np.linalg.norm(pushed.force[inside], axis=1))]
+            link = robot.link_names[int(pushed.link[i])]
+            rotation, origin = robot.link_pose(pushed.q[i], link)
+            torque = robot.point_jacobian(pushed.q[i], link, rotation.T @ (pushed.point[i] - origin)).T @ pushed.force[i]
+            if np.max(np.abs(torque)) >= 7.0:
+                strong.append(outcome.detected)
+    assert len(caught) >= 60 and len(strong) >= 10
+    assert all(strong) and np.mean(caught) >= 0.7
+
+
+@real_data
+def test_real_right_arm_dynamics_pf_calibrated_on_one_day_is_quiet_on_the_others(right_trials_by_name):
+    """dynamics_pf calibrated on the two trials of 14 Sep: quiet on the 9 of other days. Its σ floor (0.25 N·m)
+    keeps a new session's wrist offsets (0.3–0.5 N·m) within its bias' reach (without it: alarms on 6 of 9)."""
+    robot = tw.load_robot("baxter_right")
+    detector = tw.make_detector("dynamics_pf", robot)
+    detector.calibrate([log for name, log in right_trials_by_name.items() if _day(name) == "20170914"])
+    assert np.all(detector.sigma >= 0.25)
+    for name, log in right_trials_by_name.items():
+        if _day(name) != "20170914":
+            assert not any(d.collision for d in detector.run(log)), name

@@ -187,14 +187,15 @@ def weak_push_runs(robot):
 
 def test_dynamics_pf_accumulates_the_evidence_of_weak_pushes(robot, calibrated, weak_push_runs):
     """The particles persist, so the evidence of a contact that stays put adds up over the push (the prior's
-    spread over the surfaces is paid once): ``dynamics_pf`` finds ≥ 85 % of these weak pushes (measured: 37
-    of 40; the per-joint observer 11; drawing the particles afresh at every update until a contact is in
-    sight, 32), with 0 false alarms in between."""
+    spread over the surfaces is paid once): ``dynamics_pf`` finds ≥ 35 of these 40 weak pushes (measured: 38;
+    the per-joint observer 34 since its thresholds follow the tail of its own residual (11 with an exponential
+    tail); drawing the particles afresh at every update until a contact is in sight, 32), with 0 false alarms
+    in between."""
     found = {}
     for kind in LOCATING:
         metrics = [score_stream(log, calibrated[kind].run(log), robot=robot) for log in weak_push_runs]
         assert [len(m.outcomes) for m in metrics] == [20, 20]
         assert all(m.false_alarm_onsets == 0 for m in metrics), kind
         found[kind] = sum(o.detected for m in metrics for o in m.outcomes)
-    assert found["dynamics_pf"] >= 34
-    assert found["dynamics_pf"] >= found["momentum_observer"] + 15
+    assert found["dynamics_pf"] >= 35
+    assert found["dynamics_pf"] > found["momentum_observer"]

@@ -304,10 +304,14 @@ def real_logs(real_arm):
 
 @pytest.mark.parametrize("kind", DETECTORS)
 def test_calibration_removes_false_alarms_of_model_error(robot, real_logs, kind, tmp_path):
-    detector = tw.make_detector(kind, robot)
-    uncalibrated = score_stream(real_logs["free"], detector.run(real_logs["free"]))
-    if kind != "dynamics_pf":  # its drifting bias and default prior (log κ = −6) keep it quiet here uncalibrated
+    if kind in ("residual", "momentum_observer"):  # the model error alone (2–3 N·m on s1) alarms at 2 N·m (their
+        # drifting bias, which follows up to 1 N·m of it, off)
+        uncalibrated = score_stream(real_logs["free"], tw.make_detector(kind, robot, bias_time=0.0, threshold_nm=2.0)
+                                    .run(real_logs["free"]))
         assert uncalibrated.false_alarm_onsets > 0
+    elif kind == "seed_pf":  # its drifting bias and default prior (log κ = −6) keep dynamics_pf quiet uncalibrated
+        assert score_stream(real_logs["free"], tw.make_detector(kind, robot).run(real_logs["free"])).false_alarm_onsets > 0
+    detector = tw.make_detector(kind, robot)
 
     calibration = detector.calibrate(real_logs["calibration"], false_alarms_per_hour=0.1)
     assert np.all(calibration.rms_after_nm < 0.6)  # down to the sensor noise
@@ -352,5 +356,18 @@ def test_threshold_for_rate_extrapolates_conservatively():
     loose = threshold_for_rate(values, false_alarms_per_hour=100.0, samples_per_hour=360000)
     strict = threshold_for_rate(values, false_alarms_per_hour=0.01, samples_per_hour=360000)
     assert values.max() < loose < strict
-    # exact two-sided Gaussian quantile for p = 0.01 / 360000 is 5.6σ: the exponential tail is above it
-    assert strict > 5.6
+    # exact two-sided Gaussian quantile for p = 0.01 / 360000 is 5.55σ: the tail fit gets near it (an exponential
+    # tail said 7.4σ, a free generalized Pareto shape 4.6–5.0σ)
+    assert 5.0 < strict < 5.8
+    # an exponential tail (true ξ = 0) is extrapolated as one: its exact quantile is log(1/p)
+    exponential = np.random.default_rng(1).exponential(size=20000)
+    p = 0.01 / 360000
+    assert threshold_for_rate(exponential, false_alarms_per_hour=0.01, samples_per_hour=360000) == \
+        pytest.approx(np.log(1 / p), rel=0.15)
+    # correlated values: a run over the threshold is one onset, so a stream of runs of 10 equal values gets the
+    # threshold of a stream of its distinct values at a tenth of the rate per sample
+    runs = np.repeat(values[:2000], 10)
+    declustered = threshold_for_rate(runs, false_alarms_per_hour=0.01, samples_per_hour=360000)
+    assert declustered == pytest.approx(
+        threshold_for_rate(values[:2000], false_alarms_per_hour=0.01, samples_per_hour=36000), rel=0.1)
+    assert declustered < 0.92 * threshold_for_rate(values[:2000], false_alarms_per_hour=0.01, samples_per_hour=360000)

@@ -13,7 +13,8 @@ METRIC_KEYS = {"false_alarms_per_hour", "detection_rate", "median_delay_s", "p95
                "force_rel_err_median", "force_magnitude_rel_err_median", "force_magnitude_rel_err_p90",
                "min_detectable_force_n", "auc", "false_alarms_per_hour_upper95",
                "false_alarm_onsets", "contact_free_hours", "detection_by_force", "detection_by_force_and_link",
-               "min_detectable_force_by_link_n", "detection_rate_10n_and_above"}
+               "min_detectable_force_by_link_n", "detection_rate_10n_and_above", "detection_by_signature",
+               "contacts_by_signature", "detection_rate_signature_10_and_above", "sensitivity_map_check_by_link"}
 
 
 def test_local_processes_give_the_serial_result():
@@ -75,6 +76,34 @@ def test_detection_by_force_and_the_bound_of_no_false_alarm():
     assert m["detection_by_force_and_link"]["6"]["10"] == 0.5
     assert m["min_detectable_force_by_link_n"] == {"2": 5.0, "6": 20.0}
     assert m["detection_rate_10n_and_above"] == pytest.approx(6 / 7)
+
+
+def test_detection_by_signature_and_the_map_check():
+    """Contacts are binned by their torque signature s; per link, the level the sensitivity map predicts (a push is
+    detectable when its level reaches the map's minimum along it) is set beside the measured one, and a link the
+    map calls insensitive but that is detected from low forces does not agree."""
+    def contact(link, level, detected, signature, map_min):
+        return {"onset_t": 0.0, "end_t": 0.3, "link_true": link, "force_true_n": level, "detected": detected,
+                "delay_s": 0.02 if detected else None, "link_estimated": link if detected else None,
+                "force_rel_err": 0.1 if detected else None, "force_level_n": level, "signature": signature,
+                "map_min_force_n": map_min}
+
+    levels = (3.0, 5.0, 10.0, 20.0, 40.0)
+    # link 4: detected from 10 N, the map says 8 N (agrees); link 1: detected from 10 N, the map says 30 N: it
+    # predicts 40 N, two levels off (disagrees)
+    outcomes = [contact(4, f, f >= 10.0, f / 1.0, 8.0) for f in levels] + \
+        [contact(1, f, f >= 10.0, f / 2.0, 30.0) for f in levels]
+    results = [{"sim_s": 3600.0, "detectors": {"d": {"contact_free_s": 3600.0, "false_alarm_onsets": 0,
+                                                      "outcomes": outcomes, "positives": [1.0], "negatives": [0.1]}}}]
+    m = detector_metrics(results, "d")
+    # signatures: link 4: 3, 5, 10, 20, 40; link 1: 1.5, 2.5, 5, 10, 20
+    assert m["contacts_by_signature"] == {"<3": 2, "3-5": 1, "5-10": 2, "10-20": 2, ">=20": 3}
+    assert m["detection_by_signature"] == {"<3": 0.0, "3-5": 0.0, "5-10": 0.5, "10-20": 1.0, ">=20": 1.0}
+    assert m["detection_rate_signature_10_and_above"] == 1.0
+    check = m["sensitivity_map_check_by_link"]
+    assert check["4"] == {"measured_n": 10.0, "map_n": 10.0, "agrees": True, "push_agreement": 1.0}
+    assert check["1"]["measured_n"] == 10.0 and check["1"]["map_n"] == 40.0 and not check["1"]["agrees"]
+    assert check["1"]["push_agreement"] == pytest.approx(0.6)
 
 
 def test_ray_gives_the_local_result():

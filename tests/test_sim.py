@@ -221,7 +221,7 @@ def test_log_roundtrip_and_bad_files(robot, tmp_path):
 # -- the main job --------------------------------------------------------------------------------------------
 SUMMARY_KEYS = {"name", "moves_commanded", "moves_completed", "collision_detected", "detected_during_move", "halted",
                 "contact_onset_t", "detection_t", "true_force_n", "estimated_force_n", "true_link", "estimated_link",
-                "reaction", "force_after_alarm_n"}
+                "reaction", "force_after_alarm_n", "estimate_after_100ms"}
 
 
 @pytest.mark.parametrize("detector,seed,payload", [("momentum_observer", 0, 0.0), ("seed_pf", 0, 0.0),
@@ -242,7 +242,9 @@ def test_demo_end_to_end(detector, seed, payload, tmp_path):
     assert free == {"name": "free", "moves_commanded": 10, "moves_completed": 10, "collision_detected": False,
                     "detected_during_move": None, "halted": False, "contact_onset_t": None, "detection_t": None,
                     "true_force_n": None, "estimated_force_n": None, "true_link": None, "estimated_link": None,
-                    "reaction": "halt", "force_after_alarm_n": {"alarm": None, "0.5": None, "2.0": None}}
+                    "reaction": "halt", "force_after_alarm_n": {"alarm": None, "0.5": None, "2.0": None},
+                    "estimate_after_100ms": {"t": None, "estimated_link": None, "estimated_force_n": None,
+                                             "true_link": None, "true_force_n": None}}
     assert hold["collision_detected"] and hold["detected_during_move"] == 4 and hold["halted"]
     assert hold["moves_completed"] == 3 and hold["contact_onset_t"] < hold["detection_t"]
     # the contact starts when the grip's force first exceeds 1 N, once move 4 pulls against it
@@ -251,6 +253,18 @@ def test_demo_end_to_end(detector, seed, payload, tmp_path):
     after = hold["force_after_alarm_n"]
     assert after["alarm"] == pytest.approx(hold["true_force_n"]) and after["2.0"] is not None
     assert hold["estimated_force_n"] > 0.0 and hold["estimated_link"] in tw.load_robot("baxter_left").link_names
+    # the estimate a reaction acts on: the last one within 100 ms of the alarm, beside the truth then
+    later = hold["estimate_after_100ms"]
+    assert later["t"] == pytest.approx(hold["detection_t"] + 0.1)
+    assert later["estimated_link"] in tw.load_robot("baxter_left").link_names and later["estimated_force_n"] > 0.0
+    settled = [d for d in result.runs["hold_after_move_3"].decisions
+               if hold["detection_t"] < d.t <= hold["detection_t"] + 0.1 + 1e-9 and d.force is not None]
+    if settled:
+        assert later["estimated_link"] == settled[-1].link
+        assert later["estimated_force_n"] == pytest.approx(float(np.linalg.norm(settled[-1].force)))
+    truth = result.runs["hold_after_move_3"].log
+    index = int(np.searchsorted(truth.t, later["t"] - 1e-9))
+    assert later["true_force_n"] == pytest.approx(float(np.linalg.norm(truth.force[index])))
     assert expected_outcome(summary) == []
     # halting means commanding the measured position: the command stops at the arm
     run = result.runs["hold_after_move_3"]

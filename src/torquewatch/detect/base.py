@@ -161,6 +161,7 @@ class Calibration:
     rms_in_sample_nm : (nq,) the same on the data it was fitted to
     noise_nm : (nq,) joint-torque sensor noise estimated from the data
     folds : cross-validation folds the thresholds were chosen on
+    link_prior_scale : the links' prior spread the identification chose (``calibration.choose_link_prior``)
     """
 
     dynamic_parameters: np.ndarray
@@ -180,6 +181,7 @@ class Calibration:
     trials: int = 1
     folds: int = 0
     contact_alarms_per_hour: float | None = None
+    link_prior_scale: float | None = None
 
     _ARRAYS: ClassVar[tuple[str, ...]] = ("dynamic_parameters", "damping", "friction", "rms_before_nm",
                                           "rms_after_nm")
@@ -191,7 +193,8 @@ class Calibration:
                 "spring_joints": list(self.spring_joints), "thresholds": _jsonable(self.thresholds),
                 "false_alarms_per_hour": self.false_alarms_per_hour,
                 "contact_alarms_per_hour": self.contact_alarms_per_hour, "samples": self.samples,
-                "duration_s": self.duration_s, "trials": self.trials, "folds": self.folds}
+                "duration_s": self.duration_s, "trials": self.trials, "folds": self.folds,
+                "link_prior_scale": self.link_prior_scale}
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "Calibration":
@@ -205,7 +208,8 @@ class Calibration:
                        duration_s=float(data["duration_s"]), spring_joints=tuple(data.get("spring_joints", ())),
                        trials=int(data.get("trials", 1)), folds=int(data.get("folds", 0)),
                        contact_alarms_per_hour=None if data.get("contact_alarms_per_hour") is None else
-                       float(data["contact_alarms_per_hour"]))
+                       float(data["contact_alarms_per_hour"]),
+                       link_prior_scale=None if data.get("link_prior_scale") is None else float(data["link_prior_scale"]))
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"calibration: invalid or incomplete calibration record ({err})") from err
 
@@ -424,32 +428,33 @@ class Detector(ABC):
 
     def _calibrate(self, samples, false_alarms_per_hour: float, contact_alarms_per_hour: float, *, identify: bool,
                    spring_joints, torque_noise) -> Calibration:
-        from .calibration import as_trials, cross_validation_folds, estimate_noise, identify_dynamics, \
-            model_rms_error
+        from .calibration import LINK_PRIOR_SCALE, as_trials, choose_link_prior, cross_validation_folds, \
+            estimate_noise, identify_dynamics, model_rms_error
 
         trials = as_trials(samples, self.nominal_robot.nq)
         nominal = self.nominal_robot if spring_joints is None else \
             self.nominal_robot.with_spring_joints(tuple(spring_joints))
         max_gap = self._params["max_gap"]
         folds = cross_validation_folds(trials) if identify else [(trials, trials)]
-        held_values, held_errors, held_samples = [], [], 0
-        for fit, held in folds:
-            robot = identify_dynamics(nominal, fit, torque_noise=torque_noise, max_gap=max_gap).robot \
-                if identify else nominal
+        link_prior = LINK_PRIOR_SCALE
+        if identify:
+            link_prior, fold_robots, rms_after = choose_link_prior(nominal, folds, torque_noise=torque_noise,
+                                                                   max_gap=max_gap)
+        else:
+            fold_robots, rms_after = [nominal], model_rms_error(nominal, trials, max_gap=max_gap)
+        held_values = []
+        for robot, (fit, held) in zip(fold_robots, folds):
             self._use_model(robot)
             held_values.append(self._scores_over(held))
-            count = sum(len(log) for log in held)
-            held_errors.append(model_rms_error(robot, held, max_gap=max_gap) ** 2 * count)
-            held_samples += count
         if identify:
-            identified = identify_dynamics(nominal, trials, torque_noise=torque_noise, max_gap=max_gap)
+            identified = identify_dynamics(nominal, trials, torque_noise=torque_noise, max_gap=max_gap,
+                                           link_prior_scale=link_prior)
             robot, rms_before, rms_in, noise = (identified.robot, identified.rms_before_nm,
                                                 identified.rms_after_nm, identified.noise_nm)
         else:
             robot = nominal
             rms_before = rms_in = model_rms_error(robot, trials, max_gap=max_gap)
             noise = estimate_noise(trials, max_gap=max_gap)
-        rms_after = np.sqrt(np.sum(held_errors, axis=0) / held_samples)
         values = np.concatenate(held_values)
         duration = sum(log.duration for log in trials)
         held_duration = sum(log.duration for _, held in folds for log in held)
@@ -469,7 +474,8 @@ class Detector(ABC):
             false_alarms_per_hour=false_alarms_per_hour, contact_alarms_per_hour=contact_alarms_per_hour,
             samples=sum(len(log) for log in trials),
             duration_s=duration, rms_before_nm=rms_before, rms_after_nm=rms_after, rms_in_sample_nm=rms_in,
-            noise_nm=noise, trials=len(trials), folds=len(folds) if identify else 0)
+            noise_nm=noise, trials=len(trials), folds=len(folds) if identify else 0,
+            link_prior_scale=link_prior if identify else None)
         self.reset()
         return self._calibration
 

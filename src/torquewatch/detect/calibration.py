@@ -36,7 +36,7 @@ from ..model import SPRING_BASIS_SIZE, Robot, smooth_sign, spring_basis
 from ..samples import InputError, Sample, SampleLog
 from .filters import offline_derivatives, torque_noise
 
-__all__ = ["Identification", "identify_dynamics", "model_rms_error", "prior_std", "threshold_for_rate",
+__all__ = ["Identification", "identify_dynamics", "choose_link_prior", "model_rms_error", "prior_std", "threshold_for_rate",
            "as_trials", "cross_validation_folds"]
 
 MASS_RELATIVE_STD = 0.1     # of each link mass
@@ -51,22 +51,25 @@ SPRING_STD = (30.0, 30.0, 3.0, 3.0)  # spring torque coefficients (N·m per basi
                                      # mostly its first harmonic (a geometric spring's torque is near-sinusoidal)
 LINK_PRIOR_SCALE = 0.1      # the prior of every link but the last (which carries what the URDF lacks) is this much
                             # tighter: on real Baxter recordings the URDF's links held better across poses than a fit
+LOOSE_LINK_PRIOR_SCALE = 1.0  # ... unless the held-out error says otherwise (choose_link_prior)
 MIN_MASS_FRACTION = 0.2     # identified masses stay above this fraction of the URDF's
 NOISE_FLOOR = 0.02          # the estimated torque noise is at least this (N·m): a weight, not a claim
+MIN_TAIL_SHAPE = -0.1       # the tail fit's shape ξ is at least this (a Gaussian's fitted ξ beyond its 95 % quantile
+                            # is ≈ −0.13, but extrapolating with it under-reaches the Gaussian's far tail)
 MAX_FOLDS = 5               # cross-validation folds at most
 BLOCKS_OF_ONE_TRIAL = 4     # one trial is cut into this many contiguous folds
 
 
-def prior_std(robot: Robot) -> np.ndarray:
+def prior_std(robot: Robot, link_prior_scale: float = LINK_PRIOR_SCALE) -> np.ndarray:
     """Prior standard deviations of [π (10 nq), damping (nq), Coulomb (nq), offsets (nq), springs (4 per
-    spring-loaded joint)] (SI units)."""
+    spring-loaded joint)] (SI units); the links but the last at ``link_prior_scale`` of a CAD model's spread."""
     params = robot.dynamic_parameters()
     std = np.empty_like(params)
     mass = params[:, 0]
     std[:, 0] = MASS_RELATIVE_STD * mass
     std[:, 1:4] = (mass * COM_STD_M + MASS_RELATIVE_STD * np.abs(params[:, 1:4]).max(axis=1))[:, None]
     std[:, 4:] = INERTIA_RELATIVE_STD * np.maximum(np.abs(params[:, 4:]), 0.01)
-    std[:-1] *= LINK_PRIOR_SCALE
+    std[:-1] *= link_prior_scale
     std[-1, 0] = np.hypot(std[-1, 0], PAYLOAD_STD_KG)
     std[-1, 1:4] = np.hypot(std[-1, 1:4], PAYLOAD_STD_KG * PAYLOAD_REACH_M)
     std[-1, 4:] = np.hypot(std[-1, 4:], PAYLOAD_STD_KG * PAYLOAD_REACH_M ** 2)
@@ -174,7 +177,8 @@ def estimate_noise(trials: list[SampleLog], *, max_gap: float = 0.2) -> np.ndarr
 
 
 def identify_dynamics(robot: Robot, trials: SampleLog | list[SampleLog], *, torque_noise: np.ndarray | float | None = None,
-                      max_samples: int = 4000, max_gap: float = 0.2) -> Identification:
+                      max_samples: int = 4000, max_gap: float = 0.2,
+                      link_prior_scale: float = LINK_PRIOR_SCALE) -> Identification:
     """Identify link inertial parameters, friction, sensor offsets and spring torques (MAP least squares).
 
     Parameters
@@ -185,6 +189,8 @@ def identify_dynamics(robot: Robot, trials: SampleLog | list[SampleLog], *, torq
     torque_noise : joint-torque noise std (N·m, scalar or (nq,)); default: estimated from the data
     max_samples : at most this many samples (evenly spaced over all trials) enter the fit
     max_gap : s, derivatives are not taken across a longer gap between samples
+    link_prior_scale : the prior spread of the links but the last, as a fraction of a CAD model's (see
+        :func:`prior_std`, :func:`choose_link_prior`)
 
     Raises
     ------
@@ -224,7 +230,7 @@ def identify_dynamics(robot: Robot, trials: SampleLog | list[SampleLog], *, torq
     prior_mean = np.concatenate([robot.dynamic_parameters().reshape(-1), robot.damping, robot.friction,
                                  robot.torque_offset, robot.spring_coefficients.reshape(-1),
                                  np.zeros(nq * n_trials)])
-    std = np.concatenate([prior_std(robot), np.full(nq * n_trials, TRIAL_OFFSET_STD)])
+    std = np.concatenate([prior_std(robot, link_prior_scale), np.full(nq * n_trials, TRIAL_OFFSET_STD)])
     min_mass = MIN_MASS_FRACTION * prior_mean[0:n_inertial:10]
     flat_design = design.reshape(-1, n_columns)
 
@@ -264,6 +270,28 @@ def identify_dynamics(robot: Robot, trials: SampleLog | list[SampleLog], *, torq
     return Identification(identified, before, after, noise)
 
 
+def choose_link_prior(robot: Robot, folds: list[tuple[list[SampleLog], list[SampleLog]]], *,
+                      torque_noise=None, max_gap: float = 0.2) -> tuple[float, list[Robot], np.ndarray]:
+    """The links' prior spread by cross-validation: :data:`LINK_PRIOR_SCALE` (the URDF's links trusted) unless
+    :data:`LOOSE_LINK_PRIOR_SCALE` fits the held-out folds clearly better on some joint (its RMS error more than
+    10 % + 0.1 N·m lower: e.g. Baxter's idle left arm, whose s1 the tight prior leaves 6 N·m off). Returns the
+    scale, the models identified on each fold's fit trials with it, and the held-out RMS error (nq,) N·m."""
+    results = {}
+    for scale in (LINK_PRIOR_SCALE, LOOSE_LINK_PRIOR_SCALE):
+        robots, squared, count = [], 0.0, 0
+        for fit, held in folds:
+            model = identify_dynamics(robot, fit, torque_noise=torque_noise, max_gap=max_gap,
+                                      link_prior_scale=scale).robot
+            n = sum(len(log) for log in held)
+            squared = squared + model_rms_error(model, held, max_gap=max_gap) ** 2 * n
+            count += n
+            robots.append(model)
+        results[scale] = (robots, np.sqrt(squared / count))
+    tight, loose = results[LINK_PRIOR_SCALE][1], results[LOOSE_LINK_PRIOR_SCALE][1]
+    scale = LOOSE_LINK_PRIOR_SCALE if np.any(tight > 1.1 * loose + 0.1) else LINK_PRIOR_SCALE
+    return scale, *results[scale]
+
+
 def lag1_autocorrelation(residual: np.ndarray) -> np.ndarray:
     """ρ per joint (nq,), the lag-1 autocorrelation of the rows (T, nq) of a residual (rows with NaN are
     dropped), clipped to [0, 0.999]."""
@@ -288,9 +316,11 @@ def threshold_for_rate(values: np.ndarray, *, false_alarms_per_hour: float, samp
     """A threshold that collision-free ``values`` exceed at about ``false_alarms_per_hour`` onsets per hour.
 
     Peaks over threshold: the values above their ``1 − tail_fraction`` quantile u are fitted by a generalized
-    Pareto distribution (probability-weighted moments; its shape ξ kept in [−0.5, 0]: lighter than exponential
-    where the data say so, never heavier, so spikes do not make it explode), and the exceedance probability is
-    extrapolated from it. Onsets, not samples, are counted: the rate of exceedance runs is the extremal index
+    Pareto distribution (probability-weighted moments; its shape ξ kept in [:data:`MIN_TAIL_SHAPE`, 0]: a little
+    lighter than exponential where the data say so, never heavier, so spikes do not make it explode), and the
+    exceedance probability is extrapolated from it. (Measured: for |N(0, 1)| values and p = 2.8·10⁻⁸ it gives
+    5.1–5.2 against the exact 5.55, the exponential tail 7.4; on real Baxter recordings the exponential tail set
+    thresholds 1.4–2× the largest held-out residual.) Onsets, not samples, are counted: the rate of exceedance runs is the extremal index
     θ (runs of the values over u per value over u) times the rate of exceedances. The result is never below
     the largest value seen, plus ``margin`` times its distance from the median.
 
@@ -325,7 +355,7 @@ def threshold_for_rate(values: np.ndarray, *, false_alarms_per_hour: float, samp
 
 
 def _generalized_pareto_pwm(excess: np.ndarray) -> tuple[float, float]:
-    """Scale σ and shape ξ (clipped to [−0.5, 0]) of a generalized Pareto fit to ``excess`` (sorted, ≥ 0) by
+    """Scale σ and shape ξ (clipped to [:data:`MIN_TAIL_SHAPE`, 0]) of a generalized Pareto fit to ``excess`` (sorted, ≥ 0) by
     probability-weighted moments (Hosking & Wallis 1987); (mean, 0) — exponential — for fewer than 10 values."""
     n = excess.size
     if n < 10:
@@ -335,6 +365,6 @@ def _generalized_pareto_pwm(excess: np.ndarray) -> tuple[float, float]:
     if a0 - 2.0 * a1 <= 0:
         return a0, 0.0
     k = a0 / (a0 - 2.0 * a1) - 2.0   # Hosking's k = −ξ
-    shape = float(np.clip(-k, -0.5, 0.0))
+    shape = float(np.clip(-k, MIN_TAIL_SHAPE, 0.0))
     scale = a0 * (1.0 - shape)       # the mean excess of a GPD is σ / (1 − ξ)
     return scale, shape

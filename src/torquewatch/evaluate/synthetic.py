@@ -16,7 +16,7 @@ from ..model import Robot, perturbed_robot, random_surface_push, random_targets
 from ..samples import InputError, SampleLog
 from ..trajectory import quintic
 
-__all__ = ["ContactEvent", "Motion", "quintic", "moves_and_rests", "random_contact", "synthesize", "contact_stream",
+__all__ = ["ContactEvent", "Motion", "quintic", "moves_and_rests", "random_contact", "synthesize", "contact_stream", "add_pushes",
            "perturbed_robot"]
 
 
@@ -146,3 +146,41 @@ def contact_stream(robot: Robot, rng: np.random.Generator, *, n_moves: int, phas
                                        magnitude=magnitude, min_peak_torque=min_peak_torque))
     return synthesize(robot, motion, rng, contacts=tuple(contacts), torque_noise=torque_noise,
                       velocity_noise=velocity_noise)
+
+
+def add_pushes(robot: Robot, log: SampleLog, rng: np.random.Generator, *, peak_torque_nm: tuple[float, float] = (3.0, 9.0),
+               every_s: float = 4.0, first_s: float = 3.0, duration_s: tuple[float, float] = (0.3, 0.6),
+               first_link: int = 2) -> SampleLog:
+    """``log`` (a recording: its arm, noise, model error and task contacts kept) with short pushes added to its
+    measured torques, τ − J_cᵀF, and their ground truth (contact, link, force, point; a recording's own contacts are
+    unknown, so they count as contact-free). A push every ``every_s`` s from ``first_s`` s: ``duration_s`` long
+    (raised-cosine envelope), at a random point of a random link from ``first_link`` on, within 30° of the inward
+    normal, its force scaled so that its largest joint torque max_j |(J_cᵀF)_j| at the push's middle is uniform in
+    ``peak_torque_nm`` N·m."""
+    from dataclasses import replace
+
+    tau = log.tau.copy()
+    n = len(log)
+    contact, link_of = np.zeros(n, bool), np.full(n, -1)
+    force_of, point_of = np.zeros((n, 3)), np.zeros((n, 3))
+    start = log.t[0] + first_s
+    while start + every_s / 2 < log.t[-1]:
+        duration = rng.uniform(*duration_s)
+        link = int(rng.integers(first_link, robot.nq))
+        name = robot.link_names[link]
+        point, direction = random_surface_push(robot, link, rng)
+        peak = rng.uniform(*peak_torque_nm)
+        inside = np.flatnonzero((log.t >= start) & (log.t <= start + duration))
+        if inside.size:
+            middle = inside[len(inside) // 2]
+            rotation, _ = robot.link_pose(log.q[middle], name)
+            per_newton = robot.point_jacobian(log.q[middle], name, point).T @ (rotation @ direction)
+            magnitude = peak / max(float(np.max(np.abs(per_newton))), 1e-9)
+            for i in inside:
+                rotation, origin = robot.link_pose(log.q[i], name)
+                force = np.sin(np.pi * (log.t[i] - start) / duration) ** 2 * magnitude * (rotation @ direction)
+                tau[i] -= robot.point_jacobian(log.q[i], name, point).T @ force
+                contact[i], link_of[i], force_of[i], point_of[i] = np.linalg.norm(force) > 1e-9, link, force, \
+                    origin + rotation @ point
+        start += every_s
+    return replace(log, tau=tau, contact=contact, link=link_of, force=force_of, point=point_of)
