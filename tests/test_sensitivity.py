@@ -143,3 +143,26 @@ def test_sensitivity_command(tmp_path):
                         (["--every", "0", "--log", "x.npz"], "every")):
         bad = runner.invoke(app, ["sensitivity", "--no-calibrate", *args])
         assert bad.exit_code != 0 and field in (bad.output + str(bad.exception)), args
+
+
+def test_sensitivity_over_the_poses_of_a_log(tmp_path, robot):
+    """--log: every pose of a recording, one every --every s, aggregated per link; the map over two poses is the
+    map of each pose pooled (the per-point minima do not depend on the other poses)."""
+    from typer.testing import CliRunner
+
+    from torquewatch.cli import app
+    from torquewatch.evaluate import synthetic
+    from torquewatch.io import write_log
+
+    log = synthetic.contact_stream(robot, np.random.default_rng(2), n_moves=2, phase=None)
+    path = write_log(tmp_path / "run.npz", log, meta={"robot": robot.name})
+    result = CliRunner().invoke(app, ["sensitivity", "--detector", "momentum_observer", "--no-calibrate", "--log",
+                                      str(path), "--every", "1.0", "--out", str(tmp_path / "map"), "--json"])
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.stdout)
+    expected_poses = len(np.unique(np.searchsorted(log.t, np.arange(log.t[0], log.t[-1] + 1e-9, 1.0))))
+    assert payload["poses"] == expected_poses > 2 and "run.npz" in payload["pose"]
+    detector = tw.make_detector("momentum_observer", robot)
+    both = sensitivity_map(detector, log.q[[0, -1]])
+    first, last = sensitivity_map(detector, log.q[0]), sensitivity_map(detector, log.q[-1])
+    np.testing.assert_allclose(both.normal_n, np.concatenate([first.normal_n, last.normal_n]))
