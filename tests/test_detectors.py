@@ -371,3 +371,20 @@ def test_threshold_for_rate_extrapolates_conservatively():
     assert declustered == pytest.approx(
         threshold_for_rate(values[:2000], false_alarms_per_hour=0.01, samples_per_hour=36000), rel=0.1)
     assert declustered < 0.92 * threshold_for_rate(values[:2000], false_alarms_per_hour=0.01, samples_per_hour=360000)
+
+
+def test_a_calibrated_configuration_saved_before_the_bias_and_velocity_filter_loads_without_them(robot, tmp_path):
+    """Its thresholds were chosen without the drifting bias and the velocity low-pass: they stay off."""
+    import json
+
+    log = synthetic.contact_stream(robot, np.random.default_rng(3), n_moves=4, phase=None)
+    detector = tw.make_detector("momentum_observer", robot)
+    detector.calibrate(log)
+    config = detector.config()
+    del config["params"]["bias_time"], config["params"]["velocity_filter"]
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(config))
+    loaded = tw.load_detector(path, robot)
+    assert loaded.params["bias_time"] == 0.0 and loaded.params["velocity_filter"] == 0.0
+    detector.save(path)
+    assert tw.load_detector(path, robot).params["bias_time"] == 10.0

@@ -166,3 +166,50 @@ def test_sensitivity_over_the_poses_of_a_log(tmp_path, robot):
     both = sensitivity_map(detector, log.q[[0, -1]])
     first, last = sensitivity_map(detector, log.q[0]), sensitivity_map(detector, log.q[-1])
     np.testing.assert_allclose(both.normal_n, np.concatenate([first.normal_n, last.normal_n]))
+
+
+def test_link_summary_is_area_weighted_and_the_rule_is_its_own(robot, neutral):
+    """Per-link quantiles weigh each point by the area it stands for (a point standing for most of the area sets
+    the median and the p90); a rule's scale is a read-only copy of the detector's thresholds."""
+    from dataclasses import replace
+
+    detector = tw.make_detector("momentum_observer", robot)
+    result = sensitivity_map(detector, neutral)
+    on = np.flatnonzero(result.surface.link == 6)
+    values = np.arange(1.0, len(on) + 1.0)
+    normal = result.normal_n.copy()
+    normal[0, on] = values
+    area = result.surface.area.copy()
+    area[on] = 1.0
+    area[on[2]] = 10.0 * len(on)  # the third point stands for most of the wrist
+    weighted = replace(result, normal_n=normal, surface=replace(result.surface, area=area))
+    entry = weighted.link_summary()["left_wrist"]["normal"]
+    assert entry["median_n"] == 3.0 and entry["p90_n"] == 3.0
+    area[on[2]] = 1.0  # equal areas: the plain quantiles
+    plain = replace(result, normal_n=normal, surface=replace(result.surface, area=area)).link_summary()
+    assert plain["left_wrist"]["normal"]["median_n"] == pytest.approx(np.quantile(values, 0.5), abs=1.0)
+    assert plain["left_wrist"]["normal"]["p90_n"] == pytest.approx(np.quantile(values, 0.9), abs=1.0)
+    rule = detector.detection_rule(neutral)
+    with pytest.raises(ValueError):
+        rule.scale[0] = 100.0
+    assert np.all(detector.joint_thresholds < 100.0)
+
+
+def test_simulated_pushes_press_on_the_arm_as_the_map_assumes(robot, neutral):
+    """The running detector's estimate of the simulated push is +J_cᵀF (the sign the map and the signature use)."""
+    from torquewatch.samples import Sample
+
+    detector = tw.make_detector("momentum_observer", robot, bias_time=0.0)
+    link, point, direction = 5, np.array([0.05, 0.0, 0.0]), np.array([0.0, 0.0, -1.0])
+    per_newton = robot.point_jacobian(neutral, robot.link_names[link], point).T @ direction
+    tau = robot.expected_torque(neutral, np.zeros(robot.nq), np.zeros(robot.nq)) - 5.0 * per_newton
+    for i in range(100):
+        decision = detector.update(Sample(t=0.01 * i, q=neutral, qd=np.zeros(robot.nq), tau=tau))
+    np.testing.assert_allclose(decision.external_torque, 5.0 * per_newton, atol=1e-3)
+    np.testing.assert_allclose(decision.predicted_tau - tau, decision.external_torque, atol=1e-9)
+    # with the drifting bias on, what it follows leaves both the estimate and the prediction
+    drifting = tw.make_detector("momentum_observer", robot, bias_time=1.0)
+    for i in range(100):
+        decision = drifting.update(Sample(t=0.01 * i, q=neutral, qd=np.zeros(robot.nq), tau=tau))
+    assert np.max(np.abs(decision.external_torque - 5.0 * per_newton)) > 0.05
+    np.testing.assert_allclose(decision.predicted_tau - tau, decision.external_torque, atol=1e-9)

@@ -550,7 +550,7 @@ def _parse_pose(text: str, model) -> "np.ndarray":
 def sensitivity(
     config: Optional[Path] = typer.Option(None, help="Calibrated detector configuration (from `calibrate`)."),
     detector: Optional[str] = typer.Option(None, help="Detector, calibrated here on a collision-free run of the "
-                                           "simulated arm (default: the default detector; ignored with --config)."),
+                                           "simulated arm (default: the default detector; not with --config)."),
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
     pose: Optional[list[str]] = typer.Option(None, help="Pose: a named pose (neutral, zero, mid_range) or the joint "
                                              "angles in rad, comma-separated; repeat for several (default: neutral)."),
@@ -586,6 +586,8 @@ def sensitivity(
         raise InputError(f"every: expected a positive time (s), got {every}")
     if not (math.isfinite(rate) and rate > 0):
         raise InputError(f"rate: expected a positive rate (Hz), got {rate}")
+    if not (math.isfinite(friction) and friction >= 0):
+        raise InputError(f"friction: expected a non-negative coefficient, got {friction}")
     model = load_robot(robot)
     kind = detector or DEFAULT_DETECTOR
     if config is None:
@@ -600,6 +602,10 @@ def sensitivity(
         poses = np.array([_parse_pose(text, model) for text in names])
         label = names[0] if len(names) == 1 and names[0] in model.named_poses else \
             (poses[0].tolist() if len(poses) == 1 else [p.tolist() for p in poses])
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"out: cannot create {str(out)!r}: {err.strerror}") from None
     _log_to_stderr()
     if config is not None:
         det = load_detector(config, model)

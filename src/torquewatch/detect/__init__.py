@@ -36,6 +36,9 @@ __all__ = ["Calibration", "Decision", "Detector", "Parameter", "available_detect
 _REGISTRY: dict[str, type[Detector]] = {cls.kind: cls for cls in (SeedParticleFilter, TorqueResidual,
                                                                   MomentumObserver, DynamicsParticleFilter)}
 DEFAULT_DETECTOR = "momentum_observer"
+#: Parameters added after configurations were first saved, off (0) in a calibrated configuration that lacks
+#: them: its thresholds were chosen without them.
+UNCALIBRATED_WITHOUT = ("velocity_filter", "bias_time")
 
 
 def available_detectors() -> list[str]:
@@ -65,7 +68,13 @@ def load_detector(path: str | Path, robot: Robot) -> Detector:
         raise InputError(f"config: {str(path)!r} is not JSON: {err}") from err
     if not isinstance(config, dict) or "kind" not in config:
         raise InputError(f"config: {str(path)!r} has no detector 'kind'")
-    detector = make_detector(config["kind"], robot, **config.get("params", {}))
+    params = dict(config.get("params", {}))
+    if config.get("calibration"):  # calibrated before these terms existed: its thresholds were chosen without them
+        spec = detector_class(config["kind"]).parameter_spec()
+        for name in UNCALIBRATED_WITHOUT:
+            if name in spec and name not in params:
+                params[name] = 0.0
+    detector = make_detector(config["kind"], robot, **params)
     if config.get("calibration"):
         detector._apply_calibration(Calibration.from_dict(config["calibration"]))
     return detector

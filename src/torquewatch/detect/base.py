@@ -50,9 +50,10 @@ class DetectionRule:
     def __post_init__(self) -> None:
         if self.kind not in ("per_joint", "quadratic"):
             raise InputError(f"kind: expected per_joint or quadratic, got {self.kind!r}")
-        scale = np.asarray(self.scale, dtype=float)
+        scale = np.array(self.scale, dtype=float)  # a copy: the detector's thresholds stay its own
         if scale.ndim != 1 or not np.all(scale > 0) or not np.all(np.isfinite(scale)):
             raise InputError("scale: expected positive finite values (N·m)")
+        scale.setflags(write=False)
         object.__setattr__(self, "scale", scale)
 
     def min_force(self, torque_per_newton: np.ndarray) -> np.ndarray:

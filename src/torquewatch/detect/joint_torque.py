@@ -74,9 +74,12 @@ class JointTorqueDetector(Detector):
 
     def detection_rule(self, q: np.ndarray, *, rate_hz: float = 100.0) -> DetectionRule:
         """Per joint: a constant push is detected when some |τ_ext,j| reaches θ_j (at rest the estimate τ̂_ext
-        settles on τ_ext; ``debounce`` only delays it)."""
+        settles on τ_ext; ``debounce`` only delays it). A push that builds up slowly (over many ``bias_time``)
+        is partly followed by the drifting bias, by at most ``bias_limit`` per joint."""
         return DetectionRule("per_joint", self._joint_thresholds, 1.0,
-                             "computed: min over joints of θ_j / |(Jᵀd)_j|, θ the collision level's per-joint thresholds")
+                             "computed: min over joints of θ_j / |(Jᵀd)_j|, θ the collision level's per-joint thresholds "
+                             f"(for a push that builds up over many times bias_time, up to θ_j + bias_limit = θ_j + "
+                             f"{self._params['bias_limit']:g} N·m)")
 
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])
