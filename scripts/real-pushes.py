@@ -26,6 +26,10 @@ from torquewatch.io import load_samples
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real" / "baxter_pnp"
 
 
+def _share(flags: np.ndarray) -> float | None:
+    return float(np.mean(flags)) if flags.size else None
+
+
 def _free(log):
     """The recording as collision-free ground truth (its own task contacts unknown)."""
     from dataclasses import replace
@@ -74,8 +78,8 @@ def main() -> None:
             peaks += [_peak_torque(robot, pushed[name], o) for o in metrics.outcomes]
         caught_arr, peaks_arr = np.array(caught), np.array(peaks)
         results[kind] = {"pushes": len(caught), "caught": int(caught_arr.sum()),
-                         "caught_by_peak_nm": {f"{lo}-{lo + 2}": float(np.mean(caught_arr[(peaks_arr >= lo - 0.05)
-                                                                                           & (peaks_arr < lo + 2)]))
+                         "caught_by_peak_nm": {f"{lo}-{lo + 2}": _share(caught_arr[(peaks_arr >= (lo if lo > 3 else 0))
+                                                                                   & (peaks_arr < (lo + 2 if lo < 7 else np.inf))])
                                                for lo in (3, 5, 7)},
                          "alarms_outside_pushes": outside, "alarms_without_pushes": clean_alarms,
                          "thresholds_nm": (detector.joint_thresholds.round(2).tolist()
@@ -87,7 +91,8 @@ def main() -> None:
     print(f"{'detector':<20} {'caught':>12} {'3-5':>6} {'5-7':>6} {'7-9':>6} {'alarms outside':>15} {'no pushes':>10}")
     for kind, r in results.items():
         by = r["caught_by_peak_nm"]
-        print(f"{kind:<20} {r['caught']:>5} of {r['pushes']:<4} {by['3-5']:>6.0%} {by['5-7']:>6.0%} {by['7-9']:>6.0%} "
+        cells = " ".join("     —" if v is None else f"{v:>6.0%}" for v in (by["3-5"], by["5-7"], by["7-9"]))
+        print(f"{kind:<20} {r['caught']:>5} of {r['pushes']:<4} {cells} "
               f"{r['alarms_outside_pushes']:>15} {r['alarms_without_pushes']:>10}")
 
 
