@@ -22,6 +22,7 @@ import torquewatch as tw
 from torquewatch.evaluate.metrics import score_stream
 from torquewatch.evaluate.synthetic import add_pushes
 from torquewatch.io import load_samples
+from torquewatch.sensitivity import torque_signature
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real" / "baxter_pnp"
 
@@ -39,13 +40,10 @@ def _free(log):
 
 
 def _peak_torque(robot, log, outcome) -> float:
-    """max_j |(J_cᵀF)_j| of a push at its largest force (N·m)."""
+    """max_j |(J_cᵀF)_j| of a push at its largest force (N·m): its torque signature with σ = 1 N·m."""
     inside = np.flatnonzero((log.t >= outcome.onset_t) & (log.t <= outcome.end_t))
     i = inside[np.argmax(np.linalg.norm(log.force[inside], axis=1))]
-    name = robot.link_names[int(log.link[i])]
-    rotation, origin = robot.link_pose(log.q[i], name)
-    jacobian = robot.point_jacobian(log.q[i], name, rotation.T @ (log.point[i] - origin))
-    return float(np.max(np.abs(jacobian.T @ log.force[i])))
+    return torque_signature(robot, log.q[i], int(log.link[i]), log.point[i], log.force[i], np.ones(robot.nq))
 
 
 def main() -> None:

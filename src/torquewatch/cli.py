@@ -45,13 +45,6 @@ def _number(value: float | None, digits: int = 1) -> str:
     return "—" if value is None else f"{value:.{digits}f}"
 
 
-def _short_link(name: str | None) -> str:
-    """A link name without the arm's prefix (``left_upper_forearm`` -> ``upper_forearm``), for tables."""
-    if name is None:
-        return "—"
-    return name.split("_", 1)[1] if name.startswith(("left_", "right_")) else name
-
-
 def _print_json(payload: dict) -> None:
     sys.stdout.write(json.dumps(payload, indent=2) + "\n")
 
@@ -154,7 +147,7 @@ def demo(
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .detect import detector_class
-    from .evaluate.demo import expected_outcome, run_demo
+    from .evaluate.demo import expected_outcome, run_demo, short_link
     from .reaction import Reaction
 
     detector_class(detector)  # unknown names fail before any simulation
@@ -215,10 +208,10 @@ def demo(
             if run["detection_t"] is not None:
                 later = run["estimate_after_100ms"]
                 out_console.print(
-                    f"{run['name']}: estimate at the alarm {_short_link(run['estimated_link'])} "
-                    f"{_number(run['estimated_force_n'])} N (true {_short_link(run['true_link'])} "
-                    f"{_number(run['true_force_n'])} N); +100 ms {_short_link(later['estimated_link'])} "
-                    f"{_number(later['estimated_force_n'])} N (true {_short_link(later['true_link'])} "
+                    f"{run['name']}: estimate at the alarm {short_link(run['estimated_link'])} "
+                    f"{_number(run['estimated_force_n'])} N (true {short_link(run['true_link'])} "
+                    f"{_number(run['true_force_n'])} N); +100 ms {short_link(later['estimated_link'])} "
+                    f"{_number(later['estimated_force_n'])} N (true {short_link(later['true_link'])} "
                     f"{_number(later['true_force_n'])} N)", highlight=False)
             after = run["force_after_alarm_n"]
             if after["alarm"] is not None:

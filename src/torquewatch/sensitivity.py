@@ -24,7 +24,7 @@ from .detect.contact import ContactSurface, LinkFrames
 from .model import Robot
 from .samples import InputError, as_joint_vector
 
-__all__ = ["SurfaceSamples", "SensitivityMap", "surface_samples", "sensitivity_map", "combine_maps",
+__all__ = ["SurfaceSamples", "SensitivityMap", "surface_samples", "sensitivity_map",
            "point_torque_per_newton", "min_detectable_force", "simulated_min_force", "simulated_level_factor",
            "map_rule", "torque_signature", "UNFELT_N", "SIGNATURE_BINS",
            "signature_bin"]
@@ -229,8 +229,8 @@ def _simulated_level_factor(detector: Detector, rule: DetectionRule, pose: np.nd
         finite = np.isfinite(computed)
         if not finite.any():
             continue
-        pick = on[finite][np.argsort(computed[finite])[finite.sum() // 2]]
-        expected = float(computed[finite][np.argsort(computed[finite])[finite.sum() // 2]])
+        middle = np.argsort(computed[finite])[finite.sum() // 2]
+        pick, expected = on[finite][middle], float(computed[finite][middle])
         direction = -frames.rotation[k] @ surface.normal[pick]
         measured = simulated_min_force(detector, pose, k, surface.point[pick], direction, rate_hz=rate_hz,
                                        guess_n=expected)
@@ -248,11 +248,17 @@ def simulated_level_factor(detector: Detector, q: np.ndarray, *, rate_hz: float 
                                    surface_samples(robot), points, rate_hz)
 
 
-def map_rule(detector: Detector, q: np.ndarray, *, rate_hz: float = 100.0, factor: float = 1.0) -> DetectionRule:
+def map_rule(detector: Detector, q: np.ndarray, *, rate_hz: float = 100.0, factor: float = 1.0,
+             simulated_points: int = 0) -> DetectionRule:
     """The rule the map uses at ``q``: the detector's, its level scaled by ``factor`` (from
-    :func:`simulated_level_factor`; 1 where the rule is exact)."""
+    :func:`simulated_level_factor` at ``simulated_points`` points; 1 where the rule is exact), its ``method`` saying
+    so."""
     rule = detector.detection_rule(q, rate_hz=rate_hz)
-    return rule if factor == 1.0 else DetectionRule(rule.kind, rule.scale, rule.level * factor, rule.method)
+    if factor == 1.0:
+        return rule
+    return DetectionRule(rule.kind, rule.scale, rule.level * factor,
+                         f"{rule.method}; scaled by {factor:.3g}, the running filter's minimum over the computed one "
+                         f"at {simulated_points} points (simulated at rest, {rate_hz:g} Hz)")
 
 
 def sensitivity_map(detector: Detector, q: np.ndarray, *, friction: float = 0.5, rate_hz: float = 100.0,
@@ -281,14 +287,12 @@ def sensitivity_map(detector: Detector, q: np.ndarray, *, friction: float = 0.5,
     normal_n, worst_n, world, methods = [], [], [], set()
     factor = None
     for i, pose in enumerate(poses):
-        rule = detector.detection_rule(pose, rate_hz=rate_hz)
         frames = contact_surface.frames(pose, data)
-        if simulate_points > 0:
-            if factor is None:
-                factor = _simulated_level_factor(detector, rule, pose, frames, surface, simulate_points, rate_hz)
-            rule = DetectionRule(rule.kind, rule.scale, rule.level * factor,
-                                 f"{rule.method}; scaled by {factor:.3g}, the running filter's minimum over the "
-                                 f"computed one at {simulate_points} points (simulated at rest, {rate_hz:g} Hz)")
+        if factor is None:  # measured once, at the first pose
+            factor = 1.0 if simulate_points <= 0 else _simulated_level_factor(
+                detector, detector.detection_rule(pose, rate_hz=rate_hz), pose, frames, surface, simulate_points,
+                rate_hz)
+        rule = map_rule(detector, pose, rate_hz=rate_hz, factor=factor, simulated_points=simulate_points)
         methods.add(rule.method if len(poses) == 1 else rule.method.split(" (")[0])
         rotation = frames.rotation[surface.link]
         inward = -np.einsum("pij,pj->pi", rotation, surface.normal)
@@ -301,17 +305,6 @@ def sensitivity_map(detector: Detector, q: np.ndarray, *, friction: float = 0.5,
             progress(i + 1, len(poses))
     return SensitivityMap(detector.kind, "; ".join(sorted(methods)), robot, poses, surface, np.array(world),
                           np.array(normal_n), np.array(worst_n), float(friction))
-
-
-def combine_maps(maps: list[SensitivityMap]) -> SensitivityMap:
-    """One map over the poses of several maps of the same detector and surface."""
-    if not maps:
-        raise InputError("maps: expected at least one")
-    first = maps[0]
-    return SensitivityMap(first.detector, first.method, first.robot, np.concatenate([m.q for m in maps]),
-                          first.surface, np.concatenate([m.point_world for m in maps]),
-                          np.concatenate([m.normal_n for m in maps]), np.concatenate([m.worst_n for m in maps]),
-                          first.friction)
 
 
 def _contact_torque_per_newton(robot: Robot, q: np.ndarray, link: int, point_world: np.ndarray,

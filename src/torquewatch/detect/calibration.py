@@ -338,7 +338,7 @@ def threshold_for_rate(values: np.ndarray, *, false_alarms_per_hour: float, samp
         raise InputError(f"samples: need at least 200 evaluated collision-free samples to set a threshold, "
                          f"got {values_seen.size}")
     u = float(np.quantile(values_seen, 1.0 - tail_fraction))
-    over = finite & (x > np.where(finite, u, np.inf))
+    over = x > u  # NaN (not evaluated) is never over: it ends a run
     excess = np.sort(values_seen[values_seen > u] - u)
     p_u = excess.size / values_seen.size
     runs = int(np.sum(over & ~np.concatenate([[False], over[:-1]])))

@@ -24,7 +24,7 @@ from ..model import load_robot
 from ..reaction import Reaction
 from ..sim import ArmSimulator, HoldSpec, MoveRun, SimConfig, default_hold, random_targets, run_moves
 
-__all__ = ["DemoResult", "run_demo", "expected_outcome", "calibrate_on_simulated_arm"]
+__all__ = ["DemoResult", "run_demo", "expected_outcome", "calibrate_on_simulated_arm", "short_link"]
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +61,9 @@ def estimate_after_alarm(run: MoveRun, after_s: float = ESTIMATE_AFTER_S):
     return best
 
 
-def _short(link: str | None) -> str:
-    """A link name without its arm's prefix, for captions."""
+def short_link(link: str | None) -> str:
+    """A link name without its arm's prefix (``left_upper_forearm`` -> ``upper_forearm``; "—" for none), for
+    tables and captions."""
     if link is None:
         return "—"
     return link.split("_", 1)[1] if link.startswith(("left_", "right_")) else link
@@ -206,9 +207,9 @@ def _write_outputs(out: Path, summary: dict, runs: dict[str, MoveRun], det: Dete
 
             def described(d, i) -> str:
                 force = np.linalg.norm(d.force) if d.force is not None else float("nan")
-                true = (f"{_short(model.link_names[hold.log.link[i]])} {np.linalg.norm(hold.log.force[i]):.1f} N"
+                true = (f"{short_link(model.link_names[hold.log.link[i]])} {np.linalg.norm(hold.log.force[i]):.1f} N"
                         if hold.log.contact[i] else "no contact")
-                return f"estimated {_short(d.link)} {force:.1f} N, true {true}"
+                return f"estimated {short_link(d.link)} {force:.1f} N, true {true}"
 
             caption = (f"{det.kind}, alarm at t = {decision.t:.2f} s: {described(decision, index)}\n"
                        f"+{1000 * ESTIMATE_AFTER_S:.0f} ms (drawn: estimate red, truth green): {described(settled, later)}")
