@@ -141,3 +141,16 @@ def test_an_interrupted_evaluation_on_local_processes_stops_its_workers(tmp_path
 def test_an_interrupted_demo_is_one_line(tmp_path):
     code, _, err = _interrupt_after(["demo", "--out", str(tmp_path / "demo")], 1.0, "SIGINT", after_line="calibrating")
     assert code == 130 and "interrupted: the demo did not finish" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("phase,sig", [("calibrating", "SIGINT"), ("mapping", "SIGTERM")])
+def test_an_interrupted_sensitivity_map_ends_in_one_line(tmp_path, phase, sig):
+    """Ctrl-C during the calibration run, SIGTERM during the mapping (dynamics_pf at 1 kHz simulates its check):
+    exit 130, one line, no traceback, no sensitivity.json."""
+    args = ["sensitivity", "--detector", "dynamics_pf", "--rate", "1000", "--out", str(tmp_path / "map")]
+    if phase == "mapping":
+        args.append("--no-calibrate")
+    code, _, err = _interrupt_after(args, 0.5, sig, after_line="calibrating dynamics_pf" if phase ==
+                                    "calibrating" else "calibration skipped")
+    assert code == 130 and "interrupted: nothing was written" in err and "Traceback" not in err, err
+    assert not (tmp_path / "map" / "sensitivity.json").exists()

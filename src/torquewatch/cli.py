@@ -600,33 +600,30 @@ def sensitivity(
     except OSError as err:
         raise InputError(f"out: cannot create {str(out)!r}: {err.strerror}") from None
     _log_to_stderr()
-    if config is not None:
-        det = load_detector(config, model)
-        if det.calibration is None:
-            err_console.print(f"warning: {config} is not calibrated: the map shows the default thresholds")
-    else:
-        det = make_detector(kind, model)
-        if no_calibrate:
-            err_console.print("calibration skipped (--no-calibrate): the map shows the default thresholds")
-        else:
-            from .evaluate.demo import calibrate_on_simulated_arm
-            from .sim import SimConfig
+    det = load_detector(config, model) if config is not None else make_detector(kind, model)
+    if config is not None and det.calibration is None:
+        err_console.print(f"warning: {config} is not calibrated: the map shows the default thresholds")
+    elif config is None and no_calibrate:
+        err_console.print("calibration skipped (--no-calibrate): the map shows the default thresholds")
+    try:
+        with _TerminateAsInterrupt():  # Ctrl-C or SIGTERM during the calibration run or the mapping
+            if config is None and not no_calibrate:
+                from .evaluate.demo import calibrate_on_simulated_arm
+                from .sim import SimConfig
 
-            err_console.print(f"calibrating {kind} on a collision-free run of the simulated arm (seed {seed}, model "
-                              f"error {model_error:g}, payload {payload:g} kg); give --config for your own arm's")
-            calibrate_on_simulated_arm(det, SimConfig(seed=seed, model_error=model_error, payload_kg=payload),
-                                       seed=seed)
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TimeElapsedColumn(), console=err_console, transient=True) as progress:
-        task = progress.add_task(f"mapping {det.kind}", total=len(poses))
-        try:
-            with _TerminateAsInterrupt():
+                err_console.print(f"calibrating {kind} on a collision-free run of the simulated arm (seed {seed}, "
+                                  f"model error {model_error:g}, payload {payload:g} kg); give --config for your own "
+                                  "arm's")
+                calibrate_on_simulated_arm(det, SimConfig(seed=seed, model_error=model_error, payload_kg=payload),
+                                           seed=seed)
+            with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                          TimeElapsedColumn(), console=err_console, transient=True) as progress:
+                task = progress.add_task(f"mapping {det.kind}", total=len(poses))
                 result = run_sensitivity(det, poses, pose_label=label, out=out, friction=friction, rate_hz=rate,
                                          progress=lambda done, total: progress.update(task, completed=done))
-        except KeyboardInterrupt:
-            progress.stop()
-            err_console.print("interrupted: nothing was written")
-            raise typer.Exit(130) from None
+    except KeyboardInterrupt:
+        err_console.print("interrupted: nothing was written")
+        raise typer.Exit(130) from None
     summary = result.summary
     if as_json:
         _print_json(summary)
