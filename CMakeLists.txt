@@ -23,3 +23,22 @@ if(TORQUEWATCH_NATIVE)
   target_compile_options(_kernels PRIVATE -march=native)
 endif()
 install(TARGETS _kernels LIBRARY DESTINATION torquewatch)
+
+# The simulated arm's servo loop (torquewatch.sim._servo) calls MuJoCo's C API: the headers and library of the
+# `mujoco` wheel pinned in [build-system] (the same version as the runtime's), found without importing it.
+execute_process(
+  COMMAND "${Python_EXECUTABLE}" -c
+          "import importlib.util as u; print(u.find_spec('mujoco').submodule_search_locations[0])"
+  OUTPUT_STRIP_TRAILING_WHITESPACE OUTPUT_VARIABLE MUJOCO_PACKAGE_DIR RESULT_VARIABLE mujoco_found)
+file(GLOB MUJOCO_LIBRARY "${MUJOCO_PACKAGE_DIR}/libmujoco.so.*")
+if(NOT mujoco_found EQUAL 0 OR NOT MUJOCO_LIBRARY)
+  message(FATAL_ERROR "the mujoco wheel (headers and libmujoco) was not found in the build environment")
+endif()
+nanobind_add_module(_servo NB_STATIC src/torquewatch/sim/_servo.cpp)
+target_compile_features(_servo PRIVATE cxx_std_17)
+target_include_directories(_servo PRIVATE "${MUJOCO_PACKAGE_DIR}/include")
+target_link_libraries(_servo PRIVATE "${MUJOCO_LIBRARY}")
+# no fast-math: the loop reproduces the Python servo to rounding; the library is the installed mujoco package's
+target_compile_options(_servo PRIVATE -O2 -fno-math-errno -ffp-contract=off)
+set_target_properties(_servo PROPERTIES INSTALL_RPATH "$ORIGIN/../../mujoco" BUILD_WITH_INSTALL_RPATH ON)
+install(TARGETS _servo LIBRARY DESTINATION torquewatch/sim)

@@ -387,3 +387,87 @@ def test_a_new_command_mid_move_is_smooth_and_reaches_its_target(robot):
     while sim.moving:
         sim.step()
     np.testing.assert_allclose(sim.setpoint, second, atol=1e-12)
+
+
+def _servo_script(sim, advance, obstacle_target=None):
+    """Every path of the servo and its forces, one after the other: a planned move, a push, a hold, a mid-move
+    command, release, tracking, torque mode, a disabled arm, a halt, an arm moved by hand (qpos set between
+    samples), and with an obstacle a move into it."""
+    samples = []
+
+    def run(n):
+        samples.extend(advance() for _ in range(n))
+
+    rng = np.random.default_rng(0)
+    nq = sim.robot.nq
+    start = sim.setpoint
+    if obstacle_target is not None:  # into the box and back
+        rate = int(sim.config.rate_hz)
+        sim.command(obstacle_target)
+        run(3 * rate)
+        sim.command(start)
+        run(rate)
+    sim.command(start + 0.3 * rng.uniform(-1, 1, nq))
+    run(50)
+    sim.push(nq - 4, np.array([0.05, 0.0, 0.0]), np.array([0.0, 20.0, 5.0]), 0.123)  # ends between samples
+    run(30)
+    sim.start_hold(nq - 3, np.array([0.1, 0.0, 0.0]))
+    run(40)
+    sim.command(start)
+    run(60)
+    sim.release()
+    run(10)
+    sim.track(start + 0.2)
+    run(40)
+    sim.torque_mode(np.full(nq, 0.3))
+    run(30)
+    sim.disable()
+    run(20)
+    sim.halt()
+    run(20)
+    sim.data.qpos[:] += 0.01  # moved between samples: the loop must start from this state
+    sim.data.qvel[:] = 0.05
+    run(20)
+    return samples
+
+
+@pytest.mark.parametrize("name, config, obstacle", [
+    ("baxter_left", dict(seed=3, payload_kg=0.5), False),
+    ("baxter_left", dict(seed=4, rate_hz=1000.0, encoder_resolution=0.0), True),
+    ("ur5", dict(seed=5, torque_drift_std=0.0), False),
+])
+def test_the_compiled_servo_gives_the_python_servos_samples(name, config, obstacle):
+    """The compiled servo loop against the Python servo and sensors it replaced (tests/servo_reference.py),
+    sample for sample on a fixed seed: every mode, push, hold, obstacle contact, with and without the spring,
+    the drift and the encoder, at 100 Hz and 1 kHz."""
+    from servo_reference import PythonServo
+    from torquewatch.sim.scenarios import _obstacle_in_path
+
+    robot = tw.load_robot(name)
+    cfg = SimConfig(**config)
+    obstacles, target = (), None
+    if obstacle:
+        start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+        target = random_targets(robot, np.random.default_rng(1), 1, start=start)[0]
+        box, _ = _obstacle_in_path(robot, start, target[None, :])
+        obstacles = (box,)
+    compiled = ArmSimulator(robot, cfg, obstacles=obstacles)
+    reference_sim = ArmSimulator(robot, cfg, obstacles=obstacles)
+    reference = PythonServo(reference_sim)
+    ours = _servo_script(compiled, compiled.advance, target)
+    theirs = _servo_script(reference_sim, reference.advance, target)
+    assert len(ours) == len(theirs) > 300
+    contacts = 0
+    for (sample, truth), (expected, expected_truth) in zip(ours, theirs):
+        assert sample.t == expected.t
+        for field in ("q", "qd", "tau", "q_cmd"):
+            np.testing.assert_allclose(getattr(sample, field), getattr(expected, field), rtol=0, atol=1e-9,
+                                       err_msg=f"{field} at t = {sample.t}")
+        assert (truth.contact, truth.link) == (expected_truth.contact, expected_truth.link), sample.t
+        np.testing.assert_allclose(truth.force, expected_truth.force, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(truth.point, expected_truth.point, rtol=0, atol=1e-9)
+        contacts += truth.contact
+    assert contacts > 50
+    if obstacle:  # the arm pressed on the box (MuJoCo's contacts, not only the scripted forces)
+        assert sum(truth.contact for _, truth in ours[:int(3 * cfg.rate_hz)]) > 1000
+    np.testing.assert_allclose(compiled.data.qpos, reference_sim.data.qpos, rtol=0, atol=1e-9)

@@ -270,7 +270,11 @@ class Robot:
             arr.setflags(write=False)
         self._link_frame = {ln: model.getFrameId(ln, pin.FrameType.BODY) for ln in self.link_names}
         self._link_joint = {ln: j + 1 for j, ln in enumerate(self.link_names)}
-        self.kernels = self._build_kernels(model)
+        #: the kernels' compiled constants (joint axes folded to z): placement rotations (nq, 3, 3) and translations
+        #: (nq, 3), masses (nq,), centres of mass (nq, 3), inertias about the joint origins (nq, 3, 3), armature
+        #: (nq,), gravity (3,); read-only
+        self.kernel_constants = self._kernel_constants(model)
+        self.kernels = kernels.ChainKernels(*self.kernel_constants)
         self._local = threading.local()
         lower = np.where(np.isfinite(self.position_lower), self.position_lower, -np.pi)
         upper = np.where(np.isfinite(self.position_upper), self.position_upper, np.pi)
@@ -335,7 +339,7 @@ class Robot:
         return cls(model, name=name, urdf_path=urdf_path, base=base, tip=tip, link_names=link_names)
 
     @staticmethod
-    def _build_kernels(model: pin.Model) -> kernels.ChainKernels:
+    def _kernel_constants(model: pin.Model) -> tuple[np.ndarray, ...]:
         nq = model.nq
         if nq > kernels.MAX_JOINTS:
             raise InputError(f"urdf: chain has {nq} joints; the kernels support at most {kernels.MAX_JOINTS}")
@@ -360,8 +364,11 @@ class Robot:
             com[j - 1] = c
             inertia[j - 1] = i_com + body.mass * (c @ c * np.eye(3) - np.outer(c, c))
             fold_prev = fold
-        return kernels.ChainKernels(rot, trans, mass, com, inertia, np.ascontiguousarray(model.armature, float),
-                                    np.ascontiguousarray(model.gravity.linear, float))
+        constants = (rot, trans, mass, com, inertia, np.array(model.armature, dtype=float),
+                     np.array(model.gravity.linear, dtype=float))
+        for arr in constants:
+            arr.setflags(write=False)
+        return constants
 
     def with_spring_joints(self, joints: Sequence[str | int]) -> "Robot":
         """A new Robot whose ``joints`` (names or indices) carry a parallel spring (coefficients zero)."""

@@ -38,7 +38,8 @@ import numpy as np
 
 from ..model import Robot, perturbed_robot
 from ..samples import InputError, Sample
-from ..trajectory import quintic
+from ..trajectory import quintic_position
+from . import _servo
 from .mjcf import Obstacle, build_mjcf, servo_gains
 
 __all__ = ["SimConfig", "Truth", "ArmSimulator", "GeometricSpring", "BAXTER_S1_SPRING", "CONTACT_ON_N",
@@ -171,6 +172,10 @@ class _PointForce:
     touching: bool = False  # its force has exceeded CONTACT_ON_N
 
 
+_MODES = {"position": 0, "torque": 1, "disabled": 2}  # the compiled loop's mode numbers
+_NOISE_BLOCK = 128  # samples of sensor noise drawn at a time
+
+
 class ArmSimulator:
     """One simulated run of an arm (see the module docstring).
 
@@ -216,6 +221,8 @@ class ArmSimulator:
         self.obstacles = tuple(obstacles)
         self.model = mujoco.MjModel.from_xml_string(
             build_mjcf(self.true_robot, self.gains, obstacles=self.obstacles, timestep=1.0 / self.config.physics_hz))
+        if not self.obstacles:  # links collide with obstacles only: without any, skip collision detection (exact)
+            self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         self.data = mujoco.MjData(self.model)
         self._bodies = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name) for name in robot.link_names]
         self._body_to_link = {b: k for k, b in enumerate(self._bodies)}
@@ -230,6 +237,11 @@ class ArmSimulator:
         self.data.ctrl[robot.nq:] = self.feedforward_torque(start)
         mujoco.mj_forward(self.model, self.data)
         self._noise = np.random.default_rng([self.config.seed, 2])
+        self._noise_scale = np.array([cfg.velocity_noise] + ([1.0] if cfg.torque_drift_std > 0 else [])
+                                     + [cfg.torque_noise])
+        self._noise_block = np.zeros((0, len(self._noise_scale), robot.nq))
+        self._noise_next = 0
+        self._drift_decay = math.exp(-1.0 / (cfg.rate_hz * cfg.drift_time))
         self._steps_per_sample = int(round(self.config.physics_hz / self.config.rate_hz))
         self._dt = 1.0 / self.config.physics_hz
         self._step = 0
@@ -238,13 +250,28 @@ class ArmSimulator:
         self._setpoint_velocity = np.zeros(robot.nq)
         self.q_cmd = start.copy()
         self._forces: list[_PointForce] = []
-        self._jacp = np.zeros((3, self.model.nv))
         self._last_sample: Sample | None = None
         nq = robot.nq
         self._servo_gain = self.model.actuator_gainprm[:nq, 0].copy()
         self._servo_bias = self.model.actuator_biasprm[:nq, :3].copy()
         self.mode = "position"          # "position", "torque" or "disabled"
         self._torque_command = np.zeros(nq)
+        # the compiled servo loop on this run's mjModel/mjData (advance); step() is its Python reference
+        springs = [np.zeros(5) if spring is None else np.array(
+            [spring.stiffness, spring.lever_a, spring.lever_b, spring.free_length, spring.angle_offset])
+            for spring in (self.true_spring, self.spring_model)]
+        self._servo = _servo.ServoLoop(self.model._address, self.data._address, self._dt, *robot.kernel_constants,
+                                       np.full(nq, 0.0) + self._ki_dt, self._integral_limit, self._ki_on,
+                                       np.asarray(self.spring_joints, dtype=np.int32), *springs)
+        self._force_table: tuple[np.ndarray, ...] | None = None
+        self._servo_inputs: tuple = ()    # what the compiled loop was last configured with
+        # the sensors: the reading (q rad, qd rad/s, tau N·m) is written into _reading; an Ornstein–Uhlenbeck drift
+        # advanced over one sample period, in place
+        self._reading = np.zeros((3, nq))
+        self._no_reading = np.zeros((0, nq))
+        drift_gain = cfg.torque_drift_std * math.sqrt(1.0 - self._drift_decay * self._drift_decay)
+        self._servo.sensors(cfg.encoder_resolution, self.torque_offset, self._drift, self._drift_decay, drift_gain,
+                            cfg.torque_drift_std > 0, *self._reading)
 
     # -- time -------------------------------------------------------------------------------------
     @property
@@ -312,7 +339,7 @@ class ArmSimulator:
         duration = max(self.config.min_move_time, 1.875 * distance / self.config.move_speed)
         n = int(math.ceil(duration / self._dt))
         times = self._dt * np.arange(1, n + 1)
-        self._setpoints, _, _ = quintic(start, q_target, duration, times, v0=velocity)
+        self._setpoints = quintic_position(start, q_target, duration, times, v0=velocity)
         self._setpoint_index = 0
         self.q_cmd = q_target.copy()
         return duration
@@ -381,46 +408,22 @@ class ArmSimulator:
         anchor = self._point_world(body, np.asarray(point_local, dtype=float))
         self._forces.append(_PointForce(body, link, np.asarray(point_local, dtype=float), anchor=anchor,
                                         stiffness=stiffness, damping=damping, max_force=max_force, slack=slack))
+        self._force_table = None
 
     def release(self) -> None:
         """End every hold and push."""
         self._forces.clear()
+        self._force_table = None
 
     def push(self, link: int, point_local: np.ndarray, force: np.ndarray, duration: float) -> None:
         """A force pulse ``force`` (3,) N, world frame, at ``point_local`` of link ``link`` for ``duration`` s."""
         self._forces.append(_PointForce(self._bodies[link], link, np.asarray(point_local, dtype=float),
                                         force=np.asarray(force, dtype=float), until=self.t + duration))
-
-    def _apply_forces(self) -> None:
-        qfrc = self.data.qfrc_applied
-        qfrc[:] = 0.0
-        for joint in self.spring_joints:
-            qfrc[joint] = self.true_spring.torque(self.data.qpos[joint])
-        if not self._forces:
-            return
-        self._forces = [f for f in self._forces if self.t < f.until]
-        for source in self._forces:
-            point = self._point_world(source.body, source.point_local)
-            if source.anchor is not None:
-                mujoco.mj_jac(self.model, self.data, self._jacp, None, point, source.body)
-                velocity = self._jacp @ self.data.qvel
-                offset = point - source.anchor
-                distance = float(np.linalg.norm(offset))
-                if distance <= source.slack:
-                    force = np.zeros(3)
-                else:
-                    force = -source.stiffness * (distance - source.slack) * offset / distance \
-                        - source.damping * velocity
-                magnitude = np.linalg.norm(force)
-                if magnitude > source.max_force:
-                    force *= source.max_force / magnitude
-            else:
-                force = source.force
-            source.last_force, source.last_point = force, point
-            source.touching = source.touching or float(np.linalg.norm(force)) > CONTACT_ON_N
-            mujoco.mj_applyFT(self.model, self.data, force, np.zeros(3), point, source.body, qfrc)
+        self._force_table = None
 
     def _truth(self) -> Truth:
+        if not self._forces and self.data.ncon == 0:
+            return Truth(False, -1, np.zeros(3), np.zeros(3))
         total = np.zeros(3)
         moment_point = np.zeros(3)
         link = -1
@@ -453,49 +456,88 @@ class ArmSimulator:
         on = best > 0.0 or any(source.touching for source in self._forces)
         return Truth(on, link if on else -1, total, moment_point if on else np.zeros(3))
 
+    def _drop_ended_forces(self, t: float) -> None:
+        """Forget the point forces that ended at or before time ``t`` (s)."""
+        kept = [f for f in self._forces if t < f.until]
+        if len(kept) != len(self._forces):
+            self._forces = kept
+            self._force_table = None
+
+    def _point_force_table(self) -> tuple[np.ndarray, ...]:
+        """The point forces as the compiled loop's arrays (built again only when they change)."""
+        if self._force_table is None:
+            forces = self._forces
+            k = len(forces)
+            vec = lambda values: np.array(values, dtype=float).reshape(k, 3)  # noqa: E731
+            self._force_table = (
+                np.array([f.body for f in forces], dtype=np.int32), vec([f.point_local for f in forces]),
+                vec([np.zeros(3) if f.force is None else f.force for f in forces]),
+                vec([np.zeros(3) if f.anchor is None else f.anchor for f in forces]),
+                np.array([f.until for f in forces], dtype=float),
+                np.array([f.anchor is not None for f in forces], dtype=np.int32),
+                np.array([f.stiffness for f in forces], dtype=float), np.array([f.damping for f in forces], dtype=float),
+                np.array([f.max_force for f in forces], dtype=float), np.array([f.slack for f in forces], dtype=float),
+                vec([f.last_force for f in forces]), vec([f.last_point for f in forces]),
+                np.array([f.touching for f in forces], dtype=np.uint8))
+        return self._force_table
+
+    def run_steps(self, n: int) -> None:
+        """``n`` physics steps (the controller, forces and integration of the module docstring, compiled: no
+        Python per step)."""
+        if n <= 0:
+            return
+        self._run_compiled(n, self._no_reading)
+
+    def _run_compiled(self, n: int, noise: np.ndarray) -> None:
+        """n compiled steps, then the sensors' reading when ``noise`` has rows (see :meth:`_sensor_noise`)."""
+        table = self._point_force_table()
+        if not self._setpoints.flags.c_contiguous:
+            self._setpoints = np.ascontiguousarray(self._setpoints)
+        configured = self._servo_inputs
+        if (not configured or configured[0] is not self._setpoints or configured[1] is not self._torque_command
+                or configured[2] is not table):
+            self._servo.configure(self._setpoints, self._torque_command, self._integral, *table)
+            self._servo_inputs = (self._setpoints, self._torque_command, table)
+        self._servo.run(n, self._step, self._setpoint_index, _MODES[self.mode], noise)
+        self._step += n
+        self._setpoint_index += n
+        if self._forces and n > 0:
+            last_force, last_point, touching = table[-3:]
+            for k, source in enumerate(self._forces):
+                source.last_force, source.last_point = last_force[k].copy(), last_point[k].copy()
+                source.touching = source.touching or bool(touching[k])
+            self._drop_ended_forces((self._step - 1) * self._dt)
+
     # -- stepping ---------------------------------------------------------------------------------------
     def step(self) -> None:
-        """One physics step (1 ms by default): setpoint, contact forces, integration."""
-        nq = self.robot.nq
-        setpoint = self._setpoints[min(self._setpoint_index, len(self._setpoints) - 1)]
-        q = self.data.qpos
-        integral = self._integral
-        if self._ki_on:  # integral action, bounded to half the effort limit (anti-windup); in place: 1 kHz
-            integral += self._ki_dt * (setpoint - q)
-            np.minimum(integral, self._integral_limit, out=integral)
-            np.maximum(integral, -self._integral_limit, out=integral)
-        if self.mode == "position":
-            self.data.ctrl[:nq] = setpoint
-            self.data.ctrl[nq:] = self.feedforward_torque(q) + integral
-        elif self.mode == "torque":
-            self.data.ctrl[nq:] = self.feedforward_torque(q) + self._torque_command
-        else:
-            self.data.ctrl[:] = 0.0
-        self._setpoint_index += 1
-        self._apply_forces()
-        mujoco.mj_step(self.model, self.data)
-        self._step += 1
+        """One physics step (1 ms by default): setpoint, servo, contact forces, integration."""
+        self._run_compiled(1, self._no_reading)
 
     def advance(self) -> tuple[Sample, Truth]:
         """Run the physics to the next publication time and return the published sample and the truth."""
-        for _ in range(self._steps_per_sample):
-            self.step()
-        return self.measure()
+        self._run_compiled(self._steps_per_sample, self._sensor_noise())
+        return self._sample_and_truth()
 
     def measure(self) -> tuple[Sample, Truth]:
         """The sensors' reading now (Baxter-like noise and quantization) and the ground truth."""
-        cfg = self.config
-        mujoco.mj_forward(self.model, self.data)  # torques and kinematics of this very state
-        q = self.data.qpos.copy()
-        if cfg.encoder_resolution > 0:
-            q = np.round(q / cfg.encoder_resolution) * cfg.encoder_resolution
-        qd = self.data.qvel + self._noise.normal(scale=cfg.velocity_noise, size=self.robot.nq)
-        if cfg.torque_drift_std > 0:  # Ornstein–Uhlenbeck drift, advanced over one sample period
-            decay = math.exp(-1.0 / (cfg.rate_hz * cfg.drift_time))
-            self._drift = decay * self._drift + cfg.torque_drift_std * math.sqrt(1.0 - decay * decay) * \
-                self._noise.normal(size=self.robot.nq)
-        tau = (self.data.qfrc_actuator + self.torque_offset + self._drift
-               + self._noise.normal(scale=cfg.torque_noise, size=self.robot.nq))
-        sample = Sample(t=self.t, q=q, qd=qd, tau=tau, q_cmd=self.q_cmd.copy())
+        self._run_compiled(0, self._sensor_noise())  # torques and kinematics of this very state, then the sensors
+        return self._sample_and_truth()
+
+    def _sensor_noise(self) -> np.ndarray:
+        """This sample's noise, (2 or 3, nq): velocity (rad/s), the drift's unit innovation when there is a drift,
+        torque (N·m); drawn from the run's generator in blocks of samples, in the order single draws would take."""
+        if self._noise_next >= len(self._noise_block):
+            scale = self._noise_scale
+            block = self._noise.standard_normal((_NOISE_BLOCK, len(scale), self.robot.nq))
+            self._noise_block = block * scale[None, :, None]
+            self._noise_next = 0
+        self._noise_next += 1
+        return self._noise_block[self._noise_next - 1]
+
+    def _sample_and_truth(self) -> tuple[Sample, Truth]:
+        """The reading the compiled loop just wrote (quantized angles, velocities and torques with noise, offset
+        and drift) as a Sample, and the truth."""
+        sample = Sample(t=self.t, q=self._reading[0].copy(), qd=self._reading[1].copy(), tau=self._reading[2].copy(),
+                        q_cmd=self.q_cmd.copy())
         self._last_sample = sample
         return sample, self._truth()

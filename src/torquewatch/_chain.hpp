@@ -1,0 +1,219 @@
+// The serial chain's compiled constants and the kernel pieces the dynamics kernels (_kernels.cpp) and the
+// simulated servo (sim/_servo.cpp) share: SoA blocks of kBlock configurations, sin/cos, gravity g(q).
+// Everything is in an anonymous namespace: each module compiles its own copy.
+#pragma once
+
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <stdexcept>
+#include <vector>
+
+namespace nb = nanobind;
+
+namespace {
+
+constexpr int kBlock = 8;
+constexpr int kMaxJoints = 16;
+#define TW_SIMD _Pragma("omp simd")
+
+struct Joint {
+  double R[9];        // placement rotation, row-major: parent' <- child' (before the joint's own Rz(q))
+  double p[3];        // placement translation in the parent' frame (m)
+  double m;           // link mass (kg)
+  double c[3];        // centre of mass in the joint frame (m)
+  double mc[3];       // m * c
+  double I[9];        // rotational inertia about the joint origin, joint frame, row-major (kg m^2)
+  double armature;    // rotor inertia on the joint axis (kg m^2)
+  double h_const[3];  // m c + M_child p_child: constant part of the subtree first moment
+};
+
+struct Chain {
+  int nq = 0;
+  Joint J[kMaxJoints];
+  double g[3];           // gravity in the base frame (m/s^2)
+  double subtree_mass[kMaxJoints + 1];
+};
+
+using In2 = nb::ndarray<const double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
+using In1 = nb::ndarray<const double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+using In3 = nb::ndarray<const double, nb::ndim<3>, nb::c_contig, nb::device::cpu>;
+using Out2 = nb::ndarray<double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
+using Out1 = nb::ndarray<double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+
+// ---------------------------------------------------------------------------------------------
+// Block helpers: gather (N, nq) rows into [nq][kBlock] lanes, padding the tail with zeros.
+// Returns false when a value is NaN or inf (tested on the exponent bits, which fast-math keeps).
+inline bool gather(const double* src, int n_rows, int row0, int nq, double (*dst)[kBlock]) {
+  const int valid = std::min(kBlock, n_rows - row0);
+  uint64_t exponent_all_ones = 0;
+  constexpr uint64_t kExp = 0x7FF0000000000000ull;
+  if (valid == kBlock) {
+    const double* base = src + static_cast<int64_t>(row0) * nq;
+    for (int j = 0; j < nq; ++j) {
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {  // a strided gather per joint
+        const double v = base[l * nq + j];
+        exponent_all_ones |= static_cast<uint64_t>((__builtin_bit_cast(uint64_t, v) & kExp) == kExp);
+        dst[j][l] = v;
+      }
+    }
+  } else {
+    for (int j = 0; j < nq; ++j)
+      for (int l = 0; l < kBlock; ++l) {
+        const double v = l < valid ? src[(row0 + l) * nq + j] : 0.0;
+        exponent_all_ones |= static_cast<uint64_t>((__builtin_bit_cast(uint64_t, v) & kExp) == kExp);
+        dst[j][l] = v;
+      }
+  }
+  return exponent_all_ones == 0;
+}
+
+inline void scatter(const double (*src)[kBlock], int n_rows, int row0, int nq, double* dst) {
+  const int valid = std::min(kBlock, n_rows - row0);
+  if (valid == kBlock) {
+    double* base = dst + static_cast<int64_t>(row0) * nq;
+    for (int j = 0; j < nq; ++j) {
+      TW_SIMD for (int l = 0; l < kBlock; ++l) base[l * nq + j] = src[j][l];
+    }
+    return;
+  }
+  for (int l = 0; l < valid; ++l)
+    for (int j = 0; j < nq; ++j) dst[(row0 + l) * nq + j] = src[j][l];
+}
+
+// Branchless sin and cos (vectorizable; libm's scalar sincos is not): Cody-Waite reduction by pi/2
+// and fdlibm's minimax kernels on [-pi/4, pi/4]. Error ~1 ulp for |x| < 1e5 rad.
+inline void sincos_lane(double x, double& s_out, double& c_out) {
+  constexpr double kTwoOverPi = 0.636619772367581343076;
+  constexpr double kPio2Hi = 1.57079632673412561417e+00;  // first 33 bits of pi/2
+  constexpr double kPio2Lo = 6.07710050650619224932e-11;  // pi/2 - kPio2Hi
+  const double n = std::nearbyint(x * kTwoOverPi);
+  const double r = (x - n * kPio2Hi) - n * kPio2Lo;
+  const double z = r * r;
+  const double sr = r + r * z * (-1.66666666666666324348e-01 + z * (8.33333333332248946124e-03 +
+                    z * (-1.98412698298579493134e-04 + z * (2.75573137070700676789e-06 +
+                    z * (-2.50507602534068634195e-08 + z * 1.58969099521155010221e-10)))));
+  const double cr = 1.0 - 0.5 * z + z * z * (4.16666666666666019037e-02 + z * (-1.38888888888741095749e-03 +
+                    z * (2.48015872894767294178e-05 + z * (-2.75573143513906633035e-07 +
+                    z * (2.08757232129817482790e-09 + z * -1.13596475577881948265e-11)))));
+  // quadrant n mod 4: odd swaps sin and cos; bit 1 flips sin's sign, bit 1 of n + 1 flips cos's
+  const int64_t quadrant = static_cast<int64_t>(n);
+  const bool swap = (quadrant & 1) != 0;
+  const uint64_t sin_sign = static_cast<uint64_t>(quadrant & 2) << 62;
+  const uint64_t cos_sign = static_cast<uint64_t>((quadrant + 1) & 2) << 62;
+  const double s = swap ? cr : sr;
+  const double c = swap ? sr : cr;
+  s_out = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, s) ^ sin_sign);
+  c_out = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, c) ^ cos_sign);
+}
+
+// Natural log of a positive finite double, vectorizable: x = 2^k m with m in [sqrt(2)/2, sqrt(2)),
+// then fdlibm's log kernel (error < 1 ulp).
+inline double log_lane(double x) {
+  const uint64_t bits = __builtin_bit_cast(uint64_t, x);
+  double k = static_cast<double>(static_cast<int64_t>(bits >> 52) - 1023);
+  double m = __builtin_bit_cast(double, (bits & 0x000FFFFFFFFFFFFFull) | 0x3FF0000000000000ull);
+  const bool big = m > 1.41421356237309504880;
+  m = big ? 0.5 * m : m;
+  k = big ? k + 1.0 : k;
+  const double f = m - 1.0;
+  const double s = f / (2.0 + f);
+  const double z = s * s, w = z * z;
+  const double t1 = w * (3.999999999940941908e-01 + w * (2.222219843214978396e-01 + w * 1.531383769920937332e-01));
+  const double t2 = z * (6.666666666666735130e-01 + w * (2.857142874366239149e-01 +
+                    w * (1.818357216161805012e-01 + w * 1.479819860511658591e-01)));
+  const double hfsq = 0.5 * f * f;
+  return k * 6.93147180369123816490e-01 - ((hfsq - (s * (hfsq + t2 + t1) + k * 1.90821492927058770002e-10)) - f);
+}
+
+inline void sincos_block(int nq, const double (*q)[kBlock], double (*cs)[kBlock], double (*sn)[kBlock]) {
+  for (int j = 0; j < nq; ++j) {
+    TW_SIMD for (int l = 0; l < kBlock; ++l) sincos_lane(q[j][l], sn[j][l], cs[j][l]);
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Gravity torque g(q) for one block.
+//   forward:  gravity vector in each joint frame, g_j = Rz(q_j)^T R_j^T g_{j-1}
+//   backward: subtree first moment h_j = m_j c_j + M_{j+1} p_{j+1} + R_{j+1} Rz(q_{j+1}) h_{j+1}
+//   torque:   g(q)_j = dV/dq_j = -e_z . (h_j x g_j)
+void gravity_block(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[kBlock],
+                   double (*tau)[kBlock]) {
+  const int nq = ch.nq;
+  alignas(64) double gx[kMaxJoints][kBlock], gy[kMaxJoints][kBlock], gz[kMaxJoints][kBlock];
+  for (int j = 0; j < nq; ++j) {
+    const double* R = ch.J[j].R;
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      const double px = j == 0 ? ch.g[0] : gx[j - 1][l];
+      const double py = j == 0 ? ch.g[1] : gy[j - 1][l];
+      const double pz = j == 0 ? ch.g[2] : gz[j - 1][l];
+      const double vx = R[0] * px + R[3] * py + R[6] * pz;  // v = R^T p
+      const double vy = R[1] * px + R[4] * py + R[7] * pz;
+      const double vz = R[2] * px + R[5] * py + R[8] * pz;
+      gx[j][l] = cs[j][l] * vx + sn[j][l] * vy;  // Rz(q)^T v
+      gy[j][l] = -sn[j][l] * vx + cs[j][l] * vy;
+      gz[j][l] = vz;
+    }
+  }
+  alignas(64) double hx[kBlock], hy[kBlock], hz[kBlock];
+  for (int j = nq - 1; j >= 0; --j) {
+    const Joint& Jj = ch.J[j];
+    if (j == nq - 1) {
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        hx[l] = Jj.h_const[0];
+        hy[l] = Jj.h_const[1];
+        hz[l] = Jj.h_const[2];
+      }
+    } else {
+      const Joint& Jc = ch.J[j + 1];
+      const double* R = Jc.R;
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        const double c = cs[j + 1][l], s = sn[j + 1][l];
+        const double ux = c * hx[l] - s * hy[l];  // u = Rz(q_child) h_child
+        const double uy = s * hx[l] + c * hy[l];
+        const double uz = hz[l];
+        hx[l] = Jj.h_const[0] + R[0] * ux + R[1] * uy + R[2] * uz;
+        hy[l] = Jj.h_const[1] + R[3] * ux + R[4] * uy + R[5] * uz;
+        hz[l] = Jj.h_const[2] + R[6] * ux + R[7] * uy + R[8] * uz;
+      }
+    }
+    TW_SIMD for (int l = 0; l < kBlock; ++l) tau[j][l] = hy[l] * gx[j][l] - hx[l] * gy[j][l];
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+Chain make_chain(In3 R, In2 p, In1 mass, In2 com, In3 inertia, In1 armature, In1 gravity) {
+  const int nq = static_cast<int>(mass.shape(0));
+  if (nq < 1 || nq > kMaxJoints) throw std::invalid_argument("chain must have 1..16 joints");
+  Chain ch;
+  ch.nq = nq;
+  for (int k = 0; k < 3; ++k) ch.g[k] = gravity(k);
+  ch.subtree_mass[nq] = 0.0;
+  for (int j = nq - 1; j >= 0; --j) ch.subtree_mass[j] = ch.subtree_mass[j + 1] + mass(j);
+  for (int j = 0; j < nq; ++j) {
+    Joint& Jj = ch.J[j];
+    for (int a = 0; a < 3; ++a)
+      for (int b = 0; b < 3; ++b) {
+        Jj.R[3 * a + b] = R(j, a, b);
+        Jj.I[3 * a + b] = inertia(j, a, b);
+      }
+    Jj.m = mass(j);
+    Jj.armature = armature(j);
+    for (int k = 0; k < 3; ++k) {
+      Jj.p[k] = p(j, k);
+      Jj.c[k] = com(j, k);
+      Jj.mc[k] = Jj.m * Jj.c[k];
+    }
+  }
+  for (int j = 0; j < nq; ++j)
+    for (int k = 0; k < 3; ++k)
+      ch.J[j].h_const[k] = ch.J[j].mc[k] + (j + 1 < nq ? ch.subtree_mass[j + 1] * ch.J[j + 1].p[k] : 0.0);
+  return ch;
+}
+
+}  // namespace
