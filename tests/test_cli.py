@@ -154,3 +154,22 @@ def test_an_interrupted_sensitivity_map_ends_in_one_line(tmp_path, phase, sig):
                                     "calibrating" else "calibration skipped")
     assert code == 130 and "interrupted: nothing was written" in err and "Traceback" not in err, err
     assert not (tmp_path / "map" / "sensitivity.json").exists()
+
+
+def test_detector_benchmarks_time_one_sample_of_a_moving_arm():
+    """The per-sample detector benchmarks run at n = 1 only (a sample has no batch), whatever sizes are asked."""
+    import numpy as np
+
+    import torquewatch as tw
+    from torquewatch.bench import detector_stream, run_benchmarks
+
+    robot = tw.load_robot("baxter_left")
+    rows = run_benchmarks(robot, kernels=["momentum_observer_update", "residual_update"], quick=True)
+    assert [(r.kernel, r.n) for r in rows] == [("momentum_observer_update", 1), ("residual_update", 1)]
+    assert all(r.us > 0 and r.pinocchio_loop_us > 0 for r in rows)
+    # the stream moves, its time advances, and it closes its loop at rest (no jump for the detectors)
+    next_sample = detector_stream(robot, np.random.default_rng(0))
+    samples = [next_sample() for _ in range(1500)]
+    assert np.all(np.diff([s.t for s in samples]) > 0)
+    assert max(np.abs(s.qd).max() for s in samples) > 0.1
+    assert max(np.abs(a.q - b.q).max() for a, b in zip(samples, samples[1:])) < 0.05

@@ -390,59 +390,97 @@ struct FitSettings {
   double mu, ridge, max_force;
 };
 
-// Lane-parallel small solves: for a support set `idx` of size K, solve G_SS a = h_S on every lane by an
-// unrolled Cholesky factorization (G is positive definite: the ridge), then keep the lanes where a >= 0 and
-// the cost y'y - a'h_S beats the best so far.
-template <int K>
-inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kBlock], const double (&yy)[kBlock],
-                        const int (&idx)[K], double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
-  // LDL^T without square roots: L unit lower triangular (below the diagonal), d = D, inv_d = 1 / D
-  alignas(64) double L[K][K][kBlock], d[K][kBlock], inv_d[K][kBlock], z[K][kBlock], a[K][kBlock];
-  for (int i = 0; i < K; ++i) {
-    for (int j = 0; j < i; ++j) {
-      TW_SIMD for (int l = 0; l < kBlock; ++l) {
-        double sum = G[idx[i]][idx[j]][l];
-        for (int m = 0; m < j; ++m) sum -= L[i][m][l] * L[j][m][l] * d[m][l];
-        L[i][j][l] = sum * inv_d[j][l];
-      }
-    }
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
-      double diagonal = G[idx[i]][idx[i]][l];
-      for (int m = 0; m < i; ++m) diagonal -= L[i][m][l] * L[i][m][l] * d[m][l];
-      d[i][l] = std::max(diagonal, 1e-300);
-      inv_d[i][l] = 1.0 / d[i][l];
-    }
-  }
-  for (int i = 0; i < K; ++i) {
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
-      double sum = h[idx[i]][l];
-      for (int m = 0; m < i; ++m) sum -= L[i][m][l] * z[m][l];
-      z[i][l] = sum;
-    }
-  }
-  for (int i = K - 1; i >= 0; --i) {
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
-      double sum = z[i][l] * inv_d[i][l];
-      for (int m = i + 1; m < K; ++m) sum -= L[m][i][l] * a[m][l];
-      a[i][l] = sum;
-    }
-  }
+// Keep a support set's solution a (zero off the set) when it is feasible (a >= 0) and its cost y'y - a'h beats the
+// best so far; `values` holds a on the set's indices I... (compile time: the selects unroll).
+template <int... I>
+inline void keep_if_better(const double (&cost)[kBlock], const double (&values)[sizeof...(I)][kBlock],
+                           double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
+  constexpr int index[] = {I...};
+  constexpr int k = sizeof...(I);
   TW_SIMD for (int l = 0; l < kBlock; ++l) {
     bool feasible = true;
-    double reduction = 0.0;
-    for (int i = 0; i < K; ++i) {
-      feasible = feasible && a[i][l] >= 0.0;
-      reduction += a[i][l] * h[idx[i]][l];
-    }
-    const double cost = yy[l] - reduction;  // the objective at the subset optimum: y'y - a'h
-    const bool better = feasible && cost < best_cost[l];
-    best_cost[l] = better ? cost : best_cost[l];
+    for (int i = 0; i < k; ++i) feasible = feasible && values[i][l] >= 0.0;
+    const bool better = feasible && cost[l] < best_cost[l];
+    best_cost[l] = better ? cost[l] : best_cost[l];
     for (int m = 0; m < 4; ++m) {
       double value = 0.0;
-      for (int i = 0; i < K; ++i) value = idx[i] == m ? a[i][l] : value;
+      for (int i = 0; i < k; ++i) value = index[i] == m ? values[i][l] : value;
       best[m][l] = better ? value : best[m][l];
     }
   }
+}
+
+// The unconstrained optimum of 0.5 a'G_SS a - h_S'a on the support set S = {I...} (G_SS positive definite: the
+// ridge), in closed form for 1-3 variables (Cramer's rule on the symmetric G) and by LDL' for 4.
+template <int A>
+inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kBlock], const double (&yy)[kBlock],
+                        double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
+  alignas(64) double a[1][kBlock], cost[kBlock];
+  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    a[0][l] = h[A][l] / G[A][A][l];
+    cost[l] = yy[l] - a[0][l] * h[A][l];
+  }
+  keep_if_better<A>(cost, a, best_cost, best);
+}
+
+template <int A, int B>
+inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kBlock], const double (&yy)[kBlock],
+                        double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
+  alignas(64) double a[2][kBlock], cost[kBlock];
+  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    const double g00 = G[A][A][l], g01 = G[A][B][l], g11 = G[B][B][l], h0 = h[A][l], h1 = h[B][l];
+    const double inv_det = 1.0 / (g00 * g11 - g01 * g01);
+    a[0][l] = (g11 * h0 - g01 * h1) * inv_det;
+    a[1][l] = (g00 * h1 - g01 * h0) * inv_det;
+    cost[l] = yy[l] - (a[0][l] * h0 + a[1][l] * h1);
+  }
+  keep_if_better<A, B>(cost, a, best_cost, best);
+}
+
+template <int A, int B, int C>
+inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kBlock], const double (&yy)[kBlock],
+                        double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
+  alignas(64) double a[3][kBlock], cost[kBlock];
+  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    const double g00 = G[A][A][l], g01 = G[A][B][l], g02 = G[A][C][l];
+    const double g11 = G[B][B][l], g12 = G[B][C][l], g22 = G[C][C][l];
+    const double h0 = h[A][l], h1 = h[B][l], h2 = h[C][l];
+    // the adjugate (cofactors) of the symmetric 3 x 3
+    const double c00 = g11 * g22 - g12 * g12, c01 = g02 * g12 - g01 * g22, c02 = g01 * g12 - g02 * g11;
+    const double c11 = g00 * g22 - g02 * g02, c12 = g01 * g02 - g00 * g12, c22 = g00 * g11 - g01 * g01;
+    const double inv_det = 1.0 / (g00 * c00 + g01 * c01 + g02 * c02);
+    a[0][l] = (c00 * h0 + c01 * h1 + c02 * h2) * inv_det;
+    a[1][l] = (c01 * h0 + c11 * h1 + c12 * h2) * inv_det;
+    a[2][l] = (c02 * h0 + c12 * h1 + c22 * h2) * inv_det;
+    cost[l] = yy[l] - (a[0][l] * h0 + a[1][l] * h1 + a[2][l] * h2);
+  }
+  keep_if_better<A, B, C>(cost, a, best_cost, best);
+}
+
+template <int A, int B, int C, int D>
+inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kBlock], const double (&yy)[kBlock],
+                        double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
+  alignas(64) double a[4][kBlock], cost[kBlock];
+  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    // LDL' without square roots, unrolled
+    const double d0 = G[A][A][l], i0 = 1.0 / d0;
+    const double l10 = G[B][A][l] * i0, l20 = G[C][A][l] * i0, l30 = G[D][A][l] * i0;
+    const double d1 = G[B][B][l] - l10 * l10 * d0, i1 = 1.0 / d1;
+    const double l21 = (G[C][B][l] - l20 * l10 * d0) * i1, l31 = (G[D][B][l] - l30 * l10 * d0) * i1;
+    const double d2 = G[C][C][l] - l20 * l20 * d0 - l21 * l21 * d1, i2 = 1.0 / d2;
+    const double l32 = (G[D][C][l] - l30 * l20 * d0 - l31 * l21 * d1) * i2;
+    const double d3 = G[D][D][l] - l30 * l30 * d0 - l31 * l31 * d1 - l32 * l32 * d2, i3 = 1.0 / d3;
+    const double z0 = h[A][l], z1 = h[B][l] - l10 * z0, z2 = h[C][l] - l20 * z0 - l21 * z1;
+    const double z3 = h[D][l] - l30 * z0 - l31 * z1 - l32 * z2;
+    const double a3 = z3 * i3, a2 = z2 * i2 - l32 * a3, a1 = z1 * i1 - l21 * a2 - l31 * a3;
+    const double a0 = z0 * i0 - l10 * a1 - l20 * a2 - l30 * a3;
+    a[0][l] = a0;
+    a[1][l] = a1;
+    a[2][l] = a2;
+    a[3][l] = a3;
+    cost[l] = yy[l] - (a0 * h[A][l] + a1 * h[B][l] + a2 * h[C][l] + a3 * h[D][l]);
+  }
+  keep_if_better<A, B, C, D>(cost, a, best_cost, best);
 }
 
 // Fit `count` hypotheses (links, points and outward normals in the link frames) to y with weights w:
@@ -527,14 +565,21 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
       best_cost[l] = yy0;  // a = 0
       for (int m = 0; m < 4; ++m) best[m][l] = 0.0;
     }
-    static constexpr int s1[4][1] = {{0}, {1}, {2}, {3}};
-    static constexpr int s2[6][2] = {{0, 1}, {0, 2}, {0, 3}, {1, 2}, {1, 3}, {2, 3}};
-    static constexpr int s3[4][3] = {{0, 1, 2}, {0, 1, 3}, {0, 2, 3}, {1, 2, 3}};
-    static constexpr int s4[4] = {0, 1, 2, 3};
-    for (const auto& idx : s1) try_support<1>(G, h, yy, idx, best_cost, best);
-    for (const auto& idx : s2) try_support<2>(G, h, yy, idx, best_cost, best);
-    for (const auto& idx : s3) try_support<3>(G, h, yy, idx, best_cost, best);
-    try_support<4>(G, h, yy, s4, best_cost, best);
+    try_support<0>(G, h, yy, best_cost, best);
+    try_support<1>(G, h, yy, best_cost, best);
+    try_support<2>(G, h, yy, best_cost, best);
+    try_support<3>(G, h, yy, best_cost, best);
+    try_support<0, 1>(G, h, yy, best_cost, best);
+    try_support<0, 2>(G, h, yy, best_cost, best);
+    try_support<0, 3>(G, h, yy, best_cost, best);
+    try_support<1, 2>(G, h, yy, best_cost, best);
+    try_support<1, 3>(G, h, yy, best_cost, best);
+    try_support<2, 3>(G, h, yy, best_cost, best);
+    try_support<0, 1, 2>(G, h, yy, best_cost, best);
+    try_support<0, 1, 3>(G, h, yy, best_cost, best);
+    try_support<0, 2, 3>(G, h, yy, best_cost, best);
+    try_support<1, 2, 3>(G, h, yy, best_cost, best);
+    try_support<0, 1, 2, 3>(G, h, yy, best_cost, best);
     for (int l = 0; l < valid; ++l) {
       const int64_t i = row + l;
       double* f = force_out + 3 * i;

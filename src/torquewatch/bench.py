@@ -15,7 +15,7 @@ import numpy as np
 
 from .model import Robot
 
-__all__ = ["BenchResult", "run_benchmarks", "cpu_description", "register_benchmark"]
+__all__ = ["BenchResult", "run_benchmarks", "cpu_description", "register_benchmark", "detector_stream"]
 
 SIZES = (100, 1000, 10000)
 
@@ -39,13 +39,17 @@ class BenchResult:
 # that do the same work; `n` is the batch size (configurations or particles).
 BenchFactory = Callable[[Robot, int, np.random.Generator], tuple[Callable[[], object], Callable[[], object]]]
 _BENCHMARKS: dict[str, BenchFactory] = {}
+_FIXED_SIZES: dict[str, tuple[int, ...]] = {}
 
 
-def register_benchmark(name: str) -> Callable[[BenchFactory], BenchFactory]:
-    """Register a benchmark factory under ``name`` (detectors and the simulator add theirs)."""
+def register_benchmark(name: str, *, sizes: tuple[int, ...] | None = None) -> Callable[[BenchFactory], BenchFactory]:
+    """Register a benchmark factory under ``name`` (detectors and the simulator add theirs); ``sizes`` fixes the
+    sizes it runs at whatever the caller asks (a per-sample detector update has no batch: ``(1,)``)."""
 
     def decorate(factory: BenchFactory) -> BenchFactory:
         _BENCHMARKS[name] = factory
+        if sizes is not None:
+            _FIXED_SIZES[name] = tuple(sizes)
         return factory
 
     return decorate
@@ -81,6 +85,35 @@ def _bench_inverse_dynamics(robot: Robot, n: int, rng: np.random.Generator):
             pin.rnea(model, data, a, b, c)
 
     return (lambda: robot.inverse_dynamics(q, qd, qdd)), reference
+
+
+def detector_stream(robot: Robot, rng: np.random.Generator):
+    """A moving arm's samples for per-sample detector benchmarks: the simulated arm (100 Hz) on a round trip from
+    rest at its neutral pose to a random target and back to rest, replayed in a loop with advancing time stamps
+    (the loop closes at rest); returns next_sample() -> Sample."""
+    from .samples import Sample
+    from .sim import ArmSimulator, SimConfig, random_targets
+
+    start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    # the arm as modelled (no spring, no model error): the detectors stay below their thresholds, as in use
+    sim = ArmSimulator(robot, SimConfig(seed=int(rng.integers(1 << 30)), spring=None, model_error=0.0),
+                       start=start)
+    samples = []
+    for target in (random_targets(robot, rng, 1, start=start, amplitude=0.3)[0], start):
+        sim.command(target)
+        while sim.moving:
+            samples.append(sim.advance()[0])
+        samples.extend(sim.advance()[0] for _ in range(int(0.5 * sim.config.rate_hz)))
+    period = 1.0 / sim.config.rate_hz
+    state = {"k": 0}
+
+    def next_sample() -> Sample:
+        k = state["k"]
+        state["k"] = k + 1
+        base = samples[k % len(samples)]
+        return Sample(t=k * period, q=base.q, qd=base.qd, tau=base.tau, q_cmd=base.q_cmd)
+
+    return next_sample
 
 
 def _time_call(fn: Callable[[], object], budget_s: float) -> float:
@@ -134,8 +167,9 @@ def run_benchmarks(robot: Robot, *, kernels: Iterable[str] | None = None, sizes:
     repeats, budget = (2, 0.01) if quick else (7, 0.05)
     rng = np.random.default_rng(seed)
     results = []
+    sizes = tuple(sizes)
     for name in names:
-        for n in sizes:
+        for n in _FIXED_SIZES.get(name, sizes):
             if progress:
                 progress(name, n)
             ours, reference = _BENCHMARKS[name](robot, n, rng)

@@ -276,6 +276,7 @@ class Robot:
         self.kernel_constants = self._kernel_constants(model)
         self.kernels = kernels.ChainKernels(*self.kernel_constants)
         self._local = threading.local()
+        self._upper_triangle = np.triu(np.ones((self.nq, self.nq), dtype=bool))  # where CRBA writes M
         lower = np.where(np.isfinite(self.position_lower), self.position_lower, -np.pi)
         upper = np.where(np.isfinite(self.position_upper), self.position_upper, np.pi)
         self._poses: dict[str, np.ndarray] = {}
@@ -491,6 +492,10 @@ class Robot:
         shape. It helps the actuators carry the arm, so a joint-torque sensor that excludes it reads less."""
         q = np.asarray(q, dtype=float)
         result = np.zeros_like(q)
+        if q.ndim == 1:  # one configuration (the per-sample path): plain math, numpy's overhead would dominate
+            for row, joint in enumerate(self.spring_joints):
+                result[joint] = spring_torque_at(float(q[joint]), tuple(self.spring_coefficients[row]))
+            return result
         for row, joint in enumerate(self.spring_joints):
             result[..., joint] = spring_basis(q[..., joint]) @ self.spring_coefficients[row]
         return result
@@ -518,7 +523,7 @@ class Robot:
         """Joint-space inertia matrix M(q), (nq, nq) kg·m², for q (nq,) rad (armature included)."""
         q = as_joint_vector(q, "q", self.nq)
         m = pin.crba(self._model, self._data, q)
-        return np.triu(m) + np.triu(m, 1).T
+        return np.where(self._upper_triangle, m, m.T)
 
     def momentum_terms(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The momentum observer's per-sample terms at one state: p = M(q) q̇ (nq,) and
@@ -526,7 +531,7 @@ class Robot:
         must be finite float64 (nq,) arrays (not checked; :class:`torquewatch.Sample` does that)."""
         model, data = self._model, self._data
         mass = pin.crba(model, data, q)  # the upper triangle is M's (as in mass_matrix)
-        momentum = np.triu(mass) @ qd + np.triu(mass, 1).T @ qd
+        momentum = np.where(self._upper_triangle, mass, mass.T) @ qd
         coriolis = pin.computeCoriolisMatrix(model, data, q, qd)
         gravity = pin.computeGeneralizedGravity(model, data, q)
         extra = self.damping * qd + self.friction * smooth_sign(qd) + self.torque_offset
