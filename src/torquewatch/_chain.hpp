@@ -31,12 +31,24 @@ struct Joint {
   double I[9];        // rotational inertia about the joint origin, joint frame, row-major (kg m^2)
   double armature;    // rotor inertia on the joint axis (kg m^2)
   double h_const[3];  // m c + M_child p_child: constant part of the subtree first moment
+  // R as a signed permutation, when it is one to kPermutationTolerance (URDF placements of whole quarter turns,
+  // e.g. rpy="1.57079632679 0 0"): row a of R has its +-1 in column col[a] with sign sgn[a]
+  bool permutation;
+  int col[3];
+  double sgn[3];
+  int row_of[3];  // the inverse permutation: col[row_of[b]] = b
 };
+
+// entries of a placement rotation within this of 0 or +-1 make it a signed permutation, applied as one (the
+// gravity and seed_pf kernels: no multiplications): a torque difference from the exact rotation of |R - P| |h g|,
+// about 1e-11 relative for Baxter's "1.57079632679" (the tests hold the kernels to Pinocchio at 1e-9 N·m)
+constexpr double kPermutationTolerance = 1e-10;
 
 struct Chain {
   int nq = 0;
   Joint J[kMaxJoints];
   double g[3];           // gravity in the base frame (m/s^2)
+  double g0[3];          // R_0^T g: gravity in joint 0's frame before its rotation
   double subtree_mass[kMaxJoints + 1];
 };
 
@@ -147,17 +159,35 @@ void gravity_block(const Chain& ch, const double (*cs)[kBlock], const double (*s
   const int nq = ch.nq;
   alignas(64) double gx[kMaxJoints][kBlock], gy[kMaxJoints][kBlock], gz[kMaxJoints][kBlock];
   for (int j = 0; j < nq; ++j) {
-    const double* R = ch.J[j].R;
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
-      const double px = j == 0 ? ch.g[0] : gx[j - 1][l];
-      const double py = j == 0 ? ch.g[1] : gy[j - 1][l];
-      const double pz = j == 0 ? ch.g[2] : gz[j - 1][l];
-      const double vx = R[0] * px + R[3] * py + R[6] * pz;  // v = R^T p
-      const double vy = R[1] * px + R[4] * py + R[7] * pz;
-      const double vz = R[2] * px + R[5] * py + R[8] * pz;
-      gx[j][l] = cs[j][l] * vx + sn[j][l] * vy;  // Rz(q)^T v
-      gy[j][l] = -sn[j][l] * vx + cs[j][l] * vy;
-      gz[j][l] = vz;
+    const Joint& Jj = ch.J[j];
+    const double* R = Jj.R;
+    if (j == 0) {  // v = R_0^T g is a constant
+      const double vx = ch.g0[0], vy = ch.g0[1], vz = ch.g0[2];
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        gx[0][l] = cs[0][l] * vx + sn[0][l] * vy;  // Rz(q)^T v
+        gy[0][l] = -sn[0][l] * vx + cs[0][l] * vy;
+        gz[0][l] = vz;
+      }
+    } else if (Jj.permutation) {  // v = R^T p: v_b = sgn[a] p_a for the row a with col[a] = b
+      const double* prev[3] = {gx[j - 1], gy[j - 1], gz[j - 1]};
+      const double *px = prev[Jj.row_of[0]], *py = prev[Jj.row_of[1]], *pz = prev[Jj.row_of[2]];
+      const double sx = Jj.sgn[Jj.row_of[0]], sy = Jj.sgn[Jj.row_of[1]], sz = Jj.sgn[Jj.row_of[2]];
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        const double vx = sx * px[l], vy = sy * py[l], vz = sz * pz[l];
+        gx[j][l] = cs[j][l] * vx + sn[j][l] * vy;  // Rz(q)^T v
+        gy[j][l] = -sn[j][l] * vx + cs[j][l] * vy;
+        gz[j][l] = vz;
+      }
+    } else {
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        const double px = gx[j - 1][l], py = gy[j - 1][l], pz = gz[j - 1][l];
+        const double vx = R[0] * px + R[3] * py + R[6] * pz;  // v = R^T p
+        const double vy = R[1] * px + R[4] * py + R[7] * pz;
+        const double vz = R[2] * px + R[5] * py + R[8] * pz;
+        gx[j][l] = cs[j][l] * vx + sn[j][l] * vy;  // Rz(q)^T v
+        gy[j][l] = -sn[j][l] * vx + cs[j][l] * vy;
+        gz[j][l] = vz;
+      }
     }
   }
   alignas(64) double hx[kBlock], hy[kBlock], hz[kBlock];
@@ -172,14 +202,31 @@ void gravity_block(const Chain& ch, const double (*cs)[kBlock], const double (*s
     } else {
       const Joint& Jc = ch.J[j + 1];
       const double* R = Jc.R;
-      TW_SIMD for (int l = 0; l < kBlock; ++l) {
-        const double c = cs[j + 1][l], s = sn[j + 1][l];
-        const double ux = c * hx[l] - s * hy[l];  // u = Rz(q_child) h_child
-        const double uy = s * hx[l] + c * hy[l];
-        const double uz = hz[l];
-        hx[l] = Jj.h_const[0] + R[0] * ux + R[1] * uy + R[2] * uz;
-        hy[l] = Jj.h_const[1] + R[3] * ux + R[4] * uy + R[5] * uz;
-        hz[l] = Jj.h_const[2] + R[6] * ux + R[7] * uy + R[8] * uz;
+      if (Jc.permutation) {  // h = h_const + R u: (R u)_a = sgn[a] u_col[a] (uniform selects)
+        const int c0 = Jc.col[0], c1 = Jc.col[1], c2 = Jc.col[2];
+        const double s0 = Jc.sgn[0], s1 = Jc.sgn[1], s2 = Jc.sgn[2];
+        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+          const double c = cs[j + 1][l], s = sn[j + 1][l];
+          const double ux = c * hx[l] - s * hy[l];  // u = Rz(q_child) h_child
+          const double uy = s * hx[l] + c * hy[l];
+          const double uz = hz[l];
+          const double v0 = c0 == 0 ? ux : (c0 == 1 ? uy : uz);
+          const double v1 = c1 == 0 ? ux : (c1 == 1 ? uy : uz);
+          const double v2 = c2 == 0 ? ux : (c2 == 1 ? uy : uz);
+          hx[l] = Jj.h_const[0] + s0 * v0;
+          hy[l] = Jj.h_const[1] + s1 * v1;
+          hz[l] = Jj.h_const[2] + s2 * v2;
+        }
+      } else {
+        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+          const double c = cs[j + 1][l], s = sn[j + 1][l];
+          const double ux = c * hx[l] - s * hy[l];  // u = Rz(q_child) h_child
+          const double uy = s * hx[l] + c * hy[l];
+          const double uz = hz[l];
+          hx[l] = Jj.h_const[0] + R[0] * ux + R[1] * uy + R[2] * uz;
+          hy[l] = Jj.h_const[1] + R[3] * ux + R[4] * uy + R[5] * uz;
+          hz[l] = Jj.h_const[2] + R[6] * ux + R[7] * uy + R[8] * uz;
+        }
       }
     }
     TW_SIMD for (int l = 0; l < kBlock; ++l) tau[j][l] = hy[l] * gx[j][l] - hx[l] * gy[j][l];
@@ -213,6 +260,36 @@ Chain make_chain(In3 R, In2 p, In1 mass, In2 com, In3 inertia, In1 armature, In1
   for (int j = 0; j < nq; ++j)
     for (int k = 0; k < 3; ++k)
       ch.J[j].h_const[k] = ch.J[j].mc[k] + (j + 1 < nq ? ch.subtree_mass[j + 1] * ch.J[j + 1].p[k] : 0.0);
+  for (int j = 0; j < nq; ++j) {
+    Joint& Jj = ch.J[j];
+    Jj.permutation = true;
+    for (int a = 0; a < 3; ++a) {
+      Jj.col[a] = Jj.row_of[a] = a;
+      Jj.sgn[a] = 1.0;
+    }
+    int used = 0;
+    for (int a = 0; a < 3 && Jj.permutation; ++a) {
+      int found = -1;
+      for (int b = 0; b < 3; ++b) {
+        const double x = Jj.R[3 * a + b];
+        if (std::fabs(std::fabs(x) - 1.0) <= kPermutationTolerance) {
+          if (found >= 0) Jj.permutation = false;
+          found = b;
+          Jj.sgn[a] = x > 0 ? 1.0 : -1.0;
+        } else if (std::fabs(x) > kPermutationTolerance) {
+          Jj.permutation = false;
+        }
+      }
+      if (found < 0 || (used & (1 << found))) Jj.permutation = false;
+      if (found >= 0) used |= 1 << found;
+      Jj.col[a] = found < 0 ? 0 : found;
+    }
+    if (Jj.permutation)
+      for (int a = 0; a < 3; ++a) Jj.row_of[Jj.col[a]] = a;
+  }
+  // joint 0's gravity before its own rotation, R_0^T g: the same for every configuration
+  for (int a = 0; a < 3; ++a)
+    ch.g0[a] = ch.J[0].R[a] * ch.g[0] + ch.J[0].R[3 + a] * ch.g[1] + ch.J[0].R[6 + a] * ch.g[2];
   return ch;
 }
 

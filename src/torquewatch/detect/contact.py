@@ -170,11 +170,18 @@ def filter_autocorrelation(time_constant: float, interval: float) -> float:
 
 
 def _torque_and_noise(external_torque: np.ndarray, noise: np.ndarray, nq: int) -> tuple[np.ndarray, np.ndarray]:
-    external_torque = np.ascontiguousarray(external_torque, dtype=float)
-    noise = np.ascontiguousarray(np.broadcast_to(noise, (nq,)), dtype=float)
-    if external_torque.shape != (nq,) or not np.all(np.isfinite(external_torque)):
+    """The fit's inputs as float64 (nq,) arrays, checked (every sample: plain Python over 7 values is faster than
+    numpy's calls)."""
+    if not (type(external_torque) is np.ndarray and external_torque.dtype == np.float64
+            and external_torque.shape == (nq,) and external_torque.flags.c_contiguous):
+        external_torque = np.ascontiguousarray(external_torque, dtype=float)
+    if not (type(noise) is np.ndarray and noise.dtype == np.float64 and noise.shape == (nq,)
+            and noise.flags.c_contiguous):
+        noise = np.ascontiguousarray(np.broadcast_to(noise, (nq,)), dtype=float)
+    if external_torque.shape != (nq,) or not all(map(math.isfinite, external_torque.tolist())):
         raise InputError(f"external_torque: expected {nq} finite values (N·m)")
-    if not np.all(noise > 0) or not np.all(np.isfinite(noise)):
+    values = noise.tolist()
+    if not (all(map(math.isfinite, values)) and min(values) > 0):
         raise InputError(f"noise: expected {nq} positive values (N·m)")
     return external_torque, noise
 

@@ -180,7 +180,6 @@ def _reaction_outcome(robot, config, scenario: Scenario, saved: dict, reaction: 
 
 def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[str, dict],
                   reactions: tuple[str, ...] = ()) -> dict:
-    from ..monitor import Monitor
     from ..model import load_robot
     from ..sim import SimConfig, simulate_scenario
     from .metrics import episodes, score_stream
@@ -201,12 +200,11 @@ def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[s
                                 for kind, saved in configs.items()})
     result = {"scenario": asdict(scenario), "sim_s": log.duration, "detectors": {},
               "model_error_nm": model_error_nm.tolist()}
+    samples = list(log.samples())  # once for every detector
     for kind, saved in configs.items():
         detector = configured[kind]
-        monitor = Monitor(detector, halt=False, keep_decisions=True)  # the scenario ran without halting
-        for sample in log.samples():
-            monitor.step(sample)
-        decisions = monitor.decisions
+        detector.reset()  # the scenario ran without halting: the decisions are the whole story
+        decisions = [detector.update(sample) for sample in samples]
         metrics = score_stream(log, decisions, robot=robot)
         ratio = np.array([d.score / d.threshold if np.isfinite(d.score) else 0.0 for d in decisions])
         positives = [float(ratio[a:b].max()) for a, b in intervals]
