@@ -16,3 +16,58 @@ def baxter() -> tw.Robot:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20170401)
+
+
+class SharedFixtures:
+    """Values computed once per test session across pytest-xdist workers: the first worker to ask computes and
+    stores (pickle, under a file lock), the others load it. For the expensive simulated runs and calibrations
+    that several workers' tests share (a module's tests may run on both workers)."""
+
+    def __init__(self, root) -> None:
+        self.root = root
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def get(self, key: str, compute):
+        import fcntl
+        import pickle
+
+        path = self.root / f"{key}.pkl"
+        with open(self.root / f"{key}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # one computes; the others wait for it and load
+            if path.exists():
+                return pickle.loads(path.read_bytes())
+            value = compute()
+            partial = path.with_suffix(".partial")
+            partial.write_bytes(pickle.dumps(value))
+            partial.rename(path)
+            return value
+
+
+@pytest.fixture(scope="session")
+def shared_fixtures(tmp_path_factory, worker_id) -> SharedFixtures:
+    base = tmp_path_factory.getbasetemp()
+    return SharedFixtures((base if worker_id == "master" else base.parent) / "shared-fixtures")
+
+
+def calibrated_detectors(shared_fixtures: SharedFixtures, key: str, robot, kinds, log_factory) -> dict:
+    """Detectors of ``kinds`` calibrated on ``log_factory()``, computed once per session (their configurations are
+    what is shared: a detector rebuilt from its configuration decides as the calibrated one, tested)."""
+    import json
+    import tempfile
+
+    def compute():
+        log = log_factory()
+        configs = {}
+        for kind in kinds:
+            detector = tw.make_detector(kind, robot)
+            detector.calibrate(log)
+            configs[kind] = json.dumps(detector.config())
+        return configs
+
+    detectors = {}
+    for kind, text in shared_fixtures.get(key, compute).items():
+        with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as handle:
+            handle.write(text)
+        detectors[kind] = tw.load_detector(handle.name, robot)
+        os.unlink(handle.name)
+    return detectors

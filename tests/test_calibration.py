@@ -30,23 +30,29 @@ def robot():
     return tw.load_robot("baxter_left")
 
 
-@pytest.fixture(scope="module")
-def calibration_log(robot):
+def _calibration_log(robot):
     return simulate_scenario(robot, "free", duration=60.0, config=SimConfig(seed=1, **ARM)).log
 
 
 @pytest.fixture(scope="module")
-def calibrated(robot, calibration_log):
-    detectors = {}
-    for kind in DETECTORS:
-        detector = tw.make_detector(kind, robot)
-        detector.calibrate(calibration_log)
-        detectors[kind] = detector
-    return detectors
+def calibration_log(robot, shared_fixtures):
+    return shared_fixtures.get("calibration_calibration_log", lambda: _calibration_log(robot))
 
 
 @pytest.fixture(scope="module")
-def push_run(robot):
+def calibrated(robot, shared_fixtures):
+    from conftest import calibrated_detectors
+
+    return calibrated_detectors(shared_fixtures, "calibration_calibrated", robot, DETECTORS,
+                                lambda: _calibration_log(robot))
+
+
+@pytest.fixture(scope="module")
+def push_run(robot, shared_fixtures):
+    return shared_fixtures.get("calibration_push_run", lambda: _push_run(robot))
+
+
+def _push_run(robot):
     """Three moves with 25 N pushes on links 3–7, at rest and in motion; the same arm as the calibration."""
     rng = np.random.default_rng(44)
     start = robot.named_poses["neutral"]
@@ -72,6 +78,7 @@ def _injected_external_torque(robot, log, i):
     return robot.point_jacobian(log.q[i], link, local).T @ log.force[i]
 
 
+@pytest.mark.xdist_group("calibration_sim")  # one worker computes the shared calibration
 @pytest.mark.parametrize("kind", DETECTORS)
 def test_external_torque_is_the_injected_jacobian_transpose_force(robot, calibrated, push_run, kind):
     """τ_ext = J_cᵀ F for a MuJoCo push (sign and size), late in each push, for every detector."""
@@ -93,6 +100,7 @@ def test_external_torque_is_the_injected_jacobian_transpose_force(robot, calibra
     assert 0.7 < np.median(ratios) < 1.3
 
 
+@pytest.mark.xdist_group("calibration_sim")  # one worker computes the shared calibration
 @pytest.mark.parametrize("kind", DETECTORS)
 def test_calibrated_detectors_find_mujoco_pushes_and_keep_quiet_without(robot, calibrated, push_run, kind):
     """On the MuJoCo arm with model error, payload, spring, friction and offsets: a held-out collision-free
@@ -137,6 +145,7 @@ def weak_pushes(robot):
     return {"held": _weak_push_run(robot, 8.0, 2.5), "brief": _weak_push_run(robot, 4.0, 0.5)}
 
 
+@pytest.mark.xdist_group("calibration_sim")  # one worker computes the shared calibration
 @pytest.mark.parametrize("kind", DETECTORS)
 def test_calibrated_thresholds_are_no_wider_than_the_data_needs(robot, calibrated, weak_pushes, kind):
     """Weak pushes the calibrated detectors feel (8 N held 2.5 s; dynamics_pf: 4 N for 0.5 s, its evidence
@@ -148,6 +157,7 @@ def test_calibrated_thresholds_are_no_wider_than_the_data_needs(robot, calibrate
     assert found >= 6, f"{kind} found {found} of {len(WEAK_PUSHES)} weak pushes"
 
 
+@pytest.mark.xdist_group("calibration_sim")  # one worker computes the shared calibration
 @pytest.mark.parametrize("kind", DETECTORS)
 def test_save_and_load_keep_every_decision(robot, calibrated, push_run, tmp_path, kind):
     """A saved and reloaded detector decides exactly as the one saved, sample for sample (seed_pf at rest too)."""

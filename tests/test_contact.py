@@ -123,22 +123,22 @@ def test_locator_names_the_link_of_a_static_contact_seen_while_moving(robot):
 
 # -- the targets on the MuJoCo arm -------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def calibrated(robot):
-    log = simulate_scenario(robot, "free", duration=60.0, config=SimConfig(seed=1, **ARM)).log
-    detectors = {}
-    for kind in LOCATING:
-        detectors[kind] = tw.make_detector(kind, robot)
-        detectors[kind].calibrate(log)
-    return detectors
+def calibrated(robot, shared_fixtures):
+    from conftest import calibrated_detectors
+
+    return calibrated_detectors(shared_fixtures, "contact_calibrated", robot, LOCATING, lambda: simulate_scenario(
+        robot, "free", duration=60.0, config=SimConfig(seed=1, **ARM)).log)
 
 
 @pytest.fixture(scope="module")
-def fast_push_run(robot):
+def fast_push_run(robot, shared_fixtures):
     """60 fast moves (up to ~1.3 rad/s), each with a 20–40 N push of 0.4 s on a random point of links 3–7
     during its fastest part (60 pushes: one miss moves the isolation rate by less than 2 %)."""
-    return pushes_during_fast_moves(robot, np.random.default_rng(55), SimConfig(seed=9, **ARM), n_moves=60).log
+    return shared_fixtures.get("contact_fast_push_run", lambda: pushes_during_fast_moves(
+        robot, np.random.default_rng(55), SimConfig(seed=9, **ARM), n_moves=60).log)
 
 
+@pytest.mark.xdist_group("contact_sim")  # one worker computes the shared calibration
 @pytest.mark.parametrize("kind", LOCATING)
 def test_mujoco_pushes_during_fast_moves_are_located_and_sized(robot, calibrated, fast_push_run, kind, record_property):
     """Targets of issue 8, 100 ms after the alarm: ≥ 95 % detected, 0 false alarms, median delay ≤ 50 ms,
@@ -185,6 +185,7 @@ def weak_push_runs(robot):
                               push_magnitude=(4.0, 6.0)).log for seed in (21, 23)]
 
 
+@pytest.mark.xdist_group("contact_sim")  # one worker computes the shared calibration
 def test_dynamics_pf_accumulates_the_evidence_of_weak_pushes(robot, calibrated, weak_push_runs):
     """The particles persist, so the evidence of a contact that stays put adds up over the push (the prior's
     spread over the surfaces is paid once): ``dynamics_pf`` finds ≥ 35 of these 40 weak pushes (measured: 38;

@@ -297,10 +297,12 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
     magnitude_errors = [o["force_magnitude_rel_err"] for o in detected if o.get("force_magnitude_rel_err") is not None]
     positives = [p for r in results for p in r["detectors"][kind]["positives"]]
     negatives = [n for r in results for n in r["detectors"][kind]["negatives"]]
-    # the smallest force above which at least 90 % of contacts are detected
+    # the smallest force above which at least 90 % of contacts are detected; forces compared at 10 significant
+    # digits (a 3 N push is 3 N whether its norm comes out as 3.0 or 3.0000000000000004)
+    forces = [_rounded(float(o["force_true_n"])) for o in outcomes]
     min_force = None
-    for force in sorted({o["force_true_n"] for o in outcomes}):
-        above = [o["detected"] for o in outcomes if o["force_true_n"] >= force]
+    for force in sorted(set(forces)):
+        above = [o["detected"] for o, f in zip(outcomes, forces) if f >= force]
         if above and np.mean(above) >= 0.9:
             min_force = float(force)
             break
