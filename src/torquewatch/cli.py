@@ -22,12 +22,21 @@ out_console = Console()
 
 class _TerminateAsInterrupt:
     """While active, SIGINT and SIGTERM raise KeyboardInterrupt, so long runs end the same way for both (SIGINT
-    explicitly: a process started in the background by a shell inherits it ignored)."""
+    explicitly: a process started in the background by a shell inherits it ignored). A signal that comes during
+    an import is taken 50 ms later instead: an import broken off half-way (scipy's, say) made the interpreter end
+    by the signal after the command had reported it, rather than with exit code 130."""
 
     def __enter__(self):
+        import os
         import signal
+        import threading
 
         def handler(signum, frame):
+            while frame is not None:
+                if frame.f_code.co_filename.startswith("<frozen importlib"):
+                    threading.Timer(0.05, os.kill, (os.getpid(), signum)).start()
+                    return
+                frame = frame.f_back
             raise KeyboardInterrupt
 
         self._previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
