@@ -167,10 +167,11 @@ class DynamicsParticleFilter(Detector):
         self._locator.update(q, measured, noise, estimate=False)
         white = measured / noise
         evidence = max(self._locator.log_mean_likelihood + 0.5 * float(white @ white), 0.0)
-        if np.all(np.abs(measured / self._sigma) < self._params["bias_gate"]):
+        if (np.abs(measured / self._sigma) < self._params["bias_gate"]).all():
             a = 1.0 - math.exp(-dt / self._params["bias_time"])
             limit = self._params["bias_limit"] * self._sigma
-            self._bias = np.clip(self._bias + a * (residual - self._bias), -limit, limit)
+            bias = self._bias + a * (residual - self._bias)
+            self._bias = np.maximum(np.minimum(bias, limit, out=bias), -limit, out=bias)  # clip, per sample
         return measured, noise, evidence
 
     def _accumulate(self, evidence: float, dt: float) -> float:

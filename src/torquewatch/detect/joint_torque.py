@@ -12,6 +12,7 @@ Calibrated thresholds are at least :data:`MIN_JOINT_THRESHOLD_NM`.
 
 from __future__ import annotations
 
+import math
 from abc import abstractmethod
 
 import numpy as np
@@ -101,9 +102,10 @@ class JointTorqueDetector(Detector):
         external, predicted = self._estimate(sample, dt)
         if self._params["bias_time"] > 0.0:
             if self._adapting():
-                a = 1.0 - np.exp(-dt / self._params["bias_time"])
+                a = 1.0 - math.exp(-dt / self._params["bias_time"])
                 limit = self._params["bias_limit"]
-                self._bias = np.clip(self._bias + a * (external - self._bias), -limit, limit)
+                bias = self._bias + a * (external - self._bias)
+                self._bias = np.maximum(np.minimum(bias, limit, out=bias), -limit, out=bias)  # clip, per sample
             external = external - self._bias
             predicted = predicted - self._bias  # both detectors: τ̂_ext = predicted − measured
         ratio = np.abs(external) / self._joint_thresholds
@@ -111,7 +113,7 @@ class JointTorqueDetector(Detector):
         debounce = self._params["debounce"]
         self._over_count = self._over_count + 1 if score > 1.0 else 0
         collision = self._over_count >= debounce
-        over_contact = bool(np.any(np.abs(external) > self._contact_thresholds))
+        over_contact = bool((np.abs(external) > self._contact_thresholds).any())
         self._contact_count = self._contact_count + 1 if over_contact else 0
         contact = self._contact_count >= debounce
         link = force = point = None

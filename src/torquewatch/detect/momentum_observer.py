@@ -14,6 +14,8 @@ last joint with a significant residual, identification F̂ = (J_cᵀ)⁺ r at th
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..bench import detector_stream, register_benchmark
@@ -49,7 +51,7 @@ class GeneralizedMomentumResidual:
         if dt is None or self._qd_filtered is None:
             self._qd_filtered = raw.copy()
         else:  # first-order low-pass: Baxter's measured velocities are noisy, and p = M q̇ amplifies it
-            self._qd_filtered = self._qd_filtered + (1.0 - np.exp(-dt / self.velocity_filter)) * (raw - self._qd_filtered)
+            self._qd_filtered = self._qd_filtered + (1.0 - math.exp(-dt / self.velocity_filter)) * (raw - self._qd_filtered)
         return self._qd_filtered
 
     @staticmethod
@@ -69,7 +71,7 @@ class GeneralizedMomentumResidual:
         qd = self._velocity(sample, dt)
         self._q_prev = sample.q.copy()
         momentum, beta = self._momentum_and_beta(robot, sample, qd)
-        a = 1.0 - np.exp(-self.gain * dt)
+        a = 1.0 - math.exp(-self.gain * dt)
         drive = (momentum - self._momentum) / dt - 0.5 * (beta + self._beta)
         self.residual = self.residual + a * (drive - self.residual)
         self._momentum, self._beta = momentum, beta
