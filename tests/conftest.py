@@ -8,6 +8,23 @@ import pytest
 import torquewatch as tw
 
 
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(config, items):
+    """`--dist loadgroup` (`make test`): pytest-xdist 3.8 groups tests by an "@group" suffix it gives the nodeid
+    through ``item._nodeid``; pytest 9 builds the nodeid from ``item._id``, so the suffix was lost and the grouped
+    tests (the live-ROS ones, the shared calibrations) ran on both workers, each computing their session
+    fixtures. Put the suffix where pytest 9 reads it."""
+    if not getattr(config.option, "loadgroup", False):
+        return
+    from _pytest.nodeid import coerce_node_id
+
+    for item in items:
+        names = sorted({str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+                        for mark in item.iter_markers("xdist_group")})
+        if names and not item.nodeid.endswith("@" + "_".join(names)):
+            item._id = coerce_node_id(f"{item.nodeid}@{'_'.join(names)}")
+
+
 @pytest.fixture(scope="session")
 def baxter() -> tw.Robot:
     return tw.load_robot("baxter_left")
