@@ -25,7 +25,8 @@ bench: $(STAMP)
 ros-path: $(STAMP)
 	@$(BIN)/python scripts/ros-path.py
 
-$(STAMP): pyproject.toml CMakeLists.txt src/torquewatch/_kernels.cpp scripts/install-system-deps.sh
+$(STAMP): pyproject.toml CMakeLists.txt src/torquewatch/_kernels.cpp src/torquewatch/_chain.hpp \
+          src/torquewatch/sim/_servo.cpp scripts/install-system-deps.sh
 	bash scripts/install-system-deps.sh $(PYTHON)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test,ray]'

@@ -159,9 +159,11 @@ def test_calibrated_thresholds_are_no_wider_than_the_data_needs(robot, calibrate
 
 @pytest.mark.xdist_group("calibration_sim")  # one worker computes the shared calibration
 @pytest.mark.parametrize("kind", DETECTORS)
-def test_save_and_load_keep_every_decision(robot, calibrated, push_run, tmp_path, kind):
-    """A saved and reloaded detector decides exactly as the one saved, sample for sample (seed_pf at rest too)."""
-    detector = calibrated[kind]
+def test_save_and_load_keep_every_decision(robot, calibration_log, push_run, tmp_path, kind):
+    """A saved and reloaded detector decides exactly as the one saved, sample for sample (seed_pf at rest too).
+    Calibrated here: the shared `calibrated` detectors are themselves reloaded configurations."""
+    detector = tw.make_detector(kind, robot)
+    detector.calibrate(calibration_log)
     detector.save(tmp_path / "detector.json")
     loaded = tw.load_detector(tmp_path / "detector.json", robot)
     original, reloaded = detector.run(push_run), loaded.run(push_run)

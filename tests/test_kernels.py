@@ -152,3 +152,21 @@ def test_truncated_normal_draws():
     np.testing.assert_array_equal(draws, kernels.draw_truncated_normal(7, 3, 200_001))
     assert not np.array_equal(draws[:100], kernels.draw_truncated_normal(7, 4, 100))
     assert 0.0 < kernels.resampling_offset(7, 3) < 1.0
+
+
+def test_gravity_of_general_placements_matches_the_quarter_turn_path():
+    """Placements that are not signed permutations take the kernel's general 3 x 3 path. Turning joint j's
+    placement by Rz(a_j) about its own axis is the same chain with q_j offset by a_j: the general path at q must
+    give the quarter-turn path's gravity at q + a (which the tests above hold to Pinocchio)."""
+    import torquewatch as tw
+    from torquewatch import kernels
+
+    robot = tw.load_robot("baxter_left")
+    rng = np.random.default_rng(8)
+    rotation, *rest = robot.kernel_constants
+    offset = rng.uniform(0.2, 1.0, robot.nq)
+    turned = np.array([r @ np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+                       for r, a in zip(rotation, offset)])
+    general = kernels.ChainKernels(turned, *rest)
+    q = robot.random_configuration(64, rng)
+    np.testing.assert_allclose(kernels.gravity(general, q), robot.gravity(q + offset), atol=1e-9)

@@ -417,6 +417,12 @@ def _servo_script(sim, advance, obstacle_target=None):
     run(60)
     sim.release()
     run(10)
+    sim.start_hold(nq - 2, np.array([0.05, 0.0, 0.0]), max_force=30.0)  # a weak hand: saturates
+    sim.command(start - 0.2)
+    run(40)
+    sim.release()
+    sim.push(nq - 1, np.array([0.02, 0.0, 0.0]), np.array([0.6, 0.0, 0.0]), 0.1)  # below CONTACT_ON_N: not touching
+    run(15)
     sim.track(start + 0.2)
     run(40)
     sim.torque_mode(np.full(nq, 0.3))
@@ -427,6 +433,8 @@ def _servo_script(sim, advance, obstacle_target=None):
     run(20)
     sim.data.qpos[:] += 0.01  # moved between samples: the loop must start from this state
     sim.data.qvel[:] = 0.05
+    run(20)
+    sim.data.qvel[:] = -0.05  # only the velocity
     run(20)
     return samples
 

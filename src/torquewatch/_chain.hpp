@@ -40,9 +40,10 @@ struct Joint {
 };
 
 // entries of a placement rotation within this of 0 or +-1 make it a signed permutation, applied as one (the
-// gravity and seed_pf kernels: no multiplications): a torque difference from the exact rotation of |R - P| |h g|,
-// about 1e-11 relative for Baxter's "1.57079632679" (the tests hold the kernels to Pinocchio at 1e-9 N·m)
-constexpr double kPermutationTolerance = 1e-10;
+// gravity and seed_pf kernels: sign flips instead of a 3 x 3 product): a torque difference from the exact rotation
+// of |R - P| |h g|, 3e-10 N·m for Baxter's "1.57079632679" (cos = 4.9e-12; the tests hold the kernels to Pinocchio
+// at 1e-9 N·m)
+constexpr double kPermutationTolerance = 1e-11;
 
 struct Chain {
   int nq = 0;

@@ -263,6 +263,7 @@ class ArmSimulator:
         self._servo = _servo.ServoLoop(self.model._address, self.data._address, self._dt, *robot.kernel_constants,
                                        np.full(nq, 0.0) + self._ki_dt, self._integral_limit, self._ki_on,
                                        np.asarray(self.spring_joints, dtype=np.int32), *springs)
+        self._servo_owner = (self.model, self.data)  # the loop holds their addresses: they must stay these
         self._force_table: tuple[np.ndarray, ...] | None = None
         self._servo_inputs: tuple = ()    # what the compiled loop was last configured with
         # the sensors: the reading (q rad, qd rad/s, tau N·m) is written into _reading; an Ornstein–Uhlenbeck drift
@@ -490,6 +491,8 @@ class ArmSimulator:
 
     def _run_compiled(self, n: int, noise: np.ndarray) -> None:
         """n compiled steps, then the sensors' reading when ``noise`` has rows (see :meth:`_sensor_noise`)."""
+        if self.model is not self._servo_owner[0] or self.data is not self._servo_owner[1]:
+            raise InputError("model, data: replaced after the simulator was built (build a new ArmSimulator)")
         table = self._point_force_table()
         if not self._setpoints.flags.c_contiguous:
             self._setpoints = np.ascontiguousarray(self._setpoints)
