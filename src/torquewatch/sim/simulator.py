@@ -256,12 +256,13 @@ class ArmSimulator:
         self._servo_bias = self.model.actuator_biasprm[:nq, :3].copy()
         self.mode = "position"          # "position", "torque" or "disabled"
         self._torque_command = np.zeros(nq)
-        # the compiled servo loop on this run's mjModel/mjData (advance); step() is its Python reference
+        # the compiled servo loop on this run's mjModel/mjData (step, run_steps, advance, measure); the Python servo
+        # it replaced is the tests' reference (tests/servo_reference.py)
         springs = [np.zeros(5) if spring is None else np.array(
             [spring.stiffness, spring.lever_a, spring.lever_b, spring.free_length, spring.angle_offset])
             for spring in (self.true_spring, self.spring_model)]
         self._servo = _servo.ServoLoop(self.model._address, self.data._address, self._dt, *robot.kernel_constants,
-                                       np.full(nq, 0.0) + self._ki_dt, self._integral_limit, self._ki_on,
+                                       np.asarray(self._ki_dt, dtype=float), self._integral_limit, self._ki_on,
                                        np.asarray(self.spring_joints, dtype=np.int32), *springs)
         self._servo_owner = (self.model, self.data)  # the loop holds their addresses: they must stay these
         self._force_table: tuple[np.ndarray, ...] | None = None
