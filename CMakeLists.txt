@@ -15,10 +15,15 @@ execute_process(
   OUTPUT_STRIP_TRAILING_WHITESPACE OUTPUT_VARIABLE nanobind_ROOT)
 find_package(nanobind CONFIG REQUIRED)
 
-nanobind_add_module(_kernels NB_STATIC src/torquewatch/_kernels.cpp)
+nanobind_add_module(_kernels NB_STATIC src/torquewatch/_kernels.cpp src/torquewatch/_kernels_wide.cpp)
 target_compile_features(_kernels PRIVATE cxx_std_17)
 # fast-math lets GCC vectorize sin/cos (glibc libmvec); inputs are validated in Python first.
-target_compile_options(_kernels PRIVATE -O3 -ffast-math -fopenmp-simd -fno-trapping-math -mprefer-vector-width=512)
+target_compile_options(_kernels PRIVATE -O3 -ffast-math -fopenmp-simd -fno-trapping-math -mprefer-vector-width=256)
+# the batched kernels (many configurations or particles per call) use 512-bit vectors where the CPU has them; the
+# per-sample ones 256-bit: AVX-512 arithmetic lowers the core's clock, and the Python code around a per-sample call
+# would run slower too (measured: the contact particle filter's update 8 % faster at 256 bits, gravity at n = 1000
+# 20 % faster at 512)
+set_source_files_properties(src/torquewatch/_kernels_wide.cpp PROPERTIES COMPILE_OPTIONS "-mprefer-vector-width=512")
 if(TORQUEWATCH_NATIVE)
   target_compile_options(_kernels PRIVATE -march=native)
 endif()

@@ -25,7 +25,7 @@ bench: $(STAMP)
 ros-path: $(STAMP)
 	@$(BIN)/python scripts/ros-path.py
 
-$(STAMP): pyproject.toml CMakeLists.txt src/torquewatch/_kernels.cpp src/torquewatch/_chain.hpp \
+$(STAMP): pyproject.toml CMakeLists.txt src/torquewatch/_kernels.cpp src/torquewatch/_kernels_wide.cpp src/torquewatch/_chain.hpp \
           src/torquewatch/sim/_servo.cpp scripts/install-system-deps.sh
 	bash scripts/install-system-deps.sh $(PYTHON)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)

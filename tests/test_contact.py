@@ -30,7 +30,6 @@ def test_compiled_fit_matches_scipy_nnls_and_respects_cone_and_bound(robot):
     rng = np.random.default_rng(3)
     surface = ContactSurface(robot)
     settings = ContactFitSettings(max_force_n=60.0)
-    data = robot.pin_model.createData()
     for trial in range(150):
         q = robot.random_configuration(1, rng)[0]
         k = int(rng.integers(0, robot.nq))
@@ -38,7 +37,7 @@ def test_compiled_fit_matches_scipy_nnls_and_respects_cone_and_bound(robot):
         point, normal = surface.project(np.array([k]), raw[None])
         torque = rng.normal(scale=4.0, size=robot.nq)
         noise = rng.uniform(0.2, 1.0, size=robot.nq)
-        force, cost = fit_contacts(surface.frames(q, data), np.array([k]), point, normal, torque, noise, settings)
+        force, cost = fit_contacts(surface.frames(q), np.array([k]), point, normal, torque, noise, settings)
         expected_force, expected_cost = reference_fit(robot, q, k, point[0], normal[0], torque, noise, settings)
         np.testing.assert_allclose(force[0], expected_force, atol=1e-9)
         assert cost[0] == pytest.approx(expected_cost, rel=1e-9, abs=1e-9)
@@ -58,7 +57,7 @@ def test_the_fit_recovers_an_exact_contact_force(robot):
     rng = np.random.default_rng(8)
     surface = ContactSurface(robot)
     q = robot.named_poses["neutral"]
-    frames = surface.frames(q, robot.pin_model.createData())
+    frames = surface.frames(q)
     for k in range(2, robot.nq):
         raw, direction = random_surface_push(robot, k, rng, max_angle_deg=20.0)
         point, normal = surface.project(np.array([k]), raw[None])

@@ -170,3 +170,40 @@ def test_gravity_of_general_placements_matches_the_quarter_turn_path():
     general = kernels.ChainKernels(turned, *rest)
     q = robot.random_configuration(64, rng)
     np.testing.assert_allclose(kernels.gravity(general, q), robot.gravity(q + offset), atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_link_frames_match_pinocchio(name, rng):
+    """The compiled link placements and frame Jacobians (the contact fit's inputs) against Pinocchio's
+    framesForwardKinematics and getFrameJacobian (LOCAL_WORLD_ALIGNED), at random configurations."""
+    robot = tw.load_robot(name)
+    model = robot.pin_model
+    data = model.createData()
+    frames = [model.getFrameId(link, pin.FrameType.BODY) for link in robot.link_names]
+    for q in robot.random_configuration(20, rng, margin=0.0):
+        rotation, origin, jacobian = robot.link_frames(q)
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        for k, frame in enumerate(frames):
+            np.testing.assert_allclose(rotation[k], data.oMf[frame].rotation, atol=1e-12)
+            np.testing.assert_allclose(origin[k], data.oMf[frame].translation, atol=1e-12)
+            expected = pin.getFrameJacobian(model, data, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            np.testing.assert_allclose(jacobian[k], expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_momentum_terms_match_pinocchio(name, rng):
+    """The compiled M q̇ and Cᵀ q̇ − g (dual-number Newton-Euler) against Pinocchio's CRBA, Coriolis matrix and
+    gravity, in motion (velocities up to the limits)."""
+    robot = tw.load_robot(name)
+    model = robot.pin_model
+    data = model.createData()
+    q, qd, _ = _random_state(robot, 20, rng)
+    momentum, terms = np.empty(robot.nq), np.empty(robot.nq)
+    for a, b in zip(q, qd):
+        robot.kernels.momentum_terms(a, b, momentum, terms)
+        mass = pin.crba(model, data, a)
+        mass = np.triu(mass) + np.triu(mass, 1).T
+        np.testing.assert_allclose(momentum, mass @ b, rtol=0, atol=TOL)
+        expected = pin.computeCoriolisMatrix(model, data, a, b).T @ b - pin.computeGeneralizedGravity(model, data, a)
+        np.testing.assert_allclose(terms, expected, rtol=0, atol=TOL)

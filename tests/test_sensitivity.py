@@ -45,7 +45,7 @@ def test_torque_per_newton_is_the_point_jacobian(robot, neutral):
     rng = np.random.default_rng(0)
     surface = surface_samples(robot)
     q = neutral + rng.uniform(-0.3, 0.3, robot.nq)
-    frames = ContactSurface(robot).frames(q, robot.pin_model.createData())
+    frames = ContactSurface(robot).frames(q)
     pick = rng.choice(len(surface.link), 20, replace=False)
     directions = rng.normal(size=(20, 2, 3))
     batched = point_torque_per_newton(frames, surface.link[pick], surface.point[pick], directions)

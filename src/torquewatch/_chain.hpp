@@ -1,6 +1,6 @@
 // The serial chain's compiled constants and the kernel pieces the dynamics kernels (_kernels.cpp) and the
 // simulated servo (sim/_servo.cpp) share: SoA blocks of kBlock configurations, sin/cos, gravity g(q).
-// Everything is in an anonymous namespace: each module compiles its own copy.
+// The functions are in an anonymous namespace: each module (and each of _kernels' two units) compiles its own copy.
 #pragma once
 
 #include <nanobind/nanobind.h>
@@ -16,11 +16,15 @@
 
 namespace nb = nanobind;
 
-namespace {
-
-constexpr int kBlock = 8;
-constexpr int kMaxJoints = 16;
 #define TW_SIMD _Pragma("omp simd")
+
+// The types (named: the per-sample and the wide translation units of _kernels share them); the functions below
+// are in an anonymous namespace, compiled by each unit with its own flags.
+namespace torquewatch {
+
+constexpr int kBlock = 16;  // configurations per block: two or four vectors per loop, independent chains in flight
+constexpr int kMaxJoints = 16;
+constexpr int kWideRows = 64;  // batched calls of this many rows or more run the 512-bit build (_kernels_wide.cpp)
 
 struct Joint {
   double R[9];        // placement rotation, row-major: parent' <- child' (before the joint's own Rz(q))
@@ -53,11 +57,27 @@ struct Chain {
   double subtree_mass[kMaxJoints + 1];
 };
 
+bool gravity_rows_wide(const Chain& ch, const double* q, int n, double* out);
+bool inverse_dynamics_rows_wide(const Chain& ch, const double* q, const double* qd, const double* qdd, int n,
+                                double* out);
+double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, double sigma_q, double sigma_tau,
+                    uint64_t seed, uint64_t step, int n, double* post, double* ll, double* prior, double* mean,
+                    double* predicted);
+
+}  // namespace torquewatch
+
+namespace {
+
+using namespace torquewatch;  // NOLINT: the shared types and constants
+
 using In2 = nb::ndarray<const double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
 using In1 = nb::ndarray<const double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
 using In3 = nb::ndarray<const double, nb::ndim<3>, nb::c_contig, nb::device::cpu>;
 using Out2 = nb::ndarray<double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
 using Out1 = nb::ndarray<double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+using Out3 = nb::ndarray<double, nb::ndim<3>, nb::c_contig, nb::device::cpu>;
+using InRows = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;   // (nq,) or (N, nq)
+using OutRows = nb::ndarray<double, nb::c_contig, nb::device::cpu>;
 
 // ---------------------------------------------------------------------------------------------
 // Block helpers: gather (N, nq) rows into [nq][kBlock] lanes, padding the tail with zeros.
@@ -68,12 +88,11 @@ inline bool gather(const double* src, int n_rows, int row0, int nq, double (*dst
   constexpr uint64_t kExp = 0x7FF0000000000000ull;
   if (valid == kBlock) {
     const double* base = src + static_cast<int64_t>(row0) * nq;
+    // finiteness over the block's contiguous kBlock * nq values (one vector reduction), then a transpose
+    TW_SIMD for (int i = 0; i < kBlock * nq; ++i)
+      exponent_all_ones |= static_cast<uint64_t>((__builtin_bit_cast(uint64_t, base[i]) & kExp) == kExp);
     for (int j = 0; j < nq; ++j) {
-      TW_SIMD for (int l = 0; l < kBlock; ++l) {  // a strided gather per joint
-        const double v = base[l * nq + j];
-        exponent_all_ones |= static_cast<uint64_t>((__builtin_bit_cast(uint64_t, v) & kExp) == kExp);
-        dst[j][l] = v;
-      }
+      TW_SIMD for (int l = 0; l < kBlock; ++l) dst[j][l] = base[l * nq + j];  // a strided gather per joint
     }
   } else {
     for (int j = 0; j < nq; ++j)
@@ -292,6 +311,195 @@ Chain make_chain(In3 R, In2 p, In1 mass, In2 com, In3 inertia, In1 armature, In1
   for (int a = 0; a < 3; ++a)
     ch.g0[a] = ch.J[0].R[a] * ch.g[0] + ch.J[0].R[3 + a] * ch.g[1] + ch.J[0].R[6 + a] * ch.g[2];
   return ch;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Inverse dynamics (RNEA, classical Newton-Euler in joint frames) for one block:
+//   tau = M(q) qdd + C(q, qd) qd + g(q) (+ armature * qdd, as Pinocchio's rnea)
+void rnea_block(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[kBlock],
+                const double (*qd)[kBlock], const double (*qdd)[kBlock], double (*tau)[kBlock]) {
+  const int nq = ch.nq;
+  alignas(64) double fx[kMaxJoints][kBlock], fy[kMaxJoints][kBlock], fz[kMaxJoints][kBlock];
+  alignas(64) double nx[kMaxJoints][kBlock], ny[kMaxJoints][kBlock], nz[kMaxJoints][kBlock];
+  // parent state (in the parent frame): angular velocity w, angular acceleration al, classical
+  // linear acceleration a of the frame origin; the base accelerates at -g (gravity trick).
+  alignas(64) double wx[kBlock], wy[kBlock], wz[kBlock];
+  alignas(64) double alx[kBlock], aly[kBlock], alz[kBlock];
+  alignas(64) double ax[kBlock], ay[kBlock], az[kBlock];
+  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    wx[l] = wy[l] = wz[l] = 0.0;
+    alx[l] = aly[l] = alz[l] = 0.0;
+    ax[l] = -ch.g[0];
+    ay[l] = -ch.g[1];
+    az[l] = -ch.g[2];
+  }
+  for (int j = 0; j < nq; ++j) {
+    const Joint& Jj = ch.J[j];
+    const double* R = Jj.R;
+    const double px = Jj.p[0], py = Jj.p[1], pz = Jj.p[2];
+    const double m = Jj.m, cx = Jj.c[0], cy = Jj.c[1], cz = Jj.c[2];
+    const double* I = Jj.I;
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      const double c = cs[j][l], s = sn[j][l];
+      // t = a + al x p + w x (w x p)  (acceleration of the child origin, parent frame)
+      const double wpx = wy[l] * pz - wz[l] * py;
+      const double wpy = wz[l] * px - wx[l] * pz;
+      const double wpz = wx[l] * py - wy[l] * px;
+      const double tx = ax[l] + (aly[l] * pz - alz[l] * py) + (wy[l] * wpz - wz[l] * wpy);
+      const double ty = ay[l] + (alz[l] * px - alx[l] * pz) + (wz[l] * wpx - wx[l] * wpz);
+      const double tz = az[l] + (alx[l] * py - aly[l] * px) + (wx[l] * wpy - wy[l] * wpx);
+      // rotate w, al, t into the child frame: E = (R Rz(q))^T
+      const double rwx = R[0] * wx[l] + R[3] * wy[l] + R[6] * wz[l];
+      const double rwy = R[1] * wx[l] + R[4] * wy[l] + R[7] * wz[l];
+      const double rwz = R[2] * wx[l] + R[5] * wy[l] + R[8] * wz[l];
+      const double ralx = R[0] * alx[l] + R[3] * aly[l] + R[6] * alz[l];
+      const double raly = R[1] * alx[l] + R[4] * aly[l] + R[7] * alz[l];
+      const double ralz = R[2] * alx[l] + R[5] * aly[l] + R[8] * alz[l];
+      const double rtx = R[0] * tx + R[3] * ty + R[6] * tz;
+      const double rty = R[1] * tx + R[4] * ty + R[7] * tz;
+      const double rtz = R[2] * tx + R[5] * ty + R[8] * tz;
+      const double v = qd[j][l], acc = qdd[j][l];
+      const double Wx = c * rwx + s * rwy;
+      const double Wy = -s * rwx + c * rwy;
+      const double Wz = rwz + v;
+      const double Ax = c * ralx + s * raly + Wy * v;  // + w x (e_z qd)
+      const double Ay = -s * ralx + c * raly - Wx * v;
+      const double Az = ralz + acc;
+      const double Lx = c * rtx + s * rty;
+      const double Ly = -s * rtx + c * rty;
+      const double Lz = rtz;
+      // link force: f = m (a + al x c + w x (w x c))
+      const double wcx = Wy * cz - Wz * cy, wcy = Wz * cx - Wx * cz, wcz = Wx * cy - Wy * cx;
+      fx[j][l] = m * (Lx + (Ay * cz - Az * cy) + (Wy * wcz - Wz * wcy));
+      fy[j][l] = m * (Ly + (Az * cx - Ax * cz) + (Wz * wcx - Wx * wcz));
+      fz[j][l] = m * (Lz + (Ax * cy - Ay * cx) + (Wx * wcy - Wy * wcx));
+      // link moment about the origin: n = I al + w x (I w) + m c x a
+      const double Iwx = I[0] * Wx + I[1] * Wy + I[2] * Wz;
+      const double Iwy = I[3] * Wx + I[4] * Wy + I[5] * Wz;
+      const double Iwz = I[6] * Wx + I[7] * Wy + I[8] * Wz;
+      nx[j][l] = I[0] * Ax + I[1] * Ay + I[2] * Az + (Wy * Iwz - Wz * Iwy) + m * (cy * Lz - cz * Ly);
+      ny[j][l] = I[3] * Ax + I[4] * Ay + I[5] * Az + (Wz * Iwx - Wx * Iwz) + m * (cz * Lx - cx * Lz);
+      nz[j][l] = I[6] * Ax + I[7] * Ay + I[8] * Az + (Wx * Iwy - Wy * Iwx) + m * (cx * Ly - cy * Lx);
+      wx[l] = Wx; wy[l] = Wy; wz[l] = Wz;
+      alx[l] = Ax; aly[l] = Ay; alz[l] = Az;
+      ax[l] = Lx; ay[l] = Ly; az[l] = Lz;
+    }
+  }
+  // backward: F_j += X_{j+1} F_{j+1}, N_j += X_{j+1} N_{j+1} + p_{j+1} x (X_{j+1} F_{j+1})
+  for (int j = nq - 1; j >= 0; --j) {
+    const double arm = ch.J[j].armature;
+    TW_SIMD for (int l = 0; l < kBlock; ++l) tau[j][l] = nz[j][l] + arm * qdd[j][l];
+    if (j == 0) break;
+    const Joint& Jj = ch.J[j];
+    const double* R = Jj.R;
+    const double px = Jj.p[0], py = Jj.p[1], pz = Jj.p[2];
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      const double c = cs[j][l], s = sn[j][l];
+      const double ufx = c * fx[j][l] - s * fy[j][l], ufy = s * fx[j][l] + c * fy[j][l], ufz = fz[j][l];
+      const double unx = c * nx[j][l] - s * ny[j][l], uny = s * nx[j][l] + c * ny[j][l], unz = nz[j][l];
+      const double Fx = R[0] * ufx + R[1] * ufy + R[2] * ufz;
+      const double Fy = R[3] * ufx + R[4] * ufy + R[5] * ufz;
+      const double Fz = R[6] * ufx + R[7] * ufy + R[8] * ufz;
+      const double Nx = R[0] * unx + R[1] * uny + R[2] * unz;
+      const double Ny = R[3] * unx + R[4] * uny + R[5] * unz;
+      const double Nz = R[6] * unx + R[7] * uny + R[8] * unz;
+      fx[j - 1][l] += Fx;
+      fy[j - 1][l] += Fy;
+      fz[j - 1][l] += Fz;
+      nx[j - 1][l] += Nx + (py * Fz - pz * Fy);
+      ny[j - 1][l] += Ny + (pz * Fx - px * Fz);
+      nz[j - 1][l] += Nz + (px * Fy - py * Fx);
+    }
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Counter-based random numbers (the SplitMix64 sequence, indexed): value = f(key, index), no hidden state, so
+// draws are reproducible from (seed, step) and independent of how the work is split into blocks.
+inline uint64_t mix64(uint64_t z) {
+  z += 0x9E3779B97F4A7C15ull;
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+  return z ^ (z >> 31);
+}
+inline double uniform_open(uint64_t key, uint64_t index) {  // in (0, 1)
+  return (static_cast<double>(mix64(key + index * 0x9E3779B97F4A7C15ull) >> 11) + 0.5) * 0x1.0p-53;
+}
+inline uint64_t step_key(uint64_t seed, uint64_t step) { return mix64(seed ^ mix64(step + 0x51ED27ull)); }
+constexpr uint64_t kRedrawStream = 0xA5A5A5A5DEADBEEFull;
+constexpr uint64_t kResampleStream = 0x0123456789ABCDEFull;
+constexpr double kTwoPi = 6.283185307179586476925286766559;
+
+// Standard normal truncated to [-3, 3]: Box-Muller (both outputs) on counter-based uniforms; a draw outside
+// (0.27 %) is redrawn from a separate stream until it falls inside.
+// Two uniforms in (0, 1) with 32-bit resolution from one hash (enough for particle noise).
+inline void uniform_pair(uint64_t key, uint64_t index, double& u1, double& u2) {
+  const uint64_t bits = mix64(key + index * 0x9E3779B97F4A7C15ull);
+  u1 = (static_cast<double>(bits >> 32) + 0.5) * 0x1.0p-32;
+  u2 = (static_cast<double>(bits & 0xFFFFFFFFull) + 0.5) * 0x1.0p-32;
+}
+
+void truncated_normal(uint64_t key, int64_t count, double* out) {
+  const int64_t pairs = (count + 1) / 2;
+  const int64_t full = count / 2;
+  TW_SIMD for (int64_t k = 0; k < full; ++k) {
+    double u1, u2, s, c;
+    uniform_pair(key, static_cast<uint64_t>(k), u1, u2);
+    const double radius = std::sqrt(-2.0 * log_lane(u1));
+    sincos_lane(kTwoPi * u2, s, c);
+    out[2 * k] = radius * c;
+    out[2 * k + 1] = radius * s;
+  }
+  if (pairs > full) {
+    double u1, u2;
+    uniform_pair(key, static_cast<uint64_t>(full), u1, u2);
+    out[count - 1] = std::sqrt(-2.0 * log_lane(u1)) * std::cos(kTwoPi * u2);
+  }
+  const uint64_t redraw_key = key ^ kRedrawStream;
+  constexpr int64_t kScan = 64;  // find the few draws outside +-3 by a vectorized max per chunk
+  for (int64_t start = 0; start < count; start += kScan) {
+    const int64_t stop = std::min(count, start + kScan);
+    double largest = 0.0;
+    TW_SIMD for (int64_t i = start; i < stop; ++i) largest = std::max(largest, std::fabs(out[i]));
+    if (largest <= 3.0) continue;
+    for (int64_t i = start; i < stop; ++i) {
+      uint64_t attempt = 0;
+      while (std::fabs(out[i]) > 3.0) {
+        double u1, u2;
+        uniform_pair(redraw_key, (static_cast<uint64_t>(i) << 20) + attempt++, u1, u2);
+        out[i] = std::sqrt(-2.0 * log_lane(u1)) * std::cos(kTwoPi * u2);
+      }
+    }
+  }
+}
+
+
+
+// ---------------------------------------------------------------------------------------------
+// Row loops over (n, nq) arrays; false (output incomplete) when an input holds NaN or inf.
+inline bool gravity_rows(const Chain& ch, const double* q, int n, double* out) {
+  alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock], tb[kMaxJoints][kBlock];
+  for (int row = 0; row < n; row += kBlock) {
+    if (!gather(q, n, row, ch.nq, qb)) return false;
+    sincos_block(ch.nq, qb, cs, sn);
+    gravity_block(ch, cs, sn, tb);
+    scatter(tb, n, row, ch.nq, out);
+  }
+  return true;
+}
+
+inline bool inverse_dynamics_rows(const Chain& ch, const double* q, const double* qd, const double* qdd, int n,
+                                  double* out) {
+  alignas(64) double qb[kMaxJoints][kBlock], vb[kMaxJoints][kBlock], ab[kMaxJoints][kBlock],
+      cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock], tb[kMaxJoints][kBlock];
+  for (int row = 0; row < n; row += kBlock) {
+    const bool finite = gather(q, n, row, ch.nq, qb) & gather(qd, n, row, ch.nq, vb) & gather(qdd, n, row, ch.nq, ab);
+    if (!finite) return false;
+    sincos_block(ch.nq, qb, cs, sn);
+    rnea_block(ch, cs, sn, vb, ab, tb);
+    scatter(tb, n, row, ch.nq, out);
+  }
+  return true;
 }
 
 }  // namespace

@@ -11,165 +11,83 @@
 namespace {
 
 // ---------------------------------------------------------------------------------------------
-// Inverse dynamics (RNEA, classical Newton-Euler in joint frames) for one block:
-//   tau = M(q) qdd + C(q, qd) qd + g(q) (+ armature * qdd, as Pinocchio's rnea)
-void rnea_block(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[kBlock],
-                const double (*qd)[kBlock], const double (*qdd)[kBlock], double (*tau)[kBlock]) {
+// Newton-Euler for one configuration on any scalar type T (double, or Dual for a directional derivative):
+//   tau = M(q) qdd + C(q, qd) qd (+ g(q) when with_gravity) (+ armature * qdd, as Pinocchio's rnea)
+// The same recursion as rnea_block, lane by lane; cs, sn: cos and sin of q.
+struct Dual {  // a + b eps with eps^2 = 0: forward-mode derivative
+  double a = 0.0, b = 0.0;
+  Dual() = default;
+  Dual(double value) : a(value) {}  // NOLINT: constants lift to Dual
+  Dual(double value, double derivative) : a(value), b(derivative) {}
+};
+inline Dual operator+(Dual x, Dual y) { return {x.a + y.a, x.b + y.b}; }
+inline Dual operator-(Dual x, Dual y) { return {x.a - y.a, x.b - y.b}; }
+inline Dual operator-(Dual x) { return {-x.a, -x.b}; }
+inline Dual operator*(Dual x, Dual y) { return {x.a * y.a, x.a * y.b + x.b * y.a}; }
+inline Dual& operator+=(Dual& x, Dual y) { return x = x + y; }
+
+template <class T>
+void rnea_one(const Chain& ch, const T* cs, const T* sn, const T* qd, const T* qdd, bool with_gravity, T* tau) {
   const int nq = ch.nq;
-  alignas(64) double fx[kMaxJoints][kBlock], fy[kMaxJoints][kBlock], fz[kMaxJoints][kBlock];
-  alignas(64) double nx[kMaxJoints][kBlock], ny[kMaxJoints][kBlock], nz[kMaxJoints][kBlock];
-  // parent state (in the parent frame): angular velocity w, angular acceleration al, classical
-  // linear acceleration a of the frame origin; the base accelerates at -g (gravity trick).
-  alignas(64) double wx[kBlock], wy[kBlock], wz[kBlock];
-  alignas(64) double alx[kBlock], aly[kBlock], alz[kBlock];
-  alignas(64) double ax[kBlock], ay[kBlock], az[kBlock];
-  TW_SIMD for (int l = 0; l < kBlock; ++l) {
-    wx[l] = wy[l] = wz[l] = 0.0;
-    alx[l] = aly[l] = alz[l] = 0.0;
-    ax[l] = -ch.g[0];
-    ay[l] = -ch.g[1];
-    az[l] = -ch.g[2];
-  }
+  T f[kMaxJoints][3], n[kMaxJoints][3];
+  T w[3] = {0.0, 0.0, 0.0}, al[3] = {0.0, 0.0, 0.0}, a[3];
+  for (int k = 0; k < 3; ++k) a[k] = with_gravity ? T(-ch.g[k]) : T(0.0);
   for (int j = 0; j < nq; ++j) {
     const Joint& Jj = ch.J[j];
     const double* R = Jj.R;
-    const double px = Jj.p[0], py = Jj.p[1], pz = Jj.p[2];
+    const double* p = Jj.p;
     const double m = Jj.m, cx = Jj.c[0], cy = Jj.c[1], cz = Jj.c[2];
     const double* I = Jj.I;
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
-      const double c = cs[j][l], s = sn[j][l];
-      // t = a + al x p + w x (w x p)  (acceleration of the child origin, parent frame)
-      const double wpx = wy[l] * pz - wz[l] * py;
-      const double wpy = wz[l] * px - wx[l] * pz;
-      const double wpz = wx[l] * py - wy[l] * px;
-      const double tx = ax[l] + (aly[l] * pz - alz[l] * py) + (wy[l] * wpz - wz[l] * wpy);
-      const double ty = ay[l] + (alz[l] * px - alx[l] * pz) + (wz[l] * wpx - wx[l] * wpz);
-      const double tz = az[l] + (alx[l] * py - aly[l] * px) + (wx[l] * wpy - wy[l] * wpx);
-      // rotate w, al, t into the child frame: E = (R Rz(q))^T
-      const double rwx = R[0] * wx[l] + R[3] * wy[l] + R[6] * wz[l];
-      const double rwy = R[1] * wx[l] + R[4] * wy[l] + R[7] * wz[l];
-      const double rwz = R[2] * wx[l] + R[5] * wy[l] + R[8] * wz[l];
-      const double ralx = R[0] * alx[l] + R[3] * aly[l] + R[6] * alz[l];
-      const double raly = R[1] * alx[l] + R[4] * aly[l] + R[7] * alz[l];
-      const double ralz = R[2] * alx[l] + R[5] * aly[l] + R[8] * alz[l];
-      const double rtx = R[0] * tx + R[3] * ty + R[6] * tz;
-      const double rty = R[1] * tx + R[4] * ty + R[7] * tz;
-      const double rtz = R[2] * tx + R[5] * ty + R[8] * tz;
-      const double v = qd[j][l], acc = qdd[j][l];
-      const double Wx = c * rwx + s * rwy;
-      const double Wy = -s * rwx + c * rwy;
-      const double Wz = rwz + v;
-      const double Ax = c * ralx + s * raly + Wy * v;  // + w x (e_z qd)
-      const double Ay = -s * ralx + c * raly - Wx * v;
-      const double Az = ralz + acc;
-      const double Lx = c * rtx + s * rty;
-      const double Ly = -s * rtx + c * rty;
-      const double Lz = rtz;
-      // link force: f = m (a + al x c + w x (w x c))
-      const double wcx = Wy * cz - Wz * cy, wcy = Wz * cx - Wx * cz, wcz = Wx * cy - Wy * cx;
-      fx[j][l] = m * (Lx + (Ay * cz - Az * cy) + (Wy * wcz - Wz * wcy));
-      fy[j][l] = m * (Ly + (Az * cx - Ax * cz) + (Wz * wcx - Wx * wcz));
-      fz[j][l] = m * (Lz + (Ax * cy - Ay * cx) + (Wx * wcy - Wy * wcx));
-      // link moment about the origin: n = I al + w x (I w) + m c x a
-      const double Iwx = I[0] * Wx + I[1] * Wy + I[2] * Wz;
-      const double Iwy = I[3] * Wx + I[4] * Wy + I[5] * Wz;
-      const double Iwz = I[6] * Wx + I[7] * Wy + I[8] * Wz;
-      nx[j][l] = I[0] * Ax + I[1] * Ay + I[2] * Az + (Wy * Iwz - Wz * Iwy) + m * (cy * Lz - cz * Ly);
-      ny[j][l] = I[3] * Ax + I[4] * Ay + I[5] * Az + (Wz * Iwx - Wx * Iwz) + m * (cz * Lx - cx * Lz);
-      nz[j][l] = I[6] * Ax + I[7] * Ay + I[8] * Az + (Wx * Iwy - Wy * Iwx) + m * (cx * Ly - cy * Lx);
-      wx[l] = Wx; wy[l] = Wy; wz[l] = Wz;
-      alx[l] = Ax; aly[l] = Ay; alz[l] = Az;
-      ax[l] = Lx; ay[l] = Ly; az[l] = Lz;
+    const T c = cs[j], s = sn[j];
+    // t = a + al x p + w x (w x p): the child origin's acceleration (parent frame)
+    const T wp[3] = {w[1] * p[2] - w[2] * p[1], w[2] * p[0] - w[0] * p[2], w[0] * p[1] - w[1] * p[0]};
+    const T t[3] = {a[0] + (al[1] * p[2] - al[2] * p[1]) + (w[1] * wp[2] - w[2] * wp[1]),
+                    a[1] + (al[2] * p[0] - al[0] * p[2]) + (w[2] * wp[0] - w[0] * wp[2]),
+                    a[2] + (al[0] * p[1] - al[1] * p[0]) + (w[0] * wp[1] - w[1] * wp[0])};
+    T rw[3], ral[3], rt[3];  // R^T v
+    for (int k = 0; k < 3; ++k) {
+      rw[k] = R[k] * w[0] + R[3 + k] * w[1] + R[6 + k] * w[2];
+      ral[k] = R[k] * al[0] + R[3 + k] * al[1] + R[6 + k] * al[2];
+      rt[k] = R[k] * t[0] + R[3 + k] * t[1] + R[6 + k] * t[2];
+    }
+    const T v = qd[j], acc = qdd[j];
+    const T W[3] = {c * rw[0] + s * rw[1], -s * rw[0] + c * rw[1], rw[2] + v};
+    const T A[3] = {c * ral[0] + s * ral[1] + W[1] * v, -s * ral[0] + c * ral[1] - W[0] * v, ral[2] + acc};
+    const T L[3] = {c * rt[0] + s * rt[1], -s * rt[0] + c * rt[1], rt[2]};
+    const T wc[3] = {W[1] * cz - W[2] * cy, W[2] * cx - W[0] * cz, W[0] * cy - W[1] * cx};
+    f[j][0] = m * (L[0] + (A[1] * cz - A[2] * cy) + (W[1] * wc[2] - W[2] * wc[1]));
+    f[j][1] = m * (L[1] + (A[2] * cx - A[0] * cz) + (W[2] * wc[0] - W[0] * wc[2]));
+    f[j][2] = m * (L[2] + (A[0] * cy - A[1] * cx) + (W[0] * wc[1] - W[1] * wc[0]));
+    const T Iw[3] = {I[0] * W[0] + I[1] * W[1] + I[2] * W[2], I[3] * W[0] + I[4] * W[1] + I[5] * W[2],
+                     I[6] * W[0] + I[7] * W[1] + I[8] * W[2]};
+    n[j][0] = I[0] * A[0] + I[1] * A[1] + I[2] * A[2] + (W[1] * Iw[2] - W[2] * Iw[1]) + m * (cy * L[2] - cz * L[1]);
+    n[j][1] = I[3] * A[0] + I[4] * A[1] + I[5] * A[2] + (W[2] * Iw[0] - W[0] * Iw[2]) + m * (cz * L[0] - cx * L[2]);
+    n[j][2] = I[6] * A[0] + I[7] * A[1] + I[8] * A[2] + (W[0] * Iw[1] - W[1] * Iw[0]) + m * (cx * L[1] - cy * L[0]);
+    for (int k = 0; k < 3; ++k) {
+      w[k] = W[k];
+      al[k] = A[k];
+      a[k] = L[k];
     }
   }
-  // backward: F_j += X_{j+1} F_{j+1}, N_j += X_{j+1} N_{j+1} + p_{j+1} x (X_{j+1} F_{j+1})
   for (int j = nq - 1; j >= 0; --j) {
-    const double arm = ch.J[j].armature;
-    TW_SIMD for (int l = 0; l < kBlock; ++l) tau[j][l] = nz[j][l] + arm * qdd[j][l];
+    tau[j] = n[j][2] + ch.J[j].armature * qdd[j];
     if (j == 0) break;
-    const Joint& Jj = ch.J[j];
-    const double* R = Jj.R;
-    const double px = Jj.p[0], py = Jj.p[1], pz = Jj.p[2];
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
-      const double c = cs[j][l], s = sn[j][l];
-      const double ufx = c * fx[j][l] - s * fy[j][l], ufy = s * fx[j][l] + c * fy[j][l], ufz = fz[j][l];
-      const double unx = c * nx[j][l] - s * ny[j][l], uny = s * nx[j][l] + c * ny[j][l], unz = nz[j][l];
-      const double Fx = R[0] * ufx + R[1] * ufy + R[2] * ufz;
-      const double Fy = R[3] * ufx + R[4] * ufy + R[5] * ufz;
-      const double Fz = R[6] * ufx + R[7] * ufy + R[8] * ufz;
-      const double Nx = R[0] * unx + R[1] * uny + R[2] * unz;
-      const double Ny = R[3] * unx + R[4] * uny + R[5] * unz;
-      const double Nz = R[6] * unx + R[7] * uny + R[8] * unz;
-      fx[j - 1][l] += Fx;
-      fy[j - 1][l] += Fy;
-      fz[j - 1][l] += Fz;
-      nx[j - 1][l] += Nx + (py * Fz - pz * Fy);
-      ny[j - 1][l] += Ny + (pz * Fx - px * Fz);
-      nz[j - 1][l] += Nz + (px * Fy - py * Fx);
+    const double* R = ch.J[j].R;
+    const double* p = ch.J[j].p;
+    const T c = cs[j], s = sn[j];
+    const T uf[3] = {c * f[j][0] - s * f[j][1], s * f[j][0] + c * f[j][1], f[j][2]};
+    const T un[3] = {c * n[j][0] - s * n[j][1], s * n[j][0] + c * n[j][1], n[j][2]};
+    T F[3], N[3];
+    for (int k = 0; k < 3; ++k) {
+      F[k] = R[3 * k] * uf[0] + R[3 * k + 1] * uf[1] + R[3 * k + 2] * uf[2];
+      N[k] = R[3 * k] * un[0] + R[3 * k + 1] * un[1] + R[3 * k + 2] * un[2];
     }
+    for (int k = 0; k < 3; ++k) f[j - 1][k] += F[k];
+    n[j - 1][0] += N[0] + (p[1] * F[2] - p[2] * F[1]);
+    n[j - 1][1] += N[1] + (p[2] * F[0] - p[0] * F[2]);
+    n[j - 1][2] += N[2] + (p[0] * F[1] - p[1] * F[0]);
   }
 }
-
-// ---------------------------------------------------------------------------------------------
-// Counter-based random numbers (the SplitMix64 sequence, indexed): value = f(key, index), no hidden state, so
-// draws are reproducible from (seed, step) and independent of how the work is split into blocks.
-inline uint64_t mix64(uint64_t z) {
-  z += 0x9E3779B97F4A7C15ull;
-  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
-  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
-  return z ^ (z >> 31);
-}
-inline double uniform_open(uint64_t key, uint64_t index) {  // in (0, 1)
-  return (static_cast<double>(mix64(key + index * 0x9E3779B97F4A7C15ull) >> 11) + 0.5) * 0x1.0p-53;
-}
-inline uint64_t step_key(uint64_t seed, uint64_t step) { return mix64(seed ^ mix64(step + 0x51ED27ull)); }
-constexpr uint64_t kRedrawStream = 0xA5A5A5A5DEADBEEFull;
-constexpr uint64_t kResampleStream = 0x0123456789ABCDEFull;
-constexpr double kTwoPi = 6.283185307179586476925286766559;
-
-// Standard normal truncated to [-3, 3]: Box-Muller (both outputs) on counter-based uniforms; a draw outside
-// (0.27 %) is redrawn from a separate stream until it falls inside.
-// Two uniforms in (0, 1) with 32-bit resolution from one hash (enough for particle noise).
-inline void uniform_pair(uint64_t key, uint64_t index, double& u1, double& u2) {
-  const uint64_t bits = mix64(key + index * 0x9E3779B97F4A7C15ull);
-  u1 = (static_cast<double>(bits >> 32) + 0.5) * 0x1.0p-32;
-  u2 = (static_cast<double>(bits & 0xFFFFFFFFull) + 0.5) * 0x1.0p-32;
-}
-
-void truncated_normal(uint64_t key, int64_t count, double* out) {
-  const int64_t pairs = (count + 1) / 2;
-  const int64_t full = count / 2;
-  TW_SIMD for (int64_t k = 0; k < full; ++k) {
-    double u1, u2, s, c;
-    uniform_pair(key, static_cast<uint64_t>(k), u1, u2);
-    const double radius = std::sqrt(-2.0 * log_lane(u1));
-    sincos_lane(kTwoPi * u2, s, c);
-    out[2 * k] = radius * c;
-    out[2 * k + 1] = radius * s;
-  }
-  if (pairs > full) {
-    double u1, u2;
-    uniform_pair(key, static_cast<uint64_t>(full), u1, u2);
-    out[count - 1] = std::sqrt(-2.0 * log_lane(u1)) * std::cos(kTwoPi * u2);
-  }
-  const uint64_t redraw_key = key ^ kRedrawStream;
-  constexpr int64_t kScan = 64;  // find the few draws outside +-3 by a vectorized max per chunk
-  for (int64_t start = 0; start < count; start += kScan) {
-    const int64_t stop = std::min(count, start + kScan);
-    double largest = 0.0;
-    TW_SIMD for (int64_t i = start; i < stop; ++i) largest = std::max(largest, std::fabs(out[i]));
-    if (largest <= 3.0) continue;
-    for (int64_t i = start; i < stop; ++i) {
-      uint64_t attempt = 0;
-      while (std::fabs(out[i]) > 3.0) {
-        double u1, u2;
-        uniform_pair(redraw_key, (static_cast<uint64_t>(i) << 20) + attempt++, u1, u2);
-        out[i] = std::sqrt(-2.0 * log_lane(u1)) * std::cos(kTwoPi * u2);
-      }
-    }
-  }
-}
-
 
 class ChainKernels {
  public:
@@ -178,39 +96,130 @@ class ChainKernels {
 
   int nq() const { return ch_.nq; }
 
-  // Returns false (output incomplete) when an input holds NaN or inf.
-  bool gravity(In2 q, Out2 out) const {
-    const int n = static_cast<int>(q.shape(0));
-    const double* qp = q.data();
-    double* op = out.data();
-    nb::gil_scoped_release release;
-    alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock],
-        tb[kMaxJoints][kBlock];
-    for (int row = 0; row < n; row += kBlock) {
-      if (!gather(qp, n, row, ch_.nq, qb)) return false;
-      sincos_block(ch_.nq, qb, cs, sn);
-      gravity_block(ch_, cs, sn, tb);
-      scatter(tb, n, row, ch_.nq, op);
+  // The generalized-momentum observer's terms at one state (q, qd) (nq,) each:
+  //   momentum_out = M(q) qd,   coriolis_gravity_out = C(q, qd)^T qd - g(q)
+  // with C^T qd = dM/dt qd - C qd (M' = C + C^T for the Christoffel C, as Pinocchio's computeCoriolisMatrix):
+  // M qd and its time derivative along qd are Newton-Euler without gravity at (q + eps qd, 0, qd), in dual numbers;
+  // C qd is Newton-Euler without gravity at (q, qd, 0).
+  void momentum_terms(In1 q, In1 qd, Out1 momentum_out, Out1 coriolis_gravity_out) const {
+    const int nq = ch_.nq;
+    for (const auto* a : {&q, &qd})
+      if (a->shape(0) != static_cast<size_t>(nq)) throw std::invalid_argument("q, qd: expected nq values");
+    if (momentum_out.shape(0) != static_cast<size_t>(nq) || coriolis_gravity_out.shape(0) != static_cast<size_t>(nq))
+      throw std::invalid_argument("out: expected nq values");
+    double c[kMaxJoints], s[kMaxJoints], v[kMaxJoints], zero[kMaxJoints] = {0.0};
+    Dual cd[kMaxJoints], sd[kMaxJoints], vd[kMaxJoints], zd[kMaxJoints], pd[kMaxJoints];
+    for (int j = 0; j < nq; ++j) {
+      c[j] = std::cos(q(j));
+      s[j] = std::sin(q(j));
+      v[j] = qd(j);
+      cd[j] = Dual(c[j], -s[j] * v[j]);  // d/dt cos q = -sin q qd
+      sd[j] = Dual(s[j], c[j] * v[j]);
+      vd[j] = Dual(v[j]);
     }
-    return true;
+    rnea_one<Dual>(ch_, cd, sd, zd, vd, false, pd);
+    double coriolis[kMaxJoints], gravity[kMaxJoints];
+    rnea_one<double>(ch_, c, s, v, zero, false, coriolis);
+    rnea_one<double>(ch_, c, s, zero, zero, true, gravity);
+    for (int j = 0; j < nq; ++j) {
+      momentum_out(j) = pd[j].a;
+      coriolis_gravity_out(j) = (pd[j].b - coriolis[j]) - gravity[j];
+    }
   }
 
-  bool inverse_dynamics(In2 q, In2 qd, In2 qdd, Out2 out) const {
-    const int n = static_cast<int>(q.shape(0));
-    const double *qp = q.data(), *vp = qd.data(), *ap = qdd.data();
-    double* op = out.data();
-    nb::gil_scoped_release release;
-    alignas(64) double qb[kMaxJoints][kBlock], vb[kMaxJoints][kBlock], ab[kMaxJoints][kBlock],
-        cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock], tb[kMaxJoints][kBlock];
-    for (int row = 0; row < n; row += kBlock) {
-      const bool finite = gather(qp, n, row, ch_.nq, qb) & gather(vp, n, row, ch_.nq, vb) &
-                          gather(ap, n, row, ch_.nq, ab);
-      if (!finite) return false;
-      sincos_block(ch_.nq, qb, cs, sn);
-      rnea_block(ch_, cs, sn, vb, ab, tb);
-      scatter(tb, n, row, ch_.nq, op);
+  // Every link's placement (world-aligned) and frame Jacobian at one configuration q (nq,): link k is fixed to
+  // joint k's frame at (offset_rotation[k], offset_translation[k]) (set at construction). rotation_out
+  // (nq, 3, 3), origin_out (nq, 3) m, jacobian_out (nq, 6, nq): [linear; angular] rows, columns of the joints
+  // after k zero (Pinocchio's getFrameJacobian, LOCAL_WORLD_ALIGNED).
+  void link_frames(In1 q, Out3 rotation_out, Out2 origin_out, Out3 jacobian_out) const {
+    const int nq = ch_.nq;
+    const size_t n = static_cast<size_t>(nq);
+    if (!has_link_offsets_) throw std::invalid_argument("link offsets: not set (set_link_offsets)");
+    if (q.shape(0) != n || rotation_out.shape(0) != n || rotation_out.shape(1) != 3 || rotation_out.shape(2) != 3 ||
+        origin_out.shape(0) != n || origin_out.shape(1) != 3 || jacobian_out.shape(0) != n ||
+        jacobian_out.shape(1) != 6 || jacobian_out.shape(2) != n)
+      throw std::invalid_argument("q, rotation_out, origin_out, jacobian_out: expected (nq,), (nq, 3, 3), (nq, 3), (nq, 6, nq)");
+    double* Rout = rotation_out.data();
+    double* oout = origin_out.data();
+    double* Jout = jacobian_out.data();
+    double Rw[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, ow[3] = {0.0, 0.0, 0.0};
+    double z[kMaxJoints][3], o[kMaxJoints][3];
+    for (int j = 0; j < nq; ++j) {
+      const Joint& Jj = ch_.J[j];
+      double M[9];  // Rw R_j
+      for (int a = 0; a < 3; ++a) {
+        o[j][a] = ow[a] + Rw[3 * a] * Jj.p[0] + Rw[3 * a + 1] * Jj.p[1] + Rw[3 * a + 2] * Jj.p[2];
+        for (int b = 0; b < 3; ++b)
+          M[3 * a + b] = Rw[3 * a] * Jj.R[b] + Rw[3 * a + 1] * Jj.R[3 + b] + Rw[3 * a + 2] * Jj.R[6 + b];
+      }
+      const double c = std::cos(q(j)), s = std::sin(q(j));
+      for (int a = 0; a < 3; ++a) {  // Rw = M Rz(q_j); the joint axis is M's (and Rw's) third column
+        z[j][a] = M[3 * a + 2];
+        Rw[3 * a] = c * M[3 * a] + s * M[3 * a + 1];
+        Rw[3 * a + 1] = -s * M[3 * a] + c * M[3 * a + 1];
+        Rw[3 * a + 2] = M[3 * a + 2];
+        ow[a] = o[j][a];
+      }
+      const double* oR = link_offset_R_[j];
+      const double* op = link_offset_p_[j];
+      double* Rf = Rout + 9 * j;
+      double* of = oout + 3 * j;
+      for (int a = 0; a < 3; ++a) {
+        of[a] = ow[a] + Rw[3 * a] * op[0] + Rw[3 * a + 1] * op[1] + Rw[3 * a + 2] * op[2];
+        for (int b = 0; b < 3; ++b)
+          Rf[3 * a + b] = Rw[3 * a] * oR[b] + Rw[3 * a + 1] * oR[3 + b] + Rw[3 * a + 2] * oR[6 + b];
+      }
+      double* Jk = Jout + static_cast<size_t>(6 * nq) * j;
+      for (int i = 0; i < nq; ++i) {
+        if (i > j) {
+          for (int r = 0; r < 6; ++r) Jk[r * nq + i] = 0.0;
+          continue;
+        }
+        const double d[3] = {of[0] - o[i][0], of[1] - o[i][1], of[2] - o[i][2]};
+        Jk[0 * nq + i] = z[i][1] * d[2] - z[i][2] * d[1];
+        Jk[1 * nq + i] = z[i][2] * d[0] - z[i][0] * d[2];
+        Jk[2 * nq + i] = z[i][0] * d[1] - z[i][1] * d[0];
+        Jk[3 * nq + i] = z[i][0];
+        Jk[4 * nq + i] = z[i][1];
+        Jk[5 * nq + i] = z[i][2];
+      }
     }
-    return true;
+  }
+
+  void set_link_offsets(In3 rotation, In2 translation) {
+    const size_t n = static_cast<size_t>(ch_.nq);
+    if (rotation.shape(0) != n || rotation.shape(1) != 3 || rotation.shape(2) != 3 || translation.shape(0) != n ||
+        translation.shape(1) != 3)
+      throw std::invalid_argument("rotation, translation: expected (nq, 3, 3) and (nq, 3)");
+    for (int j = 0; j < ch_.nq; ++j)
+      for (int a = 0; a < 3; ++a) {
+        link_offset_p_[j][a] = translation(j, a);
+        for (int b = 0; b < 3; ++b) link_offset_R_[j][3 * a + b] = rotation(j, a, b);
+      }
+    has_link_offsets_ = true;
+  }
+
+  // Configurations as rows of nq values: an (nq,) or (N, nq) array (the Python side checks shapes and names
+  // the field; this guards the memory)
+  int rows(const InRows& q, const OutRows& out) const {
+    if (q.ndim() < 1 || q.shape(q.ndim() - 1) != static_cast<size_t>(ch_.nq) || out.size() != q.size())
+      throw std::invalid_argument("q, out: expected rows of nq values, of the same size");
+    return static_cast<int>(q.size() / ch_.nq);
+  }
+
+  // Returns false (output incomplete) when an input holds NaN or inf.
+  bool gravity(InRows q, OutRows out) const {
+    const int n = rows(q, out);
+    nb::gil_scoped_release release;
+    return n >= kWideRows ? gravity_rows_wide(ch_, q.data(), n, out.data()) : gravity_rows(ch_, q.data(), n, out.data());
+  }
+
+  bool inverse_dynamics(InRows q, InRows qd, InRows qdd, OutRows out) const {
+    const int n = rows(q, out);
+    if (qd.size() != q.size() || qdd.size() != q.size()) throw std::invalid_argument("qd, qdd: sizes differ from q's");
+    nb::gil_scoped_release release;
+    return n >= kWideRows ? inverse_dynamics_rows_wide(ch_, q.data(), qd.data(), qdd.data(), n, out.data())
+                          : inverse_dynamics_rows(ch_, q.data(), qd.data(), qdd.data(), n, out.data());
   }
 
   // One update of the seed's particle filter (DESIGN section 3), all in one pass:
@@ -222,130 +231,19 @@ class ChainKernels {
   double seed_pf_step(In1 q_ref, In1 tau, double sigma_q, double sigma_tau, uint64_t seed, uint64_t step,
                       Out2 particles_out, Out1 loglik_out, Out2 prior_out, Out1 mean_out,
                       Out1 predicted_out) const {
-    const int nq = ch_.nq;
     const int n = static_cast<int>(particles_out.shape(0));
-    double* prior = prior_out.data();
-    double* ll = loglik_out.data();
-    double* post = particles_out.data();
-    double* mean = mean_out.data();
-    double* predicted = predicted_out.data();
-    double qr[kMaxJoints], tr[kMaxJoints];
-    for (int j = 0; j < nq; ++j) {
-      qr[j] = q_ref(j);
-      tr[j] = tau(j);
-    }
+    if (q_ref.shape(0) != static_cast<size_t>(ch_.nq) || tau.shape(0) != static_cast<size_t>(ch_.nq))
+      throw std::invalid_argument("q_ref, tau: expected nq values");
     nb::gil_scoped_release release;
-    const uint64_t key = step_key(seed, step);
-    truncated_normal(key, static_cast<int64_t>(n) * nq, prior);
-    const double inv_var = 1.0 / (sigma_tau * sigma_tau);
-    const double log_norm = -nq * (std::log(sigma_tau) + 0.5 * std::log(kTwoPi));
-    alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock],
-        tb[kMaxJoints][kBlock], llb[kBlock], wb[kBlock];
-    // running weighted sums of x and g(x) (weights exp(log p - running_max), rescaled when it grows)
-    double running_max = std::numeric_limits<double>::lowest(), sum_w = 0.0, sum_x[kMaxJoints] = {0.0}, sum_g[kMaxJoints] = {0.0};
-    // x = q_ref + d with |d| <= 3 sigma_q: when that is small, sin/cos x by the addition formula with
-    // short series in d (error below 3e-15 for |d| <= 0.1 rad) instead of a full range reduction
-    const bool small_offsets = 3.0 * sigma_q <= 0.1;
-    double sin_ref[kMaxJoints], cos_ref[kMaxJoints];
-    for (int j = 0; j < nq; ++j) sincos_lane(qr[j], sin_ref[j], cos_ref[j]);
-    alignas(64) double db[kMaxJoints][kBlock];
-    for (int row = 0; row < n; row += kBlock) {
-      const int valid = std::min(kBlock, n - row);
-      double* block = prior + static_cast<int64_t>(row) * nq;
-      if (valid == kBlock) {
-        for (int j = 0; j < nq; ++j) {
-          TW_SIMD for (int l = 0; l < kBlock; ++l) {
-            const double d = sigma_q * block[l * nq + j];
-            block[l * nq + j] = qr[j] + d;
-            qb[j][l] = qr[j] + d;
-            db[j][l] = d;
-          }
-        }
-      } else {
-        for (int j = 0; j < nq; ++j)
-          for (int l = 0; l < kBlock; ++l) {
-            const double d = l < valid ? sigma_q * block[l * nq + j] : 0.0;
-            if (l < valid) block[l * nq + j] = qr[j] + d;
-            qb[j][l] = qr[j] + d;
-            db[j][l] = d;
-          }
-      }
-      if (small_offsets) {
-        for (int j = 0; j < nq; ++j) {
-          TW_SIMD for (int l = 0; l < kBlock; ++l) {
-            const double d = db[j][l], z = d * d;
-            const double sd = d * (1.0 - z * (1.0 / 6 - z * (1.0 / 120 - z * (1.0 / 5040))));
-            const double cd = 1.0 - z * (0.5 - z * (1.0 / 24 - z * (1.0 / 720 - z * (1.0 / 40320))));
-            sn[j][l] = sin_ref[j] * cd + cos_ref[j] * sd;
-            cs[j][l] = cos_ref[j] * cd - sin_ref[j] * sd;
-          }
-        }
-      } else {
-        sincos_block(nq, qb, cs, sn);
-      }
-      gravity_block(ch_, cs, sn, tb);
-      TW_SIMD for (int l = 0; l < kBlock; ++l) llb[l] = 0.0;
-      for (int j = 0; j < nq; ++j) {
-        TW_SIMD for (int l = 0; l < kBlock; ++l) {
-          const double r = tr[j] - tb[j][l];
-          llb[l] += r * r;
-        }
-      }
-      double block_max = std::numeric_limits<double>::lowest();
-      for (int l = 0; l < valid; ++l) {
-        llb[l] = log_norm - 0.5 * inv_var * llb[l];
-        ll[row + l] = llb[l];
-        block_max = std::max(block_max, llb[l]);
-      }
-      if (block_max > running_max) {
-        const double rescale = std::exp(running_max - block_max);
-        sum_w *= rescale;
-        for (int j = 0; j < nq; ++j) {
-          sum_x[j] *= rescale;
-          sum_g[j] *= rescale;
-        }
-        running_max = block_max;
-      }
-      TW_SIMD for (int l = 0; l < kBlock; ++l) wb[l] = l < valid ? std::exp(llb[l] - running_max) : 0.0;
-      for (int l = 0; l < kBlock; ++l) sum_w += wb[l];
-      for (int j = 0; j < nq; ++j) {
-        double sx = 0.0, sg = 0.0;
-        TW_SIMD for (int l = 0; l < kBlock; ++l) {
-          sx += wb[l] * qb[j][l];
-          sg += wb[l] * tb[j][l];
-        }
-        sum_x[j] += sx;
-        sum_g[j] += sg;
-      }
-    }
-    for (int j = 0; j < nq; ++j) {
-      mean[j] = sum_x[j] / sum_w;
-      predicted[j] = sum_g[j] / sum_w;
-    }
-    const double mx = running_max;
-    std::vector<double> cdf(n);
-    TW_SIMD for (int i = 0; i < n; ++i) cdf[i] = std::exp(ll[i] - mx);
-    double acc = 0.0;
-    for (int i = 0; i < n; ++i) {
-      acc += cdf[i];
-      cdf[i] = acc;
-    }
-    const double log_eta = mx + std::log(acc) - std::log(static_cast<double>(n));
-    // systematic resampling: u_k = (u0 + k) / N against the normalized cumulative weights
-    const double u0 = uniform_open(key ^ kResampleStream, 0);
-    const double scale = acc / n;
-    int src = 0;
-    for (int k = 0; k < n; ++k) {
-      const double u = (u0 + k) * scale;
-      while (src < n - 1 && cdf[src] < u) ++src;
-      std::memcpy(post + static_cast<int64_t>(k) * nq, prior + static_cast<int64_t>(src) * nq,
-                  sizeof(double) * nq);
-    }
-    return log_eta;
+    return seed_pf_rows(ch_, q_ref.data(), tau.data(), sigma_q, sigma_tau, seed, step, n, particles_out.data(),
+                        loglik_out.data(), prior_out.data(), mean_out.data(), predicted_out.data());
   }
 
  private:
   Chain ch_;
+  bool has_link_offsets_ = false;
+  double link_offset_R_[kMaxJoints][9] = {};
+  double link_offset_p_[kMaxJoints][3] = {};
 };
 
 void draw_truncated_normal(uint64_t seed, uint64_t step, Out1 out) {
@@ -764,6 +662,11 @@ NB_MODULE(_kernels, m) {
            nb::arg("armature"), nb::arg("gravity"))
       .def_prop_ro("nq", &ChainKernels::nq)
       .def("gravity", &ChainKernels::gravity, nb::arg("q"), nb::arg("out"))
+      .def("momentum_terms", &ChainKernels::momentum_terms, nb::arg("q"), nb::arg("qd"), nb::arg("momentum_out"),
+           nb::arg("coriolis_gravity_out"))
+      .def("set_link_offsets", &ChainKernels::set_link_offsets, nb::arg("rotation"), nb::arg("translation"))
+      .def("link_frames", &ChainKernels::link_frames, nb::arg("q"), nb::arg("rotation_out"), nb::arg("origin_out"),
+           nb::arg("jacobian_out"))
       .def("inverse_dynamics", &ChainKernels::inverse_dynamics, nb::arg("q"), nb::arg("qd"), nb::arg("qdd"),
            nb::arg("out"))
       .def("seed_pf_step", &ChainKernels::seed_pf_step, nb::arg("q_ref"), nb::arg("tau"), nb::arg("sigma_q"),

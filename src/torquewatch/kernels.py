@@ -64,8 +64,8 @@ def gravity(chain: ChainKernels, q: np.ndarray, *, out: np.ndarray | None = None
         Wrong shape or a NaN/inf value (the message names ``q`` and the index).
     """
     q = _joint_array(q, "q", chain.nq)
-    result = _out(out, q.shape)
-    if not chain.gravity(q.reshape(-1, chain.nq), result.reshape(-1, chain.nq)):
+    result = np.empty(q.shape) if out is None else _out(out, q.shape)
+    if not chain.gravity(q, result):
         _raise_non_finite(q=q)
     return result
 
@@ -97,8 +97,7 @@ def inverse_dynamics(chain: ChainKernels, q: np.ndarray, qd: np.ndarray, qdd: np
         if arr.shape != q.shape:
             raise InputError(f"{name}: expected the shape of q {q.shape}, got {arr.shape}")
     result = _out(out, q.shape)
-    flat = (-1, chain.nq)
-    if not chain.inverse_dynamics(q.reshape(flat), qd.reshape(flat), qdd.reshape(flat), result.reshape(flat)):
+    if not chain.inverse_dynamics(q, qd, qdd, result):
         _raise_non_finite(q=q, qd=qd, qdd=qdd)
     return result
 

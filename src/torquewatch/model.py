@@ -275,6 +275,7 @@ class Robot:
         #: (nq,), gravity (3,); read-only
         self.kernel_constants = self._kernel_constants(model)
         self.kernels = kernels.ChainKernels(*self.kernel_constants)
+        self.kernels.set_link_offsets(*self._link_offsets(model))  # for link_frames
         self._local = threading.local()
         self._upper_triangle = np.triu(np.ones((self.nq, self.nq), dtype=bool))  # where CRBA writes M
         lower = np.where(np.isfinite(self.position_lower), self.position_lower, -np.pi)
@@ -370,6 +371,31 @@ class Robot:
         for arr in constants:
             arr.setflags(write=False)
         return constants
+
+    def _link_offsets(self, model: pin.Model) -> tuple[np.ndarray, np.ndarray]:
+        """Each link frame's fixed placement in its joint's kernel frame (the joint frame with its axis folded to z):
+        rotations (nq, 3, 3) and translations (nq, 3) m, from both frames at q = 0."""
+        data = model.createData()
+        pin.framesForwardKinematics(model, data, pin.neutral(model))
+        rot_chain, trans_chain = self.kernel_constants[:2]
+        rotation, translation = np.empty((self.nq, 3, 3)), np.empty((self.nq, 3))
+        frame_rotation, frame_origin = np.eye(3), np.zeros(3)  # joint k's kernel frame at q = 0, world
+        for k, link in enumerate(self.link_names):
+            frame_origin = frame_origin + frame_rotation @ trans_chain[k]
+            frame_rotation = frame_rotation @ rot_chain[k]
+            placement = data.oMf[self._link_frame[link]]
+            rotation[k] = frame_rotation.T @ placement.rotation
+            translation[k] = frame_rotation.T @ (placement.translation - frame_origin)
+        return rotation, translation
+
+    def link_frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every link's world rotation (nq, 3, 3), origin (nq, 3) m and frame Jacobian (nq, 6, nq) at q (nq,) rad:
+        [linear; angular] rows of the link frame's origin, world-aligned (Pinocchio's ``getFrameJacobian`` with
+        ``LOCAL_WORLD_ALIGNED``), columns of the joints after the link zero. Compiled; q must be a finite float64
+        (nq,) array (not checked: the per-sample path)."""
+        rotation, origin, jacobian = np.empty((self.nq, 3, 3)), np.empty((self.nq, 3)), np.empty((self.nq, 6, self.nq))
+        self.kernels.link_frames(q, rotation, origin, jacobian)
+        return rotation, origin, jacobian
 
     def with_spring_joints(self, joints: Sequence[str | int]) -> "Robot":
         """A new Robot whose ``joints`` (names or indices) carry a parallel spring (coefficients zero)."""
@@ -529,15 +555,12 @@ class Robot:
         """The momentum observer's per-sample terms at one state: p = M(q) q̇ (nq,) and
         Cᵀ(q, q̇) q̇ − g(q) − :meth:`extra_joint_torque` (nq,) N·m. For the per-sample hot path: q and qd
         must be finite float64 (nq,) arrays (not checked; :class:`torquewatch.Sample` does that)."""
-        model, data = self._model, self._data
-        mass = pin.crba(model, data, q)  # the upper triangle is M's (as in mass_matrix)
-        momentum = np.where(self._upper_triangle, mass, mass.T) @ qd
-        coriolis = pin.computeCoriolisMatrix(model, data, q, qd)
-        gravity = pin.computeGeneralizedGravity(model, data, q)
-        extra = self.damping * qd + self.friction * smooth_sign(qd) + self.torque_offset
+        momentum, terms = np.empty(self.nq), np.empty(self.nq)
+        self.kernels.momentum_terms(q, qd, momentum, terms)  # M q̇ and Cᵀ q̇ − g, compiled (one Newton-Euler in duals)
+        terms -= self.damping * qd + self.friction * smooth_sign(qd) + self.torque_offset
         for row, joint in enumerate(self.spring_joints):
-            extra[joint] -= spring_torque_at(float(q[joint]), tuple(self.spring_coefficients[row]))
-        return momentum, coriolis.T @ qd - gravity - extra
+            terms[joint] += spring_torque_at(float(q[joint]), tuple(self.spring_coefficients[row]))
+        return momentum, terms
 
     def coriolis_matrix(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """Coriolis matrix C(q, q̇), (nq, nq), with Ṁ − 2C skew-symmetric (Pinocchio's)."""

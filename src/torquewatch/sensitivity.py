@@ -243,7 +243,7 @@ def simulated_level_factor(detector: Detector, q: np.ndarray, *, rate_hz: float 
     rule's, at ``points`` surface points at the pose ``q`` (nq,) rad (see :func:`sensitivity_map`)."""
     robot = detector.robot
     q = as_joint_vector(q, "q", robot.nq)
-    frames = ContactSurface(robot).frames(q, robot.pin_model.createData())
+    frames = ContactSurface(robot).frames(q)
     return _simulated_level_factor(detector, detector.detection_rule(q, rate_hz=rate_hz), q, frames,
                                    surface_samples(robot), points, rate_hz)
 
@@ -281,13 +281,12 @@ def sensitivity_map(detector: Detector, q: np.ndarray, *, friction: float = 0.5,
         as_joint_vector(pose, f"pose {i + 1}" if len(poses) > 1 else "pose", robot.nq)
     surface = surface_samples(robot, spacing_m=spacing_m)
     contact_surface = ContactSurface(robot)
-    data = robot.pin_model.createData()
     if simulate_points is None:
         simulate_points = 3 if detector.kind == "dynamics_pf" else 0
     normal_n, worst_n, world, methods = [], [], [], set()
     factor = None
     for i, pose in enumerate(poses):
-        frames = contact_surface.frames(pose, data)
+        frames = contact_surface.frames(pose)
         if factor is None:  # measured once, at the first pose
             factor = 1.0 if simulate_points <= 0 else _simulated_level_factor(
                 detector, detector.detection_rule(pose, rate_hz=rate_hz), pose, frames, surface, simulate_points,

@@ -25,7 +25,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 
 from .. import _kernels
 from ..model import Robot
@@ -104,22 +103,13 @@ class ContactSurface:
             self.end_cap[k] = 1.0 if (k == nq - 1 or length < 1e-6) else 0.0
         for arr in (self.start, self.axis, self.radius, self.u, self.v, self.end_cap):
             arr.setflags(write=False)
-        self._model = robot.pin_model  # a copy, read-only here
-        self._frame_ids = [self._model.getFrameId(name, pin.FrameType.BODY) for name in robot.link_names]
 
-    def frames(self, q: np.ndarray, data: pin.Data) -> LinkFrames:
-        """:class:`LinkFrames` at ``q`` (nq,) rad, computed with Pinocchio in ``data`` (per-run state)."""
-        model = self._model
-        nq = self.robot.nq
-        pin.computeJointJacobians(model, data, q)
-        pin.updateFramePlacements(model, data)
-        rotation, origin, jacobian = np.empty((nq, 3, 3)), np.empty((nq, 3)), np.empty((nq, 6, nq))
-        for k, frame in enumerate(self._frame_ids):
-            jacobian[k] = pin.getFrameJacobian(model, data, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-            placement = data.oMf[frame]
-            rotation[k] = placement.rotation
-            origin[k] = placement.translation
-        return LinkFrames(rotation, origin, jacobian)
+    def frames(self, q: np.ndarray) -> LinkFrames:
+        """:class:`LinkFrames` at ``q`` (nq,) rad (:meth:`torquewatch.Robot.link_frames`, compiled)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.robot.nq,) or not all(map(math.isfinite, q.tolist())):
+            raise InputError(f"q: expected {self.robot.nq} finite joint angles (rad)")
+        return LinkFrames(*self.robot.link_frames(q))
 
     def project(self, link: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The closest surface points of the links ``link`` (P,) to ``point`` (P, 3) (link frames), and the
@@ -216,7 +206,6 @@ class ContactLocator:
         self.birth_fraction = birth_fraction
         self.settings = settings
         self.seed = seed
-        self._data = robot.pin_model.createData()
         n = n_particles
         self._proposal_link = np.empty(n, np.int32)
         self._proposal_point, self._proposal_normal, self._force = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
@@ -245,7 +234,7 @@ class ContactLocator:
         of the contact probability that is a newborn contact). With ``estimate=False`` nothing is returned
         (cheaper); :meth:`estimate` gives it later, until the next update."""
         external_torque, noise = _torque_and_noise(external_torque, noise, self.robot.nq)
-        frames = self.surface.frames(np.asarray(q, dtype=float), self._data)
+        frames = self.surface.frames(q)
         s = self.surface
         births = self.birth_fraction if birth_fraction is None else float(birth_fraction)
         # every hypothesis drawn afresh: always the same draw (a fixed sample of the prior), so that the
@@ -259,8 +248,8 @@ class ContactLocator:
             self._index)
         self._step += 1
         self._frames = frames
-        self._link = self._proposal_link[self._index]
-        self._point = self._proposal_point[self._index]
+        self._link = np.take(self._proposal_link, self._index)  # take: faster than fancy indexing, the same values
+        self._point = np.take(self._proposal_point, self._index, axis=0)
         return self.estimate() if estimate else None
 
     def estimate(self) -> ContactEstimate:

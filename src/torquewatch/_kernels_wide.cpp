@@ -1,0 +1,141 @@
+// The batched kernels compiled for 512-bit vectors (CMakeLists.txt): calls over many configurations or
+// particles at once, where the vector width pays. The per-sample kernels (_kernels.cpp) use 256-bit vectors:
+// AVX-512 arithmetic lowers the core's clock for a while, and the Python code around a per-sample call (the
+// detectors' updates) then runs slower too.
+#include "_chain.hpp"
+
+namespace torquewatch {
+
+bool gravity_rows_wide(const Chain& ch, const double* q, int n, double* out) { return gravity_rows(ch, q, n, out); }
+
+bool inverse_dynamics_rows_wide(const Chain& ch, const double* q, const double* qd, const double* qdd, int n,
+                                double* out) {
+  return inverse_dynamics_rows(ch, q, qd, qdd, n, out);
+}
+
+// One update of the seed's particle filter (DESIGN section 3), all in one pass:
+//   x_n = q_ref + sigma_q * e_n, e_n ~ N(0, I) truncated at +-3      (prior particles, (N, nq))
+//   log p_n = sum_i log N(tau_i - g_i(x_n); 0, sigma_tau^2)           (log likelihood, (N,))
+//   log eta = logsumexp(log p) - log N                                 (returned)
+//   systematic resampling of x by p into particles_out                 ((N, nq))
+//   posterior means of x and of g(x) (weights p_n) into mean_out and predicted_out ((nq,))
+double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, double sigma_q, double sigma_tau,
+                    uint64_t seed, uint64_t step, int n, double* post, double* ll, double* prior, double* mean,
+                    double* predicted) {
+  const int nq = ch.nq;
+  double qr[kMaxJoints], tr[kMaxJoints];
+  for (int j = 0; j < nq; ++j) {
+    qr[j] = q_ref[j];
+    tr[j] = tau[j];
+  }
+  const uint64_t key = step_key(seed, step);
+  truncated_normal(key, static_cast<int64_t>(n) * nq, prior);
+  const double inv_var = 1.0 / (sigma_tau * sigma_tau);
+  const double log_norm = -nq * (std::log(sigma_tau) + 0.5 * std::log(kTwoPi));
+  alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock],
+      tb[kMaxJoints][kBlock], llb[kBlock], wb[kBlock];
+  // running weighted sums of x and g(x) (weights exp(log p - running_max), rescaled when it grows)
+  double running_max = std::numeric_limits<double>::lowest(), sum_w = 0.0, sum_x[kMaxJoints] = {0.0}, sum_g[kMaxJoints] = {0.0};
+  // x = q_ref + d with |d| <= 3 sigma_q: when that is small, sin/cos x by the addition formula with
+  // short series in d (error below 3e-15 for |d| <= 0.1 rad) instead of a full range reduction
+  const bool small_offsets = 3.0 * sigma_q <= 0.1;
+  double sin_ref[kMaxJoints], cos_ref[kMaxJoints];
+  for (int j = 0; j < nq; ++j) sincos_lane(qr[j], sin_ref[j], cos_ref[j]);
+  alignas(64) double db[kMaxJoints][kBlock];
+  for (int row = 0; row < n; row += kBlock) {
+    const int valid = std::min(kBlock, n - row);
+    double* block = prior + static_cast<int64_t>(row) * nq;
+    if (valid == kBlock) {
+      for (int j = 0; j < nq; ++j) {
+        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+          const double d = sigma_q * block[l * nq + j];
+          block[l * nq + j] = qr[j] + d;
+          qb[j][l] = qr[j] + d;
+          db[j][l] = d;
+        }
+      }
+    } else {
+      for (int j = 0; j < nq; ++j)
+        for (int l = 0; l < kBlock; ++l) {
+          const double d = l < valid ? sigma_q * block[l * nq + j] : 0.0;
+          if (l < valid) block[l * nq + j] = qr[j] + d;
+          qb[j][l] = qr[j] + d;
+          db[j][l] = d;
+        }
+    }
+    if (small_offsets) {
+      for (int j = 0; j < nq; ++j) {
+        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+          const double d = db[j][l], z = d * d;
+          const double sd = d * (1.0 - z * (1.0 / 6 - z * (1.0 / 120 - z * (1.0 / 5040))));
+          const double cd = 1.0 - z * (0.5 - z * (1.0 / 24 - z * (1.0 / 720 - z * (1.0 / 40320))));
+          sn[j][l] = sin_ref[j] * cd + cos_ref[j] * sd;
+          cs[j][l] = cos_ref[j] * cd - sin_ref[j] * sd;
+        }
+      }
+    } else {
+      sincos_block(nq, qb, cs, sn);
+    }
+    gravity_block(ch, cs, sn, tb);
+    TW_SIMD for (int l = 0; l < kBlock; ++l) llb[l] = 0.0;
+    for (int j = 0; j < nq; ++j) {
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        const double r = tr[j] - tb[j][l];
+        llb[l] += r * r;
+      }
+    }
+    double block_max = std::numeric_limits<double>::lowest();
+    for (int l = 0; l < valid; ++l) {
+      llb[l] = log_norm - 0.5 * inv_var * llb[l];
+      ll[row + l] = llb[l];
+      block_max = std::max(block_max, llb[l]);
+    }
+    if (block_max > running_max) {
+      const double rescale = std::exp(running_max - block_max);
+      sum_w *= rescale;
+      for (int j = 0; j < nq; ++j) {
+        sum_x[j] *= rescale;
+        sum_g[j] *= rescale;
+      }
+      running_max = block_max;
+    }
+    TW_SIMD for (int l = 0; l < kBlock; ++l) wb[l] = l < valid ? std::exp(llb[l] - running_max) : 0.0;
+    for (int l = 0; l < kBlock; ++l) sum_w += wb[l];
+    for (int j = 0; j < nq; ++j) {
+      double sx = 0.0, sg = 0.0;
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        sx += wb[l] * qb[j][l];
+        sg += wb[l] * tb[j][l];
+      }
+      sum_x[j] += sx;
+      sum_g[j] += sg;
+    }
+  }
+  for (int j = 0; j < nq; ++j) {
+    mean[j] = sum_x[j] / sum_w;
+    predicted[j] = sum_g[j] / sum_w;
+  }
+  const double mx = running_max;
+  std::vector<double> cdf(n);
+  TW_SIMD for (int i = 0; i < n; ++i) cdf[i] = std::exp(ll[i] - mx);
+  double acc = 0.0;
+  for (int i = 0; i < n; ++i) {
+    acc += cdf[i];
+    cdf[i] = acc;
+  }
+  const double log_eta = mx + std::log(acc) - std::log(static_cast<double>(n));
+  // systematic resampling: u_k = (u0 + k) / N against the normalized cumulative weights
+  const double u0 = uniform_open(key ^ kResampleStream, 0);
+  const double scale = acc / n;
+  int src = 0;
+  for (int k = 0; k < n; ++k) {
+    const double u = (u0 + k) * scale;
+    while (src < n - 1 && cdf[src] < u) ++src;
+    const double* from = prior + static_cast<int64_t>(src) * nq;  // nq values: inline, not a memcpy call
+    double* to = post + static_cast<int64_t>(k) * nq;
+    for (int j = 0; j < nq; ++j) to[j] = from[j];
+  }
+  return log_eta;
+}
+
+}  // namespace torquewatch
