@@ -636,9 +636,10 @@ double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, I
     running_max = std::max(running_max, ll[i]);
   }
   std::vector<double> cdf(static_cast<size_t>(n));
+  TW_SIMD for (int64_t i = 0; i < n; ++i) cdf[i] = std::exp(ll[i] - running_max);  // vectorized, then summed
   double acc = 0.0;
   for (int64_t i = 0; i < n; ++i) {
-    acc += std::exp(ll[i] - running_max);
+    acc += cdf[i];
     cdf[i] = acc;
   }
   const double u0 = uniform_open(key ^ kResampleStream, 0);

@@ -95,6 +95,7 @@ class DynamicsParticleFilter(Detector):
             raise InputError("contact_log_contact_prior: expected a finite number")
         super()._set_thresholds({**thresholds, "threshold": 0.5})
         self._sigma = sigma
+        self._noise_dt = math.nan  # σ̃ follows σ
         self._log_prior = log_prior
         self._contact_log_prior = max(contact, log_prior)
 
@@ -142,6 +143,8 @@ class DynamicsParticleFilter(Detector):
         self._evidence_sum = 0.0
         self._observer_only = False
         self.evidence = math.nan
+        self._noise_dt = math.nan  # the sample interval of the cached σ̃ (_noise)
+        self._noise = None
 
     @property
     def bias(self) -> np.ndarray:
@@ -163,7 +166,10 @@ class DynamicsParticleFilter(Detector):
         """Bias, particles and evidence for one residual r (nq,) at q: (r − b, its tempered noise σ̃ (nq,),
         evidence ℓ)."""
         measured = residual - self._bias
-        noise = tempered_noise(self._sigma, filter_autocorrelation(1.0 / self._params["gain"], dt))
+        if dt != self._noise_dt:  # σ̃ depends on dt only: recomputed when the sample interval changes
+            self._noise_dt = dt
+            self._noise = tempered_noise(self._sigma, filter_autocorrelation(1.0 / self._params["gain"], dt))
+        noise = self._noise
         self._locator.update(q, measured, noise, estimate=False)
         white = measured / noise
         evidence = max(self._locator.log_mean_likelihood + 0.5 * float(white @ white), 0.0)

@@ -8,7 +8,9 @@ processes. Results depend only on the seeds, not on how many processes ran them.
 
 from __future__ import annotations
 
+import gc
 import json
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -178,8 +180,29 @@ def _reaction_outcome(robot, config, scenario: Scenario, saved: dict, reaction: 
     return force_after_alarm(run.log, run.detection_t)
 
 
+@contextmanager
+def _cyclic_gc_paused():
+    """Python's cyclic garbage collector paused, then run once. A scenario keeps every sample and every detector's
+    decisions to its end (hundreds of thousands of objects for a 10-minute task, none in a reference cycle), and the
+    collector would traverse them again and again as they accumulate: 15 % of a 10-minute task's time, measured."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+        gc.collect()
+
+
 def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[str, dict],
                   reactions: tuple[str, ...] = ()) -> dict:
+    with _cyclic_gc_paused():
+        return _run_scenario_body(robot_name, arm, scenario, configs, reactions)
+
+
+def _run_scenario_body(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[str, dict],
+                       reactions: tuple[str, ...]) -> dict:
     from ..model import load_robot
     from ..sim import SimConfig, simulate_scenario
     from .metrics import episodes, score_stream
