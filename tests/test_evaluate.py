@@ -240,3 +240,26 @@ def test_the_crashed_task_is_the_one_its_dead_worker_ran():
         with pytest.raises(TaskFailed) as failure:
             runner.map(_sleep_then, [(3.0, False), (0.0, True)])
     assert failure.value.index == 1 and "SIGKILL" in failure.value.cause
+
+
+def test_a_scenario_pauses_the_cyclic_gc_and_restores_it_even_on_error():
+    """The suite's scenarios run with the cyclic collector paused (a speed measure): it is on again after a task,
+    also one that raises, and stays off if it was off."""
+    import gc
+
+    from torquewatch.evaluate.suite import _cyclic_gc_paused
+
+    assert gc.isenabled()
+    with _cyclic_gc_paused():
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    with pytest.raises(RuntimeError), _cyclic_gc_paused():
+        raise RuntimeError("task failed")
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        with _cyclic_gc_paused():
+            pass
+        assert not gc.isenabled()
+    finally:
+        gc.enable()

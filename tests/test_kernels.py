@@ -127,16 +127,26 @@ def test_bad_shapes_name_the_field(baxter, bad, match):
         baxter.gravity(bad)
 
 
+@pytest.mark.parametrize("rows", [20, 100])  # the per-sample build below 64 rows, the batched (wide) one above
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
-def test_non_finite_input_names_field_and_index(baxter, value):
-    q = np.zeros((20, 7))
+def test_non_finite_input_names_field_and_index(baxter, value, rows):
+    q = np.zeros((rows, 7))
     q[13, 4] = value
     with pytest.raises(tw.InputError, match=r"q: non-finite value \(NaN or inf\) at index \(13, 4\)"):
         baxter.gravity(q)
-    qd = np.zeros((20, 7))
+    qd = np.zeros((rows, 7))
     qd[2, 1] = value
     with pytest.raises(tw.InputError, match=r"qd: non-finite .* \(2, 1\)"):
-        baxter.inverse_dynamics(np.zeros((20, 7)), qd, np.zeros((20, 7)))
+        baxter.inverse_dynamics(np.zeros((rows, 7)), qd, np.zeros((rows, 7)))
+
+
+def test_the_per_sample_and_batched_builds_agree(baxter, rng):
+    """Calls of 64 configurations or more run the 512-bit build, smaller ones the 256-bit build: row by row and
+    in one batch they give the same torques (to rounding)."""
+    q, qd, qdd = _random_state(baxter, 70, rng)
+    np.testing.assert_allclose(np.array([baxter.gravity(row) for row in q]), baxter.gravity(q), rtol=0, atol=1e-12)
+    one_by_one = np.array([baxter.inverse_dynamics(a, b, c) for a, b, c in zip(q, qd, qdd)])
+    np.testing.assert_allclose(one_by_one, baxter.inverse_dynamics(q, qd, qdd), rtol=0, atol=1e-11)
 
 
 def test_mismatched_batch_shapes(baxter):

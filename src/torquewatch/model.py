@@ -287,6 +287,7 @@ class Robot:
         self._segments = self._link_segments(model, tip)
         self.spring_joints: tuple[int, ...] = ()
         self.spring_coefficients = np.zeros((0, SPRING_BASIS_SIZE))
+        self._spring_terms: tuple[tuple[int, tuple[float, ...]], ...] = ()
         self.torque_offset = np.zeros(self.nq)
         self.torque_offset.setflags(write=False)
         self.spring_coefficients.setflags(write=False)
@@ -421,6 +422,8 @@ class Robot:
         coefficients.setflags(write=False)
         offset.setflags(write=False)
         self.spring_joints, self.spring_coefficients, self.torque_offset = spring_joints, coefficients, offset
+        # (joint, coefficients as Python floats) for the per-sample path's plain math (spring_torque_at)
+        self._spring_terms = tuple((joint, tuple(map(float, row))) for joint, row in zip(spring_joints, coefficients))
 
     def _copy(self, model: pin.Model, name: str) -> "Robot":
         robot = Robot(model, name=name, urdf_path=self.urdf_path, base=self.base_link, tip=self.tip_link,
@@ -519,8 +522,8 @@ class Robot:
         q = np.asarray(q, dtype=float)
         result = np.zeros_like(q)
         if q.ndim == 1:  # one configuration (the per-sample path): plain math, numpy's overhead would dominate
-            for row, joint in enumerate(self.spring_joints):
-                result[joint] = spring_torque_at(float(q[joint]), tuple(self.spring_coefficients[row]))
+            for joint, coefficients in self._spring_terms:
+                result[joint] = spring_torque_at(float(q[joint]), coefficients)
             return result
         for row, joint in enumerate(self.spring_joints):
             result[..., joint] = spring_basis(q[..., joint]) @ self.spring_coefficients[row]
@@ -558,8 +561,8 @@ class Robot:
         momentum, terms = np.empty(self.nq), np.empty(self.nq)
         self.kernels.momentum_terms(q, qd, momentum, terms)  # M q̇ and Cᵀ q̇ − g, compiled (one Newton-Euler in duals)
         terms -= self.damping * qd + self.friction * smooth_sign(qd) + self.torque_offset
-        for row, joint in enumerate(self.spring_joints):
-            terms[joint] += spring_torque_at(float(q[joint]), tuple(self.spring_coefficients[row]))
+        for joint, coefficients in self._spring_terms:
+            terms[joint] += spring_torque_at(float(q[joint]), coefficients)
         return momentum, terms
 
     def coriolis_matrix(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:

@@ -31,7 +31,8 @@ from ..model import Robot
 from ..samples import InputError
 
 __all__ = ["ContactEstimate", "ContactSurface", "ContactLocator", "ContactTracker", "LinkFrames", "ContactFitSettings",
-           "fit_contacts", "tempered_noise", "filter_autocorrelation", "friction_pyramid", "reference_fit"]
+           "fit_contacts", "tempered_noise", "tempering_factor", "filter_autocorrelation", "friction_pyramid",
+           "reference_fit"]
 
 
 @dataclass(frozen=True)
@@ -150,8 +151,16 @@ def tempered_noise(sigma: np.ndarray, autocorrelation: np.ndarray | float) -> np
     with lag-1 autocorrelation ρ (per joint, AR(1)): σ √((1 + ρ)/(1 − ρ)). An update then counts as the
     fraction of an independent observation that it is, so the posterior built over updates is not
     overconfident (a tempered likelihood)."""
+    if isinstance(autocorrelation, float):  # one ρ for every joint (the per-sample path): plain math
+        return np.asarray(sigma, dtype=float) * tempering_factor(autocorrelation)
     rho = np.clip(np.asarray(autocorrelation, dtype=float), 0.0, 0.999)
     return np.asarray(sigma, dtype=float) * np.sqrt((1.0 + rho) / (1.0 - rho))
+
+
+def tempering_factor(autocorrelation: float) -> float:
+    """√((1 + ρ)/(1 − ρ)) of one lag-1 autocorrelation ρ, clipped to [0, 0.999] (see :func:`tempered_noise`)."""
+    rho = min(max(autocorrelation, 0.0), 0.999)
+    return math.sqrt((1.0 + rho) / (1.0 - rho))
 
 
 def filter_autocorrelation(time_constant: float, interval: float) -> float:

@@ -36,7 +36,8 @@ from ..bench import register_benchmark
 from ..samples import InputError, Sample, SampleLog
 from .base import CONTACT_FRACTION, Decision, DetectionRule, Detector, Parameter, level_of
 from .calibration import threshold_for_rate
-from .contact import ContactFitSettings, ContactLocator, ContactTracker, filter_autocorrelation, tempered_noise
+from .contact import (ContactFitSettings, ContactLocator, ContactTracker, filter_autocorrelation, tempered_noise,
+                      tempering_factor)
 from .momentum_observer import GeneralizedMomentumResidual
 
 __all__ = ["DynamicsParticleFilter", "reference_update", "MIN_EVIDENCE"]
@@ -95,7 +96,6 @@ class DynamicsParticleFilter(Detector):
             raise InputError("contact_log_contact_prior: expected a finite number")
         super()._set_thresholds({**thresholds, "threshold": 0.5})
         self._sigma = sigma
-        self._noise_dt = math.nan  # σ̃ follows σ
         self._log_prior = log_prior
         self._contact_log_prior = max(contact, log_prior)
 
@@ -118,7 +118,7 @@ class DynamicsParticleFilter(Detector):
             raise InputError(f"rate_hz: expected a positive rate, got {rate_hz!r}")
         dt = 1.0 / rate_hz
         rho = filter_autocorrelation(1.0 / self._params["gain"], dt)
-        tempering = math.sqrt((1.0 + rho) / (1.0 - rho))
+        tempering = tempering_factor(rho)  # the σ̃/σ of the running filter's updates
         settle = 1.0 - math.exp(-dt / self._params["memory"])
         level = math.sqrt(2.0 * max(-self._log_prior, 0.0) * settle) * tempering
         return DetectionRule("quadratic", self._sigma, level,
@@ -143,8 +143,6 @@ class DynamicsParticleFilter(Detector):
         self._evidence_sum = 0.0
         self._observer_only = False
         self.evidence = math.nan
-        self._noise_dt = math.nan  # the sample interval of the cached σ̃ (_noise)
-        self._noise = None
 
     @property
     def bias(self) -> np.ndarray:
@@ -166,10 +164,7 @@ class DynamicsParticleFilter(Detector):
         """Bias, particles and evidence for one residual r (nq,) at q: (r − b, its tempered noise σ̃ (nq,),
         evidence ℓ)."""
         measured = residual - self._bias
-        if dt != self._noise_dt:  # σ̃ depends on dt only: recomputed when the sample interval changes
-            self._noise_dt = dt
-            self._noise = tempered_noise(self._sigma, filter_autocorrelation(1.0 / self._params["gain"], dt))
-        noise = self._noise
+        noise = tempered_noise(self._sigma, filter_autocorrelation(1.0 / self._params["gain"], dt))
         self._locator.update(q, measured, noise, estimate=False)
         white = measured / noise
         evidence = max(self._locator.log_mean_likelihood + 0.5 * float(white @ white), 0.0)
