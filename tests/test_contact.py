@@ -91,8 +91,11 @@ def test_particle_update_matches_the_pinocchio_reference(robot):
     np.testing.assert_allclose(locator._loglik, expected["loglik"], rtol=1e-9, atol=1e-9)
     np.testing.assert_array_equal(locator._index, expected["index"])
     assert locator.log_mean_likelihood == pytest.approx(expected["log_mean_likelihood"], abs=1e-9)
-    # reborn particles lie on their capsules; all particles are on the surface
+    # the resampled particles are the proposals the index picks, each link with its own point
     new_link, new_point = locator.particles
+    np.testing.assert_array_equal(new_link, expected["link"][expected["index"]])
+    np.testing.assert_allclose(new_point, expected["point"][expected["index"]], atol=1e-12)
+    # reborn particles lie on their capsules; all particles are on the surface
     projected, _ = locator.surface.project(new_link, new_point)
     np.testing.assert_allclose(projected, new_point, atol=1e-12)
 

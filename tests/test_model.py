@@ -173,5 +173,8 @@ def test_momentum_terms_equal_the_matrices_they_stand_for(baxter, rng):
         q, qd = robot.random_configuration(1, rng)[0], rng.normal(size=7)
         momentum, terms = robot.momentum_terms(q, qd)
         np.testing.assert_allclose(momentum, robot.mass_matrix(q) @ qd, atol=1e-12)
-        expected = robot.coriolis_matrix(q, qd).T @ qd - robot.gravity(q) - robot.extra_joint_torque(q, qd)
+        # the extra torque of the batched path (numpy's spring basis), not the per-sample plain math under test
+        extra = robot.extra_joint_torque(q[None], qd[None])[0]
+        expected = robot.coriolis_matrix(q, qd).T @ qd - robot.gravity(q) - extra
         np.testing.assert_allclose(terms, expected, atol=1e-9)
+        np.testing.assert_allclose(robot.spring_torque(q), robot.spring_torque(q[None])[0], atol=1e-12)
