@@ -12,7 +12,7 @@ demo: $(STAMP)
 
 # two workers (the machine's 2 cores); the live-ROS tests stay together on one of them (xdist_group "ros")
 test: $(STAMP) ros-path
-	$(BIN)/python -m pytest -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=10
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -m slow
