@@ -163,9 +163,11 @@ inline double log_lane(double x) {
   return k * 6.93147180369123816490e-01 - ((hfsq - (s * (hfsq + t2 + t1) + k * 1.90821492927058770002e-10)) - f);
 }
 
-inline void sincos_block(int nq, const double (*q)[kBlock], double (*cs)[kBlock], double (*sn)[kBlock]) {
+// L lanes: kBlock for the batched kernels, 1 for the servo's single configuration
+template <int L = kBlock>
+inline void sincos_block(int nq, const double (*q)[L], double (*cs)[L], double (*sn)[L]) {
   for (int j = 0; j < nq; ++j) {
-    TW_SIMD for (int l = 0; l < kBlock; ++l) sincos_lane(q[j][l], sn[j][l], cs[j][l]);
+    TW_SIMD for (int l = 0; l < L; ++l) sincos_lane(q[j][l], sn[j][l], cs[j][l]);
   }
 }
 
@@ -174,16 +176,16 @@ inline void sincos_block(int nq, const double (*q)[kBlock], double (*cs)[kBlock]
 //   forward:  gravity vector in each joint frame, g_j = Rz(q_j)^T R_j^T g_{j-1}
 //   backward: subtree first moment h_j = m_j c_j + M_{j+1} p_{j+1} + R_{j+1} Rz(q_{j+1}) h_{j+1}
 //   torque:   g(q)_j = dV/dq_j = -e_z . (h_j x g_j)
-void gravity_block(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[kBlock],
-                   double (*tau)[kBlock]) {
+template <int L = kBlock>
+void gravity_block(const Chain& ch, const double (*cs)[L], const double (*sn)[L], double (*tau)[L]) {
   const int nq = ch.nq;
-  alignas(64) double gx[kMaxJoints][kBlock], gy[kMaxJoints][kBlock], gz[kMaxJoints][kBlock];
+  alignas(64) double gx[kMaxJoints][L], gy[kMaxJoints][L], gz[kMaxJoints][L];
   for (int j = 0; j < nq; ++j) {
     const Joint& Jj = ch.J[j];
     const double* R = Jj.R;
     if (j == 0) {  // v = R_0^T g is a constant
       const double vx = ch.g0[0], vy = ch.g0[1], vz = ch.g0[2];
-      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      TW_SIMD for (int l = 0; l < L; ++l) {
         gx[0][l] = cs[0][l] * vx + sn[0][l] * vy;  // Rz(q)^T v
         gy[0][l] = -sn[0][l] * vx + cs[0][l] * vy;
         gz[0][l] = vz;
@@ -192,14 +194,14 @@ void gravity_block(const Chain& ch, const double (*cs)[kBlock], const double (*s
       const double* prev[3] = {gx[j - 1], gy[j - 1], gz[j - 1]};
       const double *px = prev[Jj.row_of[0]], *py = prev[Jj.row_of[1]], *pz = prev[Jj.row_of[2]];
       const double sx = Jj.sgn[Jj.row_of[0]], sy = Jj.sgn[Jj.row_of[1]], sz = Jj.sgn[Jj.row_of[2]];
-      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      TW_SIMD for (int l = 0; l < L; ++l) {
         const double vx = sx * px[l], vy = sy * py[l], vz = sz * pz[l];
         gx[j][l] = cs[j][l] * vx + sn[j][l] * vy;  // Rz(q)^T v
         gy[j][l] = -sn[j][l] * vx + cs[j][l] * vy;
         gz[j][l] = vz;
       }
     } else {
-      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      TW_SIMD for (int l = 0; l < L; ++l) {
         const double px = gx[j - 1][l], py = gy[j - 1][l], pz = gz[j - 1][l];
         const double vx = R[0] * px + R[3] * py + R[6] * pz;  // v = R^T p
         const double vy = R[1] * px + R[4] * py + R[7] * pz;
@@ -210,11 +212,11 @@ void gravity_block(const Chain& ch, const double (*cs)[kBlock], const double (*s
       }
     }
   }
-  alignas(64) double hx[kBlock], hy[kBlock], hz[kBlock];
+  alignas(64) double hx[L], hy[L], hz[L];
   for (int j = nq - 1; j >= 0; --j) {
     const Joint& Jj = ch.J[j];
     if (j == nq - 1) {
-      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      TW_SIMD for (int l = 0; l < L; ++l) {
         hx[l] = Jj.h_const[0];
         hy[l] = Jj.h_const[1];
         hz[l] = Jj.h_const[2];
@@ -225,7 +227,7 @@ void gravity_block(const Chain& ch, const double (*cs)[kBlock], const double (*s
       if (Jc.permutation) {  // h = h_const + R u: (R u)_a = sgn[a] u_col[a] (uniform selects)
         const int c0 = Jc.col[0], c1 = Jc.col[1], c2 = Jc.col[2];
         const double s0 = Jc.sgn[0], s1 = Jc.sgn[1], s2 = Jc.sgn[2];
-        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        TW_SIMD for (int l = 0; l < L; ++l) {
           const double c = cs[j + 1][l], s = sn[j + 1][l];
           const double ux = c * hx[l] - s * hy[l];  // u = Rz(q_child) h_child
           const double uy = s * hx[l] + c * hy[l];
@@ -238,7 +240,7 @@ void gravity_block(const Chain& ch, const double (*cs)[kBlock], const double (*s
           hz[l] = Jj.h_const[2] + s2 * v2;
         }
       } else {
-        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        TW_SIMD for (int l = 0; l < L; ++l) {
           const double c = cs[j + 1][l], s = sn[j + 1][l];
           const double ux = c * hx[l] - s * hy[l];  // u = Rz(q_child) h_child
           const double uy = s * hx[l] + c * hy[l];
@@ -249,7 +251,7 @@ void gravity_block(const Chain& ch, const double (*cs)[kBlock], const double (*s
         }
       }
     }
-    TW_SIMD for (int l = 0; l < kBlock; ++l) tau[j][l] = hy[l] * gx[j][l] - hx[l] * gy[j][l];
+    TW_SIMD for (int l = 0; l < L; ++l) tau[j][l] = hy[l] * gx[j][l] - hx[l] * gy[j][l];
   }
 }
 

@@ -127,8 +127,7 @@ class ServoLoop {
     double* qpos = d_->qpos;
     double* ctrl = d_->ctrl;
     nb::gil_scoped_release release;
-    alignas(64) double qb[kMaxJoints][kBlock] = {}, cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock],
-        tb[kMaxJoints][kBlock];
+    double qb[kMaxJoints][1] = {}, cs[kMaxJoints][1], sn[kMaxJoints][1], tb[kMaxJoints][1];  // one configuration
     for (int64_t s = 0; s < n; ++s, ++step, ++index) {
       const double* sp = sp_all + std::min(index, n_setpoints - 1) * nq;
       if (integral_on_) {
@@ -140,10 +139,10 @@ class ServoLoop {
       if (mode == kDisabled) {
         for (int a = 0; a < m_->nu; ++a) ctrl[a] = 0.0;
       } else {
-        // feed-forward: the nominal model's gravity (lane 0 of one block) less the controller's spring model
+        // feed-forward: the nominal model's gravity (one lane) less the controller's spring model
         for (int j = 0; j < nq; ++j) qb[j][0] = qpos[j];
-        sincos_block(nq, qb, cs, sn);
-        gravity_block(ch_, cs, sn, tb);
+        sincos_block<1>(nq, qb, cs, sn);
+        gravity_block<1>(ch_, cs, sn, tb);
         for (int j : spring_joints_) tb[j][0] -= model_spring_.torque(qpos[j]);
         const double* extra = mode == kPosition ? integ : tcmd;
         if (mode == kPosition)
