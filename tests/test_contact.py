@@ -202,3 +202,15 @@ def test_dynamics_pf_accumulates_the_evidence_of_weak_pushes(robot, calibrated, 
         found[kind] = sum(o.detected for m in metrics for o in m.outcomes)
     assert found["dynamics_pf"] >= 35
     assert found["dynamics_pf"] > found["momentum_observer"]
+
+
+def test_the_tempering_factor_clips_and_matches_the_array_path():
+    """√((1 + ρ)/(1 − ρ)) with ρ clipped to [0, 0.999]: one ρ in plain math gives the array path's values."""
+    from torquewatch.detect.contact import tempered_noise, tempering_factor
+
+    sigma = np.array([0.5, 1.0, 2.0])
+    for rho in (-0.3, 0.0, 0.4, 0.9, 0.9995, 1.5):
+        clipped = min(max(rho, 0.0), 0.999)
+        assert tempering_factor(rho) == pytest.approx(np.sqrt((1 + clipped) / (1 - clipped)), rel=1e-15)
+        np.testing.assert_array_equal(tempered_noise(sigma, rho), tempered_noise(sigma, np.full(3, rho)))
+    assert tempering_factor(0.9995) == pytest.approx(np.sqrt(1.999 / 0.001), rel=1e-12)

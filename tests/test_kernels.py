@@ -130,10 +130,11 @@ def test_bad_shapes_name_the_field(baxter, bad, match):
 @pytest.mark.parametrize("rows", [20, 100])  # the per-sample build below 64 rows, the batched (wide) one above
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
 def test_non_finite_input_names_field_and_index(baxter, value, rows):
-    q = np.zeros((rows, 7))
-    q[13, 4] = value
-    with pytest.raises(tw.InputError, match=r"q: non-finite value \(NaN or inf\) at index \(13, 4\)"):
-        baxter.gravity(q)
+    for row, joint in [(13, 4), (15, 6), (rows - 1, 6)]:  # inside a full block, its last value, the tail block's
+        q = np.zeros((rows, 7))
+        q[row, joint] = value
+        with pytest.raises(tw.InputError, match=rf"q: non-finite value \(NaN or inf\) at index \({row}, {joint}\)"):
+            baxter.gravity(q)
     qd = np.zeros((rows, 7))
     qd[2, 1] = value
     with pytest.raises(tw.InputError, match=r"qd: non-finite .* \(2, 1\)"):
@@ -182,12 +183,21 @@ def test_gravity_of_general_placements_matches_the_quarter_turn_path():
     np.testing.assert_allclose(kernels.gravity(general, q), robot.gravity(q + offset), atol=1e-9)
 
 
+@pytest.mark.parametrize("moved", [False, True])
 @pytest.mark.parametrize("name", ARMS)
-def test_link_frames_match_pinocchio(name, rng):
+def test_link_frames_match_pinocchio(name, moved, rng):
     """The compiled link placements and frame Jacobians (the contact fit's inputs) against Pinocchio's
-    framesForwardKinematics and getFrameJacobian (LOCAL_WORLD_ALIGNED), at random configurations."""
+    framesForwardKinematics and getFrameJacobian (LOCAL_WORLD_ALIGNED), at random configurations; also with every
+    link frame moved away from its joint's origin (the stock arms' link frames sit at their joints)."""
     robot = tw.load_robot(name)
     model = robot.pin_model
+    if moved:
+        placements = np.random.default_rng(2)
+        for link in robot.link_names:
+            frame = model.frames[model.getFrameId(link, pin.FrameType.BODY)]
+            frame.placement = pin.SE3(pin.rpy.rpyToMatrix(*placements.uniform(-3, 3, 3)), placements.uniform(-0.2, 0.2, 3))
+            model.frames[model.getFrameId(link, pin.FrameType.BODY)] = frame
+        robot = tw.Robot(model, name=f"{name}_moved", urdf_path=None, base=None, tip=None, link_names=robot.link_names)
     data = model.createData()
     frames = [model.getFrameId(link, pin.FrameType.BODY) for link in robot.link_names]
     for q in robot.random_configuration(20, rng, margin=0.0):
@@ -201,12 +211,17 @@ def test_link_frames_match_pinocchio(name, rng):
             np.testing.assert_allclose(jacobian[k], expected, atol=1e-12)
 
 
+@pytest.mark.parametrize("armature", [False, True])
 @pytest.mark.parametrize("name", ARMS)
-def test_momentum_terms_match_pinocchio(name, rng):
+def test_momentum_terms_match_pinocchio(name, armature, rng):
     """The compiled M q̇ and Cᵀ q̇ − g (dual-number Newton-Euler) against Pinocchio's CRBA, Coriolis matrix and
-    gravity, in motion (velocities up to the limits)."""
+    gravity, in motion (velocities up to the limits); also with rotor inertia (armature, part of M)."""
     robot = tw.load_robot(name)
     model = robot.pin_model
+    if armature:
+        model.armature = np.linspace(0.1, 0.7, robot.nq)
+        robot = tw.Robot(model, name=f"{name}_armature", urdf_path=None, base=None, tip=None,
+                         link_names=robot.link_names)
     data = model.createData()
     q, qd, _ = _random_state(robot, 20, rng)
     momentum, terms = np.empty(robot.nq), np.empty(robot.nq)
@@ -217,3 +232,14 @@ def test_momentum_terms_match_pinocchio(name, rng):
         np.testing.assert_allclose(momentum, mass @ b, rtol=0, atol=TOL)
         expected = pin.computeCoriolisMatrix(model, data, a, b).T @ b - pin.computeGeneralizedGravity(model, data, a)
         np.testing.assert_allclose(terms, expected, rtol=0, atol=TOL)
+
+
+def test_the_new_kernels_refuse_outputs_they_would_write_to_a_copy(baxter):
+    """Outputs that nanobind would convert (a copy, written and lost) are refused, and wrong sizes too."""
+    q = np.zeros(7)
+    with pytest.raises(TypeError):
+        baxter.kernels.momentum_terms(q, q, np.empty(14)[::2], np.empty(7))
+    with pytest.raises(TypeError):
+        baxter.kernels.link_frames(q, np.empty((7, 3, 3)), np.empty((7, 3), order="F"), np.empty((7, 6, 7)))
+    with pytest.raises(ValueError):
+        baxter.kernels.gravity(np.zeros((3, 7)), np.empty((2, 7)))

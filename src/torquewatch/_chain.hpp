@@ -89,7 +89,7 @@ inline bool gather(const double* src, int n_rows, int row0, int nq, double (*dst
   if (valid == kBlock) {
     const double* base = src + static_cast<int64_t>(row0) * nq;
     // finiteness over the block's contiguous kBlock * nq values (one vector reduction), then a transpose
-    TW_SIMD for (int i = 0; i < kBlock * nq; ++i)
+    _Pragma("omp simd reduction(|:exponent_all_ones)") for (int i = 0; i < kBlock * nq; ++i)
       exponent_all_ones |= static_cast<uint64_t>((__builtin_bit_cast(uint64_t, base[i]) & kExp) == kExp);
     for (int j = 0; j < nq; ++j) {
       TW_SIMD for (int l = 0; l < kBlock; ++l) dst[j][l] = base[l * nq + j];  // a strided gather per joint

@@ -663,11 +663,12 @@ NB_MODULE(_kernels, m) {
            nb::arg("armature"), nb::arg("gravity"))
       .def_prop_ro("nq", &ChainKernels::nq)
       .def("gravity", &ChainKernels::gravity, nb::arg("q"), nb::arg("out"))
-      .def("momentum_terms", &ChainKernels::momentum_terms, nb::arg("q"), nb::arg("qd"), nb::arg("momentum_out"),
-           nb::arg("coriolis_gravity_out"))
+      // outputs .noconvert(): a non-contiguous or non-float64 array is refused, not silently copied and lost
+      .def("momentum_terms", &ChainKernels::momentum_terms, nb::arg("q"), nb::arg("qd"),
+           nb::arg("momentum_out").noconvert(), nb::arg("coriolis_gravity_out").noconvert())
       .def("set_link_offsets", &ChainKernels::set_link_offsets, nb::arg("rotation"), nb::arg("translation"))
-      .def("link_frames", &ChainKernels::link_frames, nb::arg("q"), nb::arg("rotation_out"), nb::arg("origin_out"),
-           nb::arg("jacobian_out"))
+      .def("link_frames", &ChainKernels::link_frames, nb::arg("q"), nb::arg("rotation_out").noconvert(),
+           nb::arg("origin_out").noconvert(), nb::arg("jacobian_out").noconvert())
       .def("inverse_dynamics", &ChainKernels::inverse_dynamics, nb::arg("q"), nb::arg("qd"), nb::arg("qdd"),
            nb::arg("out"))
       .def("seed_pf_step", &ChainKernels::seed_pf_step, nb::arg("q_ref"), nb::arg("tau"), nb::arg("sigma_q"),
