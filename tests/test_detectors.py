@@ -119,6 +119,26 @@ def test_seed_pf_kernel_matches_reference(robot):
     assert ours["particles"].shape == (1001, 7)
 
 
+@pytest.mark.parametrize("sigma_tau", [0.02, 0.5, 50.0])  # weights on a few particles, spread, nearly flat
+def test_seed_pf_resampling_matches_a_sorted_search(robot, sigma_tau):
+    """The compiled systematic resampling (counts and marks, no search loop) copies for every u_k the first
+    particle whose cumulative weight reaches it, as numpy's searchsorted does, over steps and particle counts
+    (full and partial blocks, one particle)."""
+    from torquewatch import kernels
+    from torquewatch.detect.seed_pf import reference_step
+
+    model = robot.pin_model
+    data = model.createData()
+    q = robot.named_poses["neutral"]
+    tau = robot.gravity(q) + np.array([0.05, -0.3, 0.02, 0.2, 0.0, -0.1, 0.03])
+    for n, step in [(1, 0), (2, 1), (17, 2), (1000, 3), (1000, 4), (333, 5)]:
+        ours = kernels.seed_pf_step(robot.kernels, q, tau, sigma_q=0.0087, sigma_tau=sigma_tau, n_particles=n,
+                                    seed=3, step=step)
+        ref = reference_step(model, data, q, tau, sigma_q=0.0087, sigma_tau=sigma_tau, n_particles=n, seed=3,
+                             step=step)
+        np.testing.assert_array_equal(ours["particles"], ref["particles"], err_msg=f"n={n} step={step}")
+
+
 def test_seed_pf_large_prior_uses_the_general_sincos(robot):
     from torquewatch import kernels
     from torquewatch.detect.seed_pf import reference_step

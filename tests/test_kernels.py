@@ -155,6 +155,31 @@ def test_mismatched_batch_shapes(baxter):
         baxter.inverse_dynamics(np.zeros((3, 7)), np.zeros((3, 7)), np.zeros((2, 7)))
 
 
+@pytest.mark.parametrize("n", [1, 2, 17, 1000])
+def test_systematic_indices_match_a_sorted_search_at_the_boundaries(n):
+    """The branch-free resampling against numpy's searchsorted, on cumulative weights placed exactly on the
+    comparison points u_k = (u0 + k) cdf[-1] / n and just below them: there the floor estimate of a count is one
+    off (either way) and its exact corrections decide; also equal weights and weights of zero (flat steps)."""
+    from torquewatch import _kernels
+
+    rng = np.random.default_rng(n)
+    cases = []
+    for _ in range(20):
+        total, u0 = float(rng.uniform(0.5, 2000.0)), float(rng.uniform(0.0, 1.0))
+        u = (u0 + np.arange(n, dtype=float)) * (total / n)
+        cdf = np.where(rng.random(n) < 0.5, u, np.nextafter(u, -np.inf))
+        cdf[-1] = total
+        cases.append((cdf, u0))
+    cases.append((np.arange(1.0, n + 1.0), 0.0))  # equal weights, u_k = k: u_k on cdf_(k-1) exactly
+    flat = np.cumsum(np.where(np.arange(n) % 3 == 1, 0.0, 1.0))  # every third particle without weight
+    cases.append((flat if flat[-1] > 0 else np.ones(n), 0.5))
+    index = np.empty(n, np.int32)
+    for cdf, u0 in cases:
+        _kernels.systematic_indices(cdf, u0, index)
+        u = (u0 + np.arange(n, dtype=float)) * (cdf[-1] / n)
+        np.testing.assert_array_equal(index, np.minimum(np.searchsorted(cdf, u, side="left"), n - 1))
+
+
 def test_truncated_normal_draws():
     draws = kernels.draw_truncated_normal(7, 3, 200_001)  # odd count uses the tail path
     assert np.abs(draws).max() <= 3.0
@@ -163,6 +188,48 @@ def test_truncated_normal_draws():
     np.testing.assert_array_equal(draws, kernels.draw_truncated_normal(7, 3, 200_001))
     assert not np.array_equal(draws[:100], kernels.draw_truncated_normal(7, 4, 100))
     assert 0.0 < kernels.resampling_offset(7, 3) < 1.0
+
+
+def _splitmix64(z: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore"):
+        z = z + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+def _box_muller(key: np.uint64, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    with np.errstate(over="ignore"):
+        bits = _splitmix64(key + index.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15))
+    u1 = ((bits >> np.uint64(32)).astype(float) + 0.5) * 2.0**-32
+    u2 = ((bits & np.uint64(0xFFFFFFFF)).astype(float) + 0.5) * 2.0**-32
+    radius = np.sqrt(-2.0 * np.log(u1))
+    return radius * np.cos(2 * np.pi * u2), radius * np.sin(2 * np.pi * u2)
+
+
+@pytest.mark.parametrize("count", [1, 7, 30, 31, 32, 33, 7000, 7001])
+def test_truncated_normal_draws_follow_their_definition(count):
+    """The compiled draws against numpy from their definition (the kernels' docs): pair k of the (seed, step) key
+    gives draws 2k and 2k + 1 by Box-Muller on the two 32-bit halves of one SplitMix64 hash; a draw outside ±3 is
+    redrawn from the redraw stream at (i << 20) + attempt. Counts in whole and partial chunks, odd and even."""
+    seed, step = 11, 4
+    key = _splitmix64(np.uint64(seed) ^ _splitmix64(np.uint64(step + 0x51ED27)))
+    even, odd = _box_muller(key, np.arange((count + 1) // 2))
+    expected = np.empty(2 * even.size)
+    expected[0::2], expected[1::2] = even, odd
+    expected = expected[:count]
+    for i in np.flatnonzero(np.abs(expected) > 3.0):
+        attempt = 0
+        while abs(expected[i]) > 3.0:
+            expected[i] = _box_muller(key ^ np.uint64(0xA5A5A5A5DEADBEEF),
+                                      np.array([(int(i) << 20) + attempt]))[0][0]
+            attempt += 1
+    np.testing.assert_allclose(kernels.draw_truncated_normal(seed, step, count), expected, rtol=0, atol=1e-13)
+    from torquewatch import _kernels
+
+    buffer = np.full(count + 4, np.nan)  # nothing is written past the last draw
+    _kernels.draw_truncated_normal(seed, step, buffer[:count])
+    assert np.isnan(buffer[count:]).all()
 
 
 def test_gravity_of_general_placements_matches_the_quarter_turn_path():

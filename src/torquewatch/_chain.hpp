@@ -442,20 +442,28 @@ inline void uniform_pair(uint64_t key, uint64_t index, double& u1, double& u2) {
 }
 
 void truncated_normal(uint64_t key, int64_t count, double* out) {
+  // pairs in chunks of kBlock, the last one through a buffer: every draw comes from the same vector code (a
+  // loop's scalar remainder would round differently, and the two builds of _kernels split a loop differently)
   const int64_t pairs = (count + 1) / 2;
-  const int64_t full = count / 2;
-  TW_SIMD for (int64_t k = 0; k < full; ++k) {
-    double u1, u2, s, c;
-    uniform_pair(key, static_cast<uint64_t>(k), u1, u2);
-    const double radius = std::sqrt(-2.0 * log_lane(u1));
-    sincos_lane(kTwoPi * u2, s, c);
-    out[2 * k] = radius * c;
-    out[2 * k + 1] = radius * s;
-  }
-  if (pairs > full) {
-    double u1, u2;
-    uniform_pair(key, static_cast<uint64_t>(full), u1, u2);
-    out[count - 1] = std::sqrt(-2.0 * log_lane(u1)) * std::cos(kTwoPi * u2);
+  for (int64_t first = 0; first < pairs; first += kBlock) {
+    alignas(64) double even[kBlock], odd[kBlock];
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      double u1, u2, s, c;
+      uniform_pair(key, static_cast<uint64_t>(first + l), u1, u2);
+      const double radius = std::sqrt(-2.0 * log_lane(u1));
+      sincos_lane(kTwoPi * u2, s, c);
+      even[l] = radius * c;
+      odd[l] = radius * s;
+    }
+    double* to = out + 2 * first;
+    if (2 * (first + kBlock) <= count) {
+      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        to[2 * l] = even[l];
+        to[2 * l + 1] = odd[l];
+      }
+    } else {
+      for (int64_t i = 0; i < count - 2 * first; ++i) to[i] = (i % 2 == 0) ? even[i / 2] : odd[i / 2];
+    }
   }
   const uint64_t redraw_key = key ^ kRedrawStream;
   constexpr int64_t kScan = 64;  // find the few draws outside +-3 by a vectorized max per chunk
@@ -476,6 +484,41 @@ void truncated_normal(uint64_t key, int64_t count, double* out) {
 }
 
 
+
+// ---------------------------------------------------------------------------------------------
+// Systematic resampling, shared by the seed's filter and the contact filter.
+// The cumulative weights cdf_i = sum_{m <= i} exp(ll_m - max_ll), summed in order; returns their total.
+inline double cumulative_weights(const double* ll, double max_ll, int64_t n, double* cdf) {
+  TW_SIMD for (int64_t i = 0; i < n; ++i) cdf[i] = std::exp(ll[i] - max_ll);  // vectorized, then summed
+  double total = 0.0;
+  for (int64_t i = 0; i < n; ++i) {
+    total += cdf[i];
+    cdf[i] = total;
+  }
+  return total;
+}
+
+// u_k = (u0 + k) scale, scale = cdf_{n-1} / n: index[k] is the first particle i with cdf_i >= u_k (the last
+// one, should rounding put u_k above cdf_{n-1}). No search loop, whose exit branch mispredicts about once per
+// particle: count_i = #{k : u_k <= cdf_i} in one vector pass (a floor, then the exact comparisons with the
+// neighbouring u_k), particle i + 1's first copy marked at count_i, and a running max over the marks.
+inline void systematic_indices(const double* cdf, int64_t n, double u0, int32_t* index) {
+  const double total = cdf[n - 1], rows = static_cast<double>(n);
+  const double scale = total / rows, inv_scale = rows / total;
+  std::vector<int32_t> count(static_cast<size_t>(n));
+  TW_SIMD for (int64_t i = 0; i < n; ++i) {
+    const double c = cdf[i];
+    double k = std::min(std::max(std::floor(c * inv_scale - u0) + 1.0, 0.0), rows);  // within 1 of the count
+    k = (k > 0.0 && (u0 + (k - 1.0)) * scale > c) ? k - 1.0 : k;
+    k = (k < rows && (u0 + k) * scale <= c) ? k + 1.0 : k;
+    count[i] = static_cast<int32_t>(k);
+  }
+  std::fill(index, index + n, 0);
+  for (int64_t i = 1; i < n; ++i)  // increasing i: a later mark at the same place is the particle copied
+    if (count[i - 1] < n) index[count[i - 1]] = static_cast<int32_t>(i);
+  int32_t source = 0;
+  for (int64_t k = 0; k < n; ++k) index[k] = source = std::max(source, index[k]);
+}
 
 // ---------------------------------------------------------------------------------------------
 // Row loops over (n, nq) arrays; false (output incomplete) when an input holds NaN or inf.

@@ -636,21 +636,17 @@ double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, I
     running_max = std::max(running_max, ll[i]);
   }
   std::vector<double> cdf(static_cast<size_t>(n));
-  TW_SIMD for (int64_t i = 0; i < n; ++i) cdf[i] = std::exp(ll[i] - running_max);  // vectorized, then summed
-  double acc = 0.0;
-  for (int64_t i = 0; i < n; ++i) {
-    acc += cdf[i];
-    cdf[i] = acc;
-  }
-  const double u0 = uniform_open(key ^ kResampleStream, 0);
-  const double scale = acc / static_cast<double>(n);
-  int64_t src = 0;
-  for (int64_t k = 0; k < n; ++k) {
-    const double u = (u0 + static_cast<double>(k)) * scale;
-    while (src < n - 1 && cdf[src] < u) ++src;
-    index[k] = static_cast<int32_t>(src);
-  }
-  return running_max + std::log(acc) - std::log(static_cast<double>(n));
+  const double total = cumulative_weights(ll, running_max, n, cdf.data());
+  systematic_indices(cdf.data(), n, uniform_open(key ^ kResampleStream, 0), index);
+  return running_max + std::log(total) - std::log(static_cast<double>(n));
+}
+
+// The resampling alone (the tests hold it to a sorted search on chosen cumulative weights)
+void systematic_indices_of(In1 cdf, double u0, Out1i index) {
+  const int64_t n = static_cast<int64_t>(cdf.shape(0));
+  if (n < 1 || static_cast<int64_t>(index.shape(0)) != n)
+    throw std::invalid_argument("systematic_indices: cdf and index_out must have the same length >= 1");
+  systematic_indices(cdf.data(), n, u0, index.data());
 }
 
 }  // namespace
@@ -676,6 +672,8 @@ NB_MODULE(_kernels, m) {
            nb::arg("loglik_out"), nb::arg("prior_out"), nb::arg("mean_out"), nb::arg("predicted_out"));
   m.def("draw_truncated_normal", &draw_truncated_normal, nb::arg("seed"), nb::arg("step"), nb::arg("out"));
   m.def("resampling_offset", &resampling_offset, nb::arg("seed"), nb::arg("step"));
+  m.def("systematic_indices", &systematic_indices_of, nb::arg("cdf"), nb::arg("u0"),
+        nb::arg("index_out").noconvert());
   m.def("draw_birth_uniforms", &draw_birth_uniforms, nb::arg("seed"), nb::arg("step"), nb::arg("out"));
   m.def("contact_fit", &contact_fit, nb::arg("rotation"), nb::arg("origin"), nb::arg("jacobian"), nb::arg("link"),
         nb::arg("point"), nb::arg("normal"), nb::arg("y"), nb::arg("weight"), nb::arg("mu"), nb::arg("ridge"),

@@ -4,6 +4,8 @@
 // detectors' updates) then runs slower too.
 #include "_chain.hpp"
 
+#include <immintrin.h>
+
 namespace torquewatch {
 
 bool gravity_rows_wide(const Chain& ch, const double* q, int n, double* out) { return gravity_rows(ch, q, n, out); }
@@ -42,25 +44,29 @@ double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, dou
   double sin_ref[kMaxJoints], cos_ref[kMaxJoints];
   for (int j = 0; j < nq; ++j) sincos_lane(qr[j], sin_ref[j], cos_ref[j]);
   alignas(64) double db[kMaxJoints][kBlock];
+  alignas(64) double qr_rows[kBlock * kMaxJoints], offsets[kBlock * kMaxJoints];  // q_ref repeated; a block's d
+  for (int i = 0; i < kBlock * nq; ++i) qr_rows[i] = qr[i % nq];
   for (int row = 0; row < n; row += kBlock) {
     const int valid = std::min(kBlock, n - row);
     double* block = prior + static_cast<int64_t>(row) * nq;
+    // along the rows: the offsets d, then the prior in place; across (strided loads) into the block's lanes.
+    // Each step reads d from memory, so no step fuses sigma_q e + q_ref into one rounding: x = q_ref + d as
+    // written (and as the reference computes it), the same in the prior and in the lanes.
+    const int values = valid * nq;
+    TW_SIMD for (int i = 0; i < values; ++i) offsets[i] = sigma_q * block[i];
+    TW_SIMD for (int i = 0; i < values; ++i) block[i] = qr_rows[i] + offsets[i];
     if (valid == kBlock) {
       for (int j = 0; j < nq; ++j) {
         TW_SIMD for (int l = 0; l < kBlock; ++l) {
-          const double d = sigma_q * block[l * nq + j];
-          block[l * nq + j] = qr[j] + d;
-          qb[j][l] = qr[j] + d;
-          db[j][l] = d;
+          db[j][l] = offsets[l * nq + j];
+          qb[j][l] = qr[j] + db[j][l];
         }
       }
-    } else {
+    } else {  // the tail block: lanes past the last particle hold q_ref (d = 0)
       for (int j = 0; j < nq; ++j)
         for (int l = 0; l < kBlock; ++l) {
-          const double d = l < valid ? sigma_q * block[l * nq + j] : 0.0;
-          if (l < valid) block[l * nq + j] = qr[j] + d;
-          qb[j][l] = qr[j] + d;
-          db[j][l] = d;
+          db[j][l] = l < valid ? offsets[l * nq + j] : 0.0;
+          qb[j][l] = qr[j] + db[j][l];
         }
     }
     if (small_offsets) {
@@ -85,10 +91,18 @@ double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, dou
       }
     }
     double block_max = std::numeric_limits<double>::lowest();
-    for (int l = 0; l < valid; ++l) {
-      llb[l] = log_norm - 0.5 * inv_var * llb[l];
-      ll[row + l] = llb[l];
-      block_max = std::max(block_max, llb[l]);
+    if (valid == kBlock) {
+      _Pragma("omp simd reduction(max:block_max)") for (int l = 0; l < kBlock; ++l) {
+        llb[l] = log_norm - 0.5 * inv_var * llb[l];
+        ll[row + l] = llb[l];
+        block_max = std::max(block_max, llb[l]);
+      }
+    } else {
+      for (int l = 0; l < valid; ++l) {
+        llb[l] = log_norm - 0.5 * inv_var * llb[l];
+        ll[row + l] = llb[l];
+        block_max = std::max(block_max, llb[l]);
+      }
     }
     if (block_max > running_max) {
       const double rescale = std::exp(running_max - block_max);
@@ -115,23 +129,22 @@ double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, dou
     mean[j] = sum_x[j] / sum_w;
     predicted[j] = sum_g[j] / sum_w;
   }
-  const double mx = running_max;
   std::vector<double> cdf(n);
-  TW_SIMD for (int i = 0; i < n; ++i) cdf[i] = std::exp(ll[i] - mx);
-  double acc = 0.0;
-  for (int i = 0; i < n; ++i) {
-    acc += cdf[i];
-    cdf[i] = acc;
+  const double total = cumulative_weights(ll, running_max, n, cdf.data());
+  const double log_eta = running_max + std::log(total) - std::log(static_cast<double>(n));
+  std::vector<int32_t> index(n);
+  systematic_indices(cdf.data(), n, uniform_open(key ^ kResampleStream, 0), index.data());
+#if defined(__AVX512F__)
+  if (nq <= 8) {  // a row in one masked vector load and store
+    const __mmask8 row_mask = static_cast<__mmask8>((1u << nq) - 1u);
+    for (int k = 0; k < n; ++k)
+      _mm512_mask_storeu_pd(post + static_cast<int64_t>(k) * nq, row_mask,
+                            _mm512_maskz_loadu_pd(row_mask, prior + static_cast<int64_t>(index[k]) * nq));
+    return log_eta;
   }
-  const double log_eta = mx + std::log(acc) - std::log(static_cast<double>(n));
-  // systematic resampling: u_k = (u0 + k) / N against the normalized cumulative weights
-  const double u0 = uniform_open(key ^ kResampleStream, 0);
-  const double scale = acc / n;
-  int src = 0;
+#endif
   for (int k = 0; k < n; ++k) {
-    const double u = (u0 + k) * scale;
-    while (src < n - 1 && cdf[src] < u) ++src;
-    const double* from = prior + static_cast<int64_t>(src) * nq;  // nq values: inline, not a memcpy call
+    const double* from = prior + static_cast<int64_t>(index[k]) * nq;  // nq values: inline, not a memcpy call
     double* to = post + static_cast<int64_t>(k) * nq;
     for (int j = 0; j < nq; ++j) to[j] = from[j];
   }

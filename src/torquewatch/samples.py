@@ -16,6 +16,9 @@ import numpy as np
 __all__ = ["InputError", "UnreadableFileError", "Sample", "SampleLog", "as_joint_array", "as_joint_vector"]
 
 
+_FLOAT64 = np.dtype(np.float64)  # numpy's native float64 descriptor (an array's dtype is this object)
+
+
 class InputError(ValueError):
     """Bad input to a torquewatch function: the message names the field (or file) at fault.
     On the command line it exits with ``exit_code`` (1)."""
@@ -95,6 +98,15 @@ class Sample:
         Shapes and types are checked (:class:`InputError`); values are not: NaN/inf samples are a
         sensor fault that detectors report in their Decision.
         """
+        t, q, tau, qd, q_cmd = self.t, self.q, self.tau, self.qd, self.q_cmd
+        shape = (nq,)
+        # the common case first (every sample of a stream): float64 arrays of the right shape, nothing to convert
+        if (type(t) is float and type(q) is np.ndarray and q.dtype is _FLOAT64 and q.shape == shape
+                and type(tau) is np.ndarray and tau.dtype is _FLOAT64 and tau.shape == shape
+                and (qd is None or (type(qd) is np.ndarray and qd.dtype is _FLOAT64 and qd.shape == shape))
+                and (q_cmd is None or (type(q_cmd) is np.ndarray and q_cmd.dtype is _FLOAT64
+                                       and q_cmd.shape == shape))):
+            return self
         try:
             t = float(self.t)
         except (TypeError, ValueError) as err:
@@ -118,11 +130,17 @@ class Sample:
         """Name the first non-finite field of a checked sample, or None when all are finite."""
         if not math.isfinite(self.t):
             return "t: non-finite time stamp"
-        fields = (("q", self.q), ("tau", self.tau), ("qd", self.qd), ("q_cmd", self.q_cmd))
         # a sum is finite when every term is (NaN and inf propagate); for 7-element arrays plain Python
         # over tolist() is several times faster than numpy calls, and this runs on every sample
-        if math.isfinite(sum(sum(v.tolist()) for _, v in fields if v is not None)):
+        qd, q_cmd = self.qd, self.q_cmd
+        total = sum(self.q.tolist()) + sum(self.tau.tolist())
+        if qd is not None:
+            total += sum(qd.tolist())
+        if q_cmd is not None:
+            total += sum(q_cmd.tolist())
+        if math.isfinite(total):
             return None
+        fields = (("q", self.q), ("tau", self.tau), ("qd", qd), ("q_cmd", q_cmd))
         for name, value in fields:
             if value is not None and not np.all(np.isfinite(value)):
                 return f"{name}: non-finite value (NaN or inf)"

@@ -85,6 +85,10 @@ class SeedParticleFilter(Detector):
 
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])
+        # the per-update constants: the compiled update and its parameters, the prior's centre
+        self._seed_pf_step = self.robot.kernels.seed_pf_step
+        self._commanded_prior = self._params["prior"] == "commanded"
+        self._noise = np.full(self.robot.nq, self._params["sigma_tau"])
         robot = self.robot  # the calibrated offsets and springs, for the per-update correction below
         self._springs = [(joint, tuple(map(float, c))) for joint, c in zip(robot.spring_joints, robot.spring_coefficients)
                          if np.any(c)]
@@ -150,7 +154,7 @@ class SeedParticleFilter(Detector):
         elif self._still_since is None:
             self._still_since = sample.t
         rest = self._still_since is not None and sample.t - self._still_since >= self._params["settle_time"]
-        if self._params["prior"] == "commanded":
+        if self._commanded_prior:
             if self._q_cmd_prev is None or not np.array_equal(sample.q_cmd, self._q_cmd_prev):
                 self._command_since = sample.t
                 self._q_cmd_prev = sample.q_cmd.copy()
@@ -159,33 +163,30 @@ class SeedParticleFilter(Detector):
 
     def _step(self, sample: Sample, dt: float) -> Decision:
         # with prior='commanded' a sample without a known command (e.g. before the first one) is not judged
-        unknown_command = self._params["prior"] == "commanded" and sample.q_cmd is None
-        if unknown_command or not self._at_rest(sample, dt):
-            return Decision(t=sample.t, collision=False, score=math.nan, threshold=self.threshold, evaluated=False)
-        q_ref = sample.q if self._params["prior"] == "measured" else sample.q_cmd
+        commanded = self._commanded_prior
+        if (commanded and sample.q_cmd is None) or not self._at_rest(sample, dt):
+            return Decision(sample.t, False, math.nan, self._threshold, False)
+        q_ref = sample.q_cmd if commanded else sample.q
         # the calibrated sensor offsets and parallel springs (at rest: no friction), at the measured angles
         extra = self._static_extra(sample.q)
-        log_eta = self.robot.kernels.seed_pf_step(
-            q_ref, sample.tau if extra is None else sample.tau - extra, self._params["sigma_q"],
-            self._params["sigma_tau"], self._params["seed"], self._step_index, self._particles, self._loglik,
-            self._prior, self._mean, self._predicted)
+        params, predicted = self._params, self._predicted
+        log_eta = self._seed_pf_step(
+            q_ref, sample.tau if extra is None else sample.tau - extra, params["sigma_q"], params["sigma_tau"],
+            params["seed"], self._step_index, self._particles, self._loglik, self._prior, self._mean, predicted)
         self._step_index += 1
         if extra is not None:
-            self._predicted += extra
+            predicted += extra
         score = -log_eta
-        collision = score > self.threshold
-        contact = score > self._contact_threshold
+        collision = score > self._threshold
         link = force = point = None
-        external = self._predicted - sample.tau  # τ_ext = g(x̂) + extra − τ at rest
+        external = predicted - sample.tau  # τ_ext = g(x̂) + extra − τ at rest
         if collision:
-            estimate = self._tracker.estimate(sample.t, self._mean, external,
-                                              np.full(self.robot.nq, self._params["sigma_tau"]))
+            estimate = self._tracker.estimate(sample.t, self._mean, external, self._noise)
             link, force, point = estimate.link, estimate.force, estimate.point
         else:
             self._tracker.reset()
-        return Decision(t=sample.t, collision=collision, score=score, threshold=self.threshold, evaluated=True,
-                        link=link, force=force, external_torque=external, predicted_tau=self._predicted.copy(),
-                        contact_point=point, level=level_of(collision, contact))
+        return Decision(sample.t, collision, score, self._threshold, True, link, force, None, external,
+                        predicted.copy(), point, level_of(collision, score > self._contact_threshold))
 
     def _calibration_scores(self, log: SampleLog) -> np.ndarray:
         self.reset()
