@@ -165,6 +165,23 @@ def test_seed_pf_resampling_concentrates_on_likely_angles(robot):
     assert np.std(detector.particles[:, 1]) < 0.0087
 
 
+def test_seed_pf_levels_follow_the_score(robot):
+    """Below the contact threshold "none", between the two thresholds "contact", above the collision threshold
+    "collision": at rest, with growing external torque on s1 (each from a fresh filter)."""
+    q = robot.named_poses["neutral"]
+    levels = []
+    for push in np.linspace(0.0, 6.0, 25):
+        detector = tw.make_detector("seed_pf", robot, settle_time=0.0)
+        tau = robot.gravity(q) - np.array([0.0, push, 0.0, 0.0, 0.0, 0.0, 0.0])
+        decision = [detector.update(tw.Sample(t=0.01 * k, q=q, qd=np.zeros(7), tau=tau)) for k in range(3)][-1]
+        assert decision.evaluated
+        expected = ("collision" if decision.score > detector.threshold else
+                    "contact" if decision.score > detector.contact_threshold else "none")
+        assert decision.level == expected and decision.collision == (expected == "collision")
+        levels.append(decision.level)
+    assert {"none", "contact", "collision"} <= set(levels)
+
+
 def test_seed_pf_commanded_prior_waits_for_the_move(robot):
     """A new command with the arm not yet moving is not a collision; a held arm (q ≠ q_cmd, still) is."""
     detector = tw.make_detector("seed_pf", robot, prior="commanded")
@@ -254,12 +271,12 @@ def _feed(detector, robot, n=20, t0=0.0):
 
 
 @pytest.mark.parametrize("kind", DETECTORS)
-@pytest.mark.parametrize("field", ["q", "tau", "qd"])
+@pytest.mark.parametrize("field", ["q", "tau", "qd", "q_cmd"])
 def test_nan_is_a_fail_safe_fault(robot, kind, field):
     detector = tw.make_detector(kind, robot, settle_time=0.0) if kind == "seed_pf" else tw.make_detector(kind, robot)
     _, q, tau = _feed(detector, robot)
-    values = {"q": q.copy(), "tau": tau.copy(), "qd": np.zeros(7)}
-    values[field][2] = np.nan
+    values = {"q": q.copy(), "tau": tau.copy(), "qd": np.zeros(7), "q_cmd": q.copy()}
+    values[field][2] = np.inf if field == "q_cmd" else np.nan
     decision = detector.update(tw.Sample(t=0.2, **values))
     assert decision.fault == f"{field}: non-finite value (NaN or inf)"
     assert decision.collision and not decision.evaluated
@@ -298,6 +315,10 @@ def test_wrong_joint_count_raises(robot, kind):
     detector = tw.make_detector(kind, robot)
     with pytest.raises(tw.InputError, match="q: expected 7 joint values, got 6"):
         detector.update(tw.Sample(t=0.0, q=np.zeros(6), tau=np.zeros(7)))
+    for field in ("tau", "qd", "q_cmd"):  # float64 arrays of the wrong length, each field
+        values = {"q": np.zeros(7), "tau": np.zeros(7), field: np.zeros(6)}
+        with pytest.raises(tw.InputError, match=f"{field}: expected 7 joint values, got 6"):
+            detector.update(tw.Sample(t=0.0, **values))
     with pytest.raises(tw.InputError, match="tau: expected an array of numbers"):
         detector.update(tw.Sample(t=0.0, q=np.zeros(7), tau=["a"] * 7))
     with pytest.raises(tw.InputError, match="sample: expected a torquewatch.Sample"):

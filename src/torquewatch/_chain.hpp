@@ -316,24 +316,45 @@ Chain make_chain(In3 R, In2 p, In1 mass, In2 com, In3 inertia, In1 armature, In1
 }
 
 // ---------------------------------------------------------------------------------------------
-// Inverse dynamics (RNEA, classical Newton-Euler in joint frames) for one block:
-//   tau = M(q) qdd + C(q, qd) qd + g(q) (+ armature * qdd, as Pinocchio's rnea)
-void rnea_block(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[kBlock],
-                const double (*qd)[kBlock], const double (*qdd)[kBlock], double (*tau)[kBlock]) {
+// A dual number a + b eps with eps^2 = 0 (forward-mode derivative): rnea_block on Dual lanes differentiates the
+// recursion along a direction (the momentum observer's terms, _kernels.cpp)
+struct Dual {
+  double a = 0.0, b = 0.0;
+  Dual() = default;
+  Dual(double value) : a(value) {}  // NOLINT: constants lift to Dual
+  Dual(double value, double derivative) : a(value), b(derivative) {}
+};
+inline Dual operator+(Dual x, Dual y) { return {x.a + y.a, x.b + y.b}; }
+inline Dual operator-(Dual x, Dual y) { return {x.a - y.a, x.b - y.b}; }
+inline Dual operator-(Dual x) { return {-x.a, -x.b}; }
+inline Dual operator*(Dual x, Dual y) { return {x.a * y.a, x.a * y.b + x.b * y.a}; }
+inline Dual operator*(double x, Dual y) { return {x * y.a, x * y.b}; }
+inline Dual operator*(Dual x, double y) { return {x.a * y, x.b * y}; }
+inline Dual& operator+=(Dual& x, Dual y) { return x = x + y; }
+
+// Inverse dynamics (RNEA, classical Newton-Euler in joint frames) for one block of L configurations (scalar type
+// T: double, or Dual for derivatives):
+//   tau = M(q) qdd + C(q, qd) qd + g(q) (+ armature * qdd, as Pinocchio's rnea); without the g(q) term when
+//   with_gravity is false
+template <class T = double, int L = kBlock>
+void rnea_block(const Chain& ch, const T (*cs)[L], const T (*sn)[L], const T (*qd)[L], const T (*qdd)[L],
+                bool with_gravity, T (*tau)[L]) {
   const int nq = ch.nq;
-  alignas(64) double fx[kMaxJoints][kBlock], fy[kMaxJoints][kBlock], fz[kMaxJoints][kBlock];
-  alignas(64) double nx[kMaxJoints][kBlock], ny[kMaxJoints][kBlock], nz[kMaxJoints][kBlock];
+  alignas(64) T fx[kMaxJoints][L], fy[kMaxJoints][L], fz[kMaxJoints][L];
+  alignas(64) T nx[kMaxJoints][L], ny[kMaxJoints][L], nz[kMaxJoints][L];
   // parent state (in the parent frame): angular velocity w, angular acceleration al, classical
   // linear acceleration a of the frame origin; the base accelerates at -g (gravity trick).
-  alignas(64) double wx[kBlock], wy[kBlock], wz[kBlock];
-  alignas(64) double alx[kBlock], aly[kBlock], alz[kBlock];
-  alignas(64) double ax[kBlock], ay[kBlock], az[kBlock];
-  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+  alignas(64) T wx[L], wy[L], wz[L];
+  alignas(64) T alx[L], aly[L], alz[L];
+  alignas(64) T ax[L], ay[L], az[L];
+  const double base_x = with_gravity ? -ch.g[0] : 0.0, base_y = with_gravity ? -ch.g[1] : 0.0,
+               base_z = with_gravity ? -ch.g[2] : 0.0;
+  TW_SIMD for (int l = 0; l < L; ++l) {
     wx[l] = wy[l] = wz[l] = 0.0;
     alx[l] = aly[l] = alz[l] = 0.0;
-    ax[l] = -ch.g[0];
-    ay[l] = -ch.g[1];
-    az[l] = -ch.g[2];
+    ax[l] = base_x;
+    ay[l] = base_y;
+    az[l] = base_z;
   }
   for (int j = 0; j < nq; ++j) {
     const Joint& Jj = ch.J[j];
@@ -341,44 +362,44 @@ void rnea_block(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[
     const double px = Jj.p[0], py = Jj.p[1], pz = Jj.p[2];
     const double m = Jj.m, cx = Jj.c[0], cy = Jj.c[1], cz = Jj.c[2];
     const double* I = Jj.I;
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
-      const double c = cs[j][l], s = sn[j][l];
+    TW_SIMD for (int l = 0; l < L; ++l) {
+      const T c = cs[j][l], s = sn[j][l];
       // t = a + al x p + w x (w x p)  (acceleration of the child origin, parent frame)
-      const double wpx = wy[l] * pz - wz[l] * py;
-      const double wpy = wz[l] * px - wx[l] * pz;
-      const double wpz = wx[l] * py - wy[l] * px;
-      const double tx = ax[l] + (aly[l] * pz - alz[l] * py) + (wy[l] * wpz - wz[l] * wpy);
-      const double ty = ay[l] + (alz[l] * px - alx[l] * pz) + (wz[l] * wpx - wx[l] * wpz);
-      const double tz = az[l] + (alx[l] * py - aly[l] * px) + (wx[l] * wpy - wy[l] * wpx);
+      const T wpx = wy[l] * pz - wz[l] * py;
+      const T wpy = wz[l] * px - wx[l] * pz;
+      const T wpz = wx[l] * py - wy[l] * px;
+      const T tx = ax[l] + (aly[l] * pz - alz[l] * py) + (wy[l] * wpz - wz[l] * wpy);
+      const T ty = ay[l] + (alz[l] * px - alx[l] * pz) + (wz[l] * wpx - wx[l] * wpz);
+      const T tz = az[l] + (alx[l] * py - aly[l] * px) + (wx[l] * wpy - wy[l] * wpx);
       // rotate w, al, t into the child frame: E = (R Rz(q))^T
-      const double rwx = R[0] * wx[l] + R[3] * wy[l] + R[6] * wz[l];
-      const double rwy = R[1] * wx[l] + R[4] * wy[l] + R[7] * wz[l];
-      const double rwz = R[2] * wx[l] + R[5] * wy[l] + R[8] * wz[l];
-      const double ralx = R[0] * alx[l] + R[3] * aly[l] + R[6] * alz[l];
-      const double raly = R[1] * alx[l] + R[4] * aly[l] + R[7] * alz[l];
-      const double ralz = R[2] * alx[l] + R[5] * aly[l] + R[8] * alz[l];
-      const double rtx = R[0] * tx + R[3] * ty + R[6] * tz;
-      const double rty = R[1] * tx + R[4] * ty + R[7] * tz;
-      const double rtz = R[2] * tx + R[5] * ty + R[8] * tz;
-      const double v = qd[j][l], acc = qdd[j][l];
-      const double Wx = c * rwx + s * rwy;
-      const double Wy = -s * rwx + c * rwy;
-      const double Wz = rwz + v;
-      const double Ax = c * ralx + s * raly + Wy * v;  // + w x (e_z qd)
-      const double Ay = -s * ralx + c * raly - Wx * v;
-      const double Az = ralz + acc;
-      const double Lx = c * rtx + s * rty;
-      const double Ly = -s * rtx + c * rty;
-      const double Lz = rtz;
+      const T rwx = R[0] * wx[l] + R[3] * wy[l] + R[6] * wz[l];
+      const T rwy = R[1] * wx[l] + R[4] * wy[l] + R[7] * wz[l];
+      const T rwz = R[2] * wx[l] + R[5] * wy[l] + R[8] * wz[l];
+      const T ralx = R[0] * alx[l] + R[3] * aly[l] + R[6] * alz[l];
+      const T raly = R[1] * alx[l] + R[4] * aly[l] + R[7] * alz[l];
+      const T ralz = R[2] * alx[l] + R[5] * aly[l] + R[8] * alz[l];
+      const T rtx = R[0] * tx + R[3] * ty + R[6] * tz;
+      const T rty = R[1] * tx + R[4] * ty + R[7] * tz;
+      const T rtz = R[2] * tx + R[5] * ty + R[8] * tz;
+      const T v = qd[j][l], acc = qdd[j][l];
+      const T Wx = c * rwx + s * rwy;
+      const T Wy = -s * rwx + c * rwy;
+      const T Wz = rwz + v;
+      const T Ax = c * ralx + s * raly + Wy * v;  // + w x (e_z qd)
+      const T Ay = -s * ralx + c * raly - Wx * v;
+      const T Az = ralz + acc;
+      const T Lx = c * rtx + s * rty;
+      const T Ly = -s * rtx + c * rty;
+      const T Lz = rtz;
       // link force: f = m (a + al x c + w x (w x c))
-      const double wcx = Wy * cz - Wz * cy, wcy = Wz * cx - Wx * cz, wcz = Wx * cy - Wy * cx;
+      const T wcx = Wy * cz - Wz * cy, wcy = Wz * cx - Wx * cz, wcz = Wx * cy - Wy * cx;
       fx[j][l] = m * (Lx + (Ay * cz - Az * cy) + (Wy * wcz - Wz * wcy));
       fy[j][l] = m * (Ly + (Az * cx - Ax * cz) + (Wz * wcx - Wx * wcz));
       fz[j][l] = m * (Lz + (Ax * cy - Ay * cx) + (Wx * wcy - Wy * wcx));
       // link moment about the origin: n = I al + w x (I w) + m c x a
-      const double Iwx = I[0] * Wx + I[1] * Wy + I[2] * Wz;
-      const double Iwy = I[3] * Wx + I[4] * Wy + I[5] * Wz;
-      const double Iwz = I[6] * Wx + I[7] * Wy + I[8] * Wz;
+      const T Iwx = I[0] * Wx + I[1] * Wy + I[2] * Wz;
+      const T Iwy = I[3] * Wx + I[4] * Wy + I[5] * Wz;
+      const T Iwz = I[6] * Wx + I[7] * Wy + I[8] * Wz;
       nx[j][l] = I[0] * Ax + I[1] * Ay + I[2] * Az + (Wy * Iwz - Wz * Iwy) + m * (cy * Lz - cz * Ly);
       ny[j][l] = I[3] * Ax + I[4] * Ay + I[5] * Az + (Wz * Iwx - Wx * Iwz) + m * (cz * Lx - cx * Lz);
       nz[j][l] = I[6] * Ax + I[7] * Ay + I[8] * Az + (Wx * Iwy - Wy * Iwx) + m * (cx * Ly - cy * Lx);
@@ -390,21 +411,21 @@ void rnea_block(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[
   // backward: F_j += X_{j+1} F_{j+1}, N_j += X_{j+1} N_{j+1} + p_{j+1} x (X_{j+1} F_{j+1})
   for (int j = nq - 1; j >= 0; --j) {
     const double arm = ch.J[j].armature;
-    TW_SIMD for (int l = 0; l < kBlock; ++l) tau[j][l] = nz[j][l] + arm * qdd[j][l];
+    TW_SIMD for (int l = 0; l < L; ++l) tau[j][l] = nz[j][l] + arm * qdd[j][l];
     if (j == 0) break;
     const Joint& Jj = ch.J[j];
     const double* R = Jj.R;
     const double px = Jj.p[0], py = Jj.p[1], pz = Jj.p[2];
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
-      const double c = cs[j][l], s = sn[j][l];
-      const double ufx = c * fx[j][l] - s * fy[j][l], ufy = s * fx[j][l] + c * fy[j][l], ufz = fz[j][l];
-      const double unx = c * nx[j][l] - s * ny[j][l], uny = s * nx[j][l] + c * ny[j][l], unz = nz[j][l];
-      const double Fx = R[0] * ufx + R[1] * ufy + R[2] * ufz;
-      const double Fy = R[3] * ufx + R[4] * ufy + R[5] * ufz;
-      const double Fz = R[6] * ufx + R[7] * ufy + R[8] * ufz;
-      const double Nx = R[0] * unx + R[1] * uny + R[2] * unz;
-      const double Ny = R[3] * unx + R[4] * uny + R[5] * unz;
-      const double Nz = R[6] * unx + R[7] * uny + R[8] * unz;
+    TW_SIMD for (int l = 0; l < L; ++l) {
+      const T c = cs[j][l], s = sn[j][l];
+      const T ufx = c * fx[j][l] - s * fy[j][l], ufy = s * fx[j][l] + c * fy[j][l], ufz = fz[j][l];
+      const T unx = c * nx[j][l] - s * ny[j][l], uny = s * nx[j][l] + c * ny[j][l], unz = nz[j][l];
+      const T Fx = R[0] * ufx + R[1] * ufy + R[2] * ufz;
+      const T Fy = R[3] * ufx + R[4] * ufy + R[5] * ufz;
+      const T Fz = R[6] * ufx + R[7] * ufy + R[8] * ufz;
+      const T Nx = R[0] * unx + R[1] * uny + R[2] * unz;
+      const T Ny = R[3] * unx + R[4] * uny + R[5] * unz;
+      const T Nz = R[6] * unx + R[7] * uny + R[8] * unz;
       fx[j - 1][l] += Fx;
       fy[j - 1][l] += Fy;
       fz[j - 1][l] += Fz;
@@ -541,7 +562,7 @@ inline bool inverse_dynamics_rows(const Chain& ch, const double* q, const double
     const bool finite = gather(q, n, row, ch.nq, qb) & gather(qd, n, row, ch.nq, vb) & gather(qdd, n, row, ch.nq, ab);
     if (!finite) return false;
     sincos_block(ch.nq, qb, cs, sn);
-    rnea_block(ch, cs, sn, vb, ab, tb);
+    rnea_block(ch, cs, sn, vb, ab, true, tb);
     scatter(tb, n, row, ch.nq, out);
   }
   return true;

@@ -10,85 +10,6 @@
 
 namespace {
 
-// ---------------------------------------------------------------------------------------------
-// Newton-Euler for one configuration on any scalar type T (double, or Dual for a directional derivative):
-//   tau = M(q) qdd + C(q, qd) qd (+ g(q) when with_gravity) (+ armature * qdd, as Pinocchio's rnea)
-// The same recursion as rnea_block, lane by lane; cs, sn: cos and sin of q.
-struct Dual {  // a + b eps with eps^2 = 0: forward-mode derivative
-  double a = 0.0, b = 0.0;
-  Dual() = default;
-  Dual(double value) : a(value) {}  // NOLINT: constants lift to Dual
-  Dual(double value, double derivative) : a(value), b(derivative) {}
-};
-inline Dual operator+(Dual x, Dual y) { return {x.a + y.a, x.b + y.b}; }
-inline Dual operator-(Dual x, Dual y) { return {x.a - y.a, x.b - y.b}; }
-inline Dual operator-(Dual x) { return {-x.a, -x.b}; }
-inline Dual operator*(Dual x, Dual y) { return {x.a * y.a, x.a * y.b + x.b * y.a}; }
-inline Dual& operator+=(Dual& x, Dual y) { return x = x + y; }
-
-template <class T>
-void rnea_one(const Chain& ch, const T* cs, const T* sn, const T* qd, const T* qdd, bool with_gravity, T* tau) {
-  const int nq = ch.nq;
-  T f[kMaxJoints][3], n[kMaxJoints][3];
-  T w[3] = {0.0, 0.0, 0.0}, al[3] = {0.0, 0.0, 0.0}, a[3];
-  for (int k = 0; k < 3; ++k) a[k] = with_gravity ? T(-ch.g[k]) : T(0.0);
-  for (int j = 0; j < nq; ++j) {
-    const Joint& Jj = ch.J[j];
-    const double* R = Jj.R;
-    const double* p = Jj.p;
-    const double m = Jj.m, cx = Jj.c[0], cy = Jj.c[1], cz = Jj.c[2];
-    const double* I = Jj.I;
-    const T c = cs[j], s = sn[j];
-    // t = a + al x p + w x (w x p): the child origin's acceleration (parent frame)
-    const T wp[3] = {w[1] * p[2] - w[2] * p[1], w[2] * p[0] - w[0] * p[2], w[0] * p[1] - w[1] * p[0]};
-    const T t[3] = {a[0] + (al[1] * p[2] - al[2] * p[1]) + (w[1] * wp[2] - w[2] * wp[1]),
-                    a[1] + (al[2] * p[0] - al[0] * p[2]) + (w[2] * wp[0] - w[0] * wp[2]),
-                    a[2] + (al[0] * p[1] - al[1] * p[0]) + (w[0] * wp[1] - w[1] * wp[0])};
-    T rw[3], ral[3], rt[3];  // R^T v
-    for (int k = 0; k < 3; ++k) {
-      rw[k] = R[k] * w[0] + R[3 + k] * w[1] + R[6 + k] * w[2];
-      ral[k] = R[k] * al[0] + R[3 + k] * al[1] + R[6 + k] * al[2];
-      rt[k] = R[k] * t[0] + R[3 + k] * t[1] + R[6 + k] * t[2];
-    }
-    const T v = qd[j], acc = qdd[j];
-    const T W[3] = {c * rw[0] + s * rw[1], -s * rw[0] + c * rw[1], rw[2] + v};
-    const T A[3] = {c * ral[0] + s * ral[1] + W[1] * v, -s * ral[0] + c * ral[1] - W[0] * v, ral[2] + acc};
-    const T L[3] = {c * rt[0] + s * rt[1], -s * rt[0] + c * rt[1], rt[2]};
-    const T wc[3] = {W[1] * cz - W[2] * cy, W[2] * cx - W[0] * cz, W[0] * cy - W[1] * cx};
-    f[j][0] = m * (L[0] + (A[1] * cz - A[2] * cy) + (W[1] * wc[2] - W[2] * wc[1]));
-    f[j][1] = m * (L[1] + (A[2] * cx - A[0] * cz) + (W[2] * wc[0] - W[0] * wc[2]));
-    f[j][2] = m * (L[2] + (A[0] * cy - A[1] * cx) + (W[0] * wc[1] - W[1] * wc[0]));
-    const T Iw[3] = {I[0] * W[0] + I[1] * W[1] + I[2] * W[2], I[3] * W[0] + I[4] * W[1] + I[5] * W[2],
-                     I[6] * W[0] + I[7] * W[1] + I[8] * W[2]};
-    n[j][0] = I[0] * A[0] + I[1] * A[1] + I[2] * A[2] + (W[1] * Iw[2] - W[2] * Iw[1]) + m * (cy * L[2] - cz * L[1]);
-    n[j][1] = I[3] * A[0] + I[4] * A[1] + I[5] * A[2] + (W[2] * Iw[0] - W[0] * Iw[2]) + m * (cz * L[0] - cx * L[2]);
-    n[j][2] = I[6] * A[0] + I[7] * A[1] + I[8] * A[2] + (W[0] * Iw[1] - W[1] * Iw[0]) + m * (cx * L[1] - cy * L[0]);
-    for (int k = 0; k < 3; ++k) {
-      w[k] = W[k];
-      al[k] = A[k];
-      a[k] = L[k];
-    }
-  }
-  for (int j = nq - 1; j >= 0; --j) {
-    tau[j] = n[j][2] + ch.J[j].armature * qdd[j];
-    if (j == 0) break;
-    const double* R = ch.J[j].R;
-    const double* p = ch.J[j].p;
-    const T c = cs[j], s = sn[j];
-    const T uf[3] = {c * f[j][0] - s * f[j][1], s * f[j][0] + c * f[j][1], f[j][2]};
-    const T un[3] = {c * n[j][0] - s * n[j][1], s * n[j][0] + c * n[j][1], n[j][2]};
-    T F[3], N[3];
-    for (int k = 0; k < 3; ++k) {
-      F[k] = R[3 * k] * uf[0] + R[3 * k + 1] * uf[1] + R[3 * k + 2] * uf[2];
-      N[k] = R[3 * k] * un[0] + R[3 * k + 1] * un[1] + R[3 * k + 2] * un[2];
-    }
-    for (int k = 0; k < 3; ++k) f[j - 1][k] += F[k];
-    n[j - 1][0] += N[0] + (p[1] * F[2] - p[2] * F[1]);
-    n[j - 1][1] += N[1] + (p[2] * F[0] - p[0] * F[2]);
-    n[j - 1][2] += N[2] + (p[0] * F[1] - p[1] * F[0]);
-  }
-}
-
 class ChainKernels {
  public:
   ChainKernels(In3 R, In2 p, In1 mass, In2 com, In3 inertia, In1 armature, In1 gravity)
@@ -107,23 +28,24 @@ class ChainKernels {
       if (a->shape(0) != static_cast<size_t>(nq)) throw std::invalid_argument("q, qd: expected nq values");
     if (momentum_out.shape(0) != static_cast<size_t>(nq) || coriolis_gravity_out.shape(0) != static_cast<size_t>(nq))
       throw std::invalid_argument("out: expected nq values");
-    double c[kMaxJoints], s[kMaxJoints], v[kMaxJoints], zero[kMaxJoints] = {0.0};
-    Dual cd[kMaxJoints], sd[kMaxJoints], vd[kMaxJoints], zd[kMaxJoints], pd[kMaxJoints];
+    // one configuration: blocks of one lane, [joint][0]
+    double c[kMaxJoints][1], s[kMaxJoints][1], v[kMaxJoints][1], zero[kMaxJoints][1] = {{0.0}};
+    Dual cd[kMaxJoints][1], sd[kMaxJoints][1], vd[kMaxJoints][1], zd[kMaxJoints][1], pd[kMaxJoints][1];
     for (int j = 0; j < nq; ++j) {
-      c[j] = std::cos(q(j));
-      s[j] = std::sin(q(j));
-      v[j] = qd(j);
-      cd[j] = Dual(c[j], -s[j] * v[j]);  // d/dt cos q = -sin q qd
-      sd[j] = Dual(s[j], c[j] * v[j]);
-      vd[j] = Dual(v[j]);
+      c[j][0] = std::cos(q(j));
+      s[j][0] = std::sin(q(j));
+      v[j][0] = qd(j);
+      cd[j][0] = Dual(c[j][0], -s[j][0] * v[j][0]);  // d/dt cos q = -sin q qd
+      sd[j][0] = Dual(s[j][0], c[j][0] * v[j][0]);
+      vd[j][0] = Dual(v[j][0]);
     }
-    rnea_one<Dual>(ch_, cd, sd, zd, vd, false, pd);
-    double coriolis[kMaxJoints], gravity[kMaxJoints];
-    rnea_one<double>(ch_, c, s, v, zero, false, coriolis);
-    rnea_one<double>(ch_, c, s, zero, zero, true, gravity);
+    rnea_block<Dual, 1>(ch_, cd, sd, zd, vd, false, pd);
+    double coriolis[kMaxJoints][1], gravity[kMaxJoints][1];
+    rnea_block<double, 1>(ch_, c, s, v, zero, false, coriolis);
+    rnea_block<double, 1>(ch_, c, s, zero, zero, true, gravity);
     for (int j = 0; j < nq; ++j) {
-      momentum_out(j) = pd[j].a;
-      coriolis_gravity_out(j) = (pd[j].b - coriolis[j]) - gravity[j];
+      momentum_out(j) = pd[j][0].a;
+      coriolis_gravity_out(j) = (pd[j][0].b - coriolis[j][0]) - gravity[j][0];
     }
   }
 

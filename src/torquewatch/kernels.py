@@ -64,7 +64,7 @@ def gravity(chain: ChainKernels, q: np.ndarray, *, out: np.ndarray | None = None
         Wrong shape or a NaN/inf value (the message names ``q`` and the index).
     """
     q = _joint_array(q, "q", chain.nq)
-    result = np.empty(q.shape) if out is None else _out(out, q.shape)
+    result = _out(out, q.shape)
     if not chain.gravity(q, result):
         _raise_non_finite(q=q)
     return result
