@@ -139,6 +139,60 @@ def test_seed_pf_resampling_matches_a_sorted_search(robot, sigma_tau):
         np.testing.assert_array_equal(ours["particles"], ref["particles"], err_msg=f"n={n} step={step}")
 
 
+def _chain_urdf(n_joints: int) -> str:
+    """A serial arm of n_joints revolute joints, axes alternating z, y, x, placements turned a little."""
+    links = "".join(f'''
+  <link name="link{i}"><inertial><origin xyz="0.02 0.01 0.1"/><mass value="{2.0 - 0.1 * i:.2f}"/>
+    <inertia ixx="0.02" ixy="0.001" ixz="0" iyy="0.03" iyz="0" izz="0.01"/></inertial></link>'''
+                    for i in range(n_joints + 1))
+    joints = "".join(f'''
+  <joint name="j{i}" type="revolute"><parent link="link{i}"/><child link="link{i + 1}"/>
+    <origin xyz="0 0.01 0.2" rpy="0.1 0 0.2"/><axis xyz="{"001" if i % 3 == 0 else "010" if i % 3 == 1 else "100"}"/>
+    <limit lower="-2" upper="2" effort="50" velocity="2"/></joint>'''.replace('xyz="001"', 'xyz="0 0 1"')
+                     .replace('xyz="010"', 'xyz="0 1 0"').replace('xyz="100"', 'xyz="1 0 0"')
+                     for i in range(n_joints))
+    return f'<?xml version="1.0"?><robot name="chain{n_joints}">{links}{joints}\n</robot>\n'
+
+
+def test_seed_pf_kernel_matches_reference_on_a_ten_joint_arm(tmp_path):
+    """Rows of more values than one masked vector holds (10 joints) take the kernel's plain row copy."""
+    from torquewatch import kernels
+    from torquewatch.detect.seed_pf import reference_step
+
+    path = tmp_path / "chain10.urdf"
+    path.write_text(_chain_urdf(10))
+    arm = tw.load_robot(path)
+    assert arm.nq == 10
+    model = arm.pin_model
+    data = model.createData()
+    q = np.linspace(-0.5, 0.6, 10)
+    tau = arm.gravity(q) + np.linspace(-0.4, 0.3, 10)
+    for n, step in [(1000, 1), (37, 2)]:
+        ours = kernels.seed_pf_step(arm.kernels, q, tau, sigma_q=0.0087, sigma_tau=0.5, n_particles=n, seed=2,
+                                    step=step)
+        ref = reference_step(model, data, q, tau, sigma_q=0.0087, sigma_tau=0.5, n_particles=n, seed=2, step=step)
+        np.testing.assert_allclose(ours["loglik"], ref["loglik"], atol=1e-9)
+        np.testing.assert_array_equal(ours["particles"], ref["particles"])
+
+
+def test_seed_pf_empty_lanes_of_the_last_block_do_not_count(robot):
+    """The last block's lanes past the last particle sit at q_ref; with the torque of q_ref itself and a sharp
+    likelihood they would dominate the log-sum-exp (and underflow every real weight) if they counted."""
+    from torquewatch import kernels
+    from torquewatch.detect.seed_pf import reference_step
+
+    model = robot.pin_model
+    data = model.createData()
+    q = robot.named_poses["neutral"]
+    tau = robot.gravity(q)
+    for n in (1, 3):
+        ours = kernels.seed_pf_step(robot.kernels, q, tau, sigma_q=0.0087, sigma_tau=1e-4, n_particles=n, seed=4,
+                                    step=1)
+        ref = reference_step(model, data, q, tau, sigma_q=0.0087, sigma_tau=1e-4, n_particles=n, seed=4, step=1)
+        assert np.isfinite(ours["log_eta"]) and ours["log_eta"] == pytest.approx(ref["log_eta"], rel=1e-8)
+        np.testing.assert_allclose(ours["mean"], ref["mean"], atol=1e-12)
+
+
 def test_seed_pf_large_prior_uses_the_general_sincos(robot):
     from torquewatch import kernels
     from torquewatch.detect.seed_pf import reference_step

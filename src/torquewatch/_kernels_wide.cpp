@@ -91,19 +91,11 @@ double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, dou
       }
     }
     double block_max = std::numeric_limits<double>::lowest();
-    if (valid == kBlock) {
-      _Pragma("omp simd reduction(max:block_max)") for (int l = 0; l < kBlock; ++l) {
-        llb[l] = log_norm - 0.5 * inv_var * llb[l];
-        ll[row + l] = llb[l];
-        block_max = std::max(block_max, llb[l]);
-      }
-    } else {
-      for (int l = 0; l < valid; ++l) {
-        llb[l] = log_norm - 0.5 * inv_var * llb[l];
-        ll[row + l] = llb[l];
-        block_max = std::max(block_max, llb[l]);
-      }
+    _Pragma("omp simd reduction(max:block_max)") for (int l = 0; l < kBlock; ++l) {
+      llb[l] = log_norm - 0.5 * inv_var * llb[l];
+      block_max = std::max(block_max, l < valid ? llb[l] : std::numeric_limits<double>::lowest());
     }
+    std::copy(llb, llb + valid, ll + row);
     if (block_max > running_max) {
       const double rescale = std::exp(running_max - block_max);
       sum_w *= rescale;

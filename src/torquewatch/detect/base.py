@@ -299,10 +299,11 @@ class Detector(ABC):
         self._check_fields(s)
         fault = s.fault()
         restart = False
-        if fault is None and self._t_prev is not None:
-            dt = s.t - self._t_prev
+        t_prev = self._t_prev
+        dt = math.nan if t_prev is None else s.t - t_prev
+        if fault is None and t_prev is not None:
             if dt <= 0.0:
-                fault = f"t: time did not advance ({s.t:.6f} s after {self._t_prev:.6f} s)"
+                fault = f"t: time did not advance ({s.t:.6f} s after {t_prev:.6f} s)"
             elif dt > self._params["max_gap"]:
                 fault = f"t: gap of {dt:.3f} s between samples (max_gap {self._params['max_gap']} s)"
                 restart = True
@@ -313,12 +314,10 @@ class Detector(ABC):
             fail_safe = bool(self._params["fail_safe"])
             return Decision(t=s.t, collision=fail_safe, score=math.nan, threshold=self.threshold, evaluated=False,
                             fault=fault, level=level_of(fail_safe, False))
-        if self._t_prev is None:
-            self._t_prev = s.t
+        self._t_prev = s.t
+        if t_prev is None:
             self._restart(s)
             return self._first_decision(s)
-        dt = s.t - self._t_prev
-        self._t_prev = s.t
         return self._step(s, dt)
 
     def _check_fields(self, sample: Sample) -> None:
