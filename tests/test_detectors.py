@@ -236,6 +236,26 @@ def test_seed_pf_levels_follow_the_score(robot):
     assert {"none", "contact", "collision"} <= set(levels)
 
 
+def test_seed_pf_alarm_carries_the_push_force_and_point(robot):
+    """A 30 N push on the forearm of the arm at rest: the alarm's force is the push's (world frame, N) and its
+    contact point lies near the pushed point (world frame, m)."""
+    from torquewatch.model import random_surface_push
+
+    q = robot.named_poses["neutral"]
+    link = robot.link_names[5]
+    local_point, direction = random_surface_push(robot, 5, np.random.default_rng(3), along=(0.3, 0.7))
+    rotation, origin = robot.link_pose(q, link)
+    force = 30.0 * (rotation @ direction)
+    tau = robot.gravity(q) - robot.point_jacobian(q, link, local_point).T @ force  # g = τ + τ_ext at rest
+    detector = tw.make_detector("seed_pf", robot, settle_time=0.0)
+    decisions = [detector.update(tw.Sample(t=0.01 * k, q=q, qd=np.zeros(7), tau=tau)) for k in range(40)]
+    last = decisions[-1]
+    assert last.collision and last.force.shape == (3,) and last.contact_point.shape == (3,)
+    assert float(last.force @ force) / (np.linalg.norm(last.force) * 30.0) > 0.9
+    assert abs(np.linalg.norm(last.force) - 30.0) < 10.0
+    assert np.linalg.norm(last.contact_point - (origin + rotation @ local_point)) < 0.15
+
+
 def test_seed_pf_commanded_prior_waits_for_the_move(robot):
     """A new command with the arm not yet moving is not a collision; a held arm (q ≠ q_cmd, still) is."""
     detector = tw.make_detector("seed_pf", robot, prior="commanded")
