@@ -256,6 +256,37 @@ def test_seed_pf_alarm_carries_the_push_force_and_point(robot):
     assert np.linalg.norm(last.contact_point - (origin + rotation @ local_point)) < 0.15
 
 
+def test_seed_pf_commanded_prior_centres_on_the_command_and_decisions_keep_their_arrays(robot):
+    """With prior="commanded" the score is the compiled update's about q_cmd (not q); a decision's arrays are its
+    own (the next update does not change them)."""
+    from torquewatch import kernels
+
+    q = robot.named_poses["neutral"]
+    q_cmd = q + np.array([0.0, 0.01, 0.0, -0.01, 0.0, 0.0, 0.0])
+    tau = robot.gravity(q)
+    detector = tw.make_detector("seed_pf", robot, prior="commanded", settle_time=0.0, command_settle_time=0.0)
+    first = [detector.update(tw.Sample(t=0.01 * k, q=q, qd=np.zeros(7), tau=tau, q_cmd=q_cmd)) for k in range(3)]
+    step = detector._step_index - 1  # the update that made first[-1]
+    expected = kernels.seed_pf_step(robot.kernels, q_cmd, tau, sigma_q=0.0087, sigma_tau=0.5, n_particles=1000,
+                                    seed=0, step=step)
+    assert first[-1].evaluated and first[-1].score == pytest.approx(-expected["log_eta"], abs=1e-9)
+    kept = first[-1].predicted_tau.copy(), first[-1].external_torque.copy()
+    detector.update(tw.Sample(t=0.03, q=q, qd=np.zeros(7), tau=tau + 1.0, q_cmd=q_cmd))
+    np.testing.assert_array_equal(first[-1].predicted_tau, kept[0])
+    np.testing.assert_array_equal(first[-1].external_torque, kept[1])
+
+
+def test_checked_samples_hold_plain_float64_arrays():
+    """Integer, masked and other non-plain arrays are converted to plain float64 ndarrays, in every field."""
+    q = np.zeros(7)
+    for field, value in [("tau", np.zeros(7, int)), ("qd", np.zeros(7, np.float32)), ("q_cmd", np.zeros(7, int)),
+                         ("q", np.ma.masked_array(np.zeros(7))), ("tau", np.zeros(7).astype(">f8"))]:
+        values = {"q": q, "tau": q, field: value}
+        checked = tw.Sample(t=0.0, **values).checked(7)
+        converted = getattr(checked, field)
+        assert type(converted) is np.ndarray and converted.dtype == np.float64 and converted.dtype.isnative, field
+
+
 def test_seed_pf_commanded_prior_waits_for_the_move(robot):
     """A new command with the arm not yet moving is not a collision; a held arm (q ≠ q_cmd, still) is."""
     detector = tw.make_detector("seed_pf", robot, prior="commanded")

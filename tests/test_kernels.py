@@ -190,6 +190,27 @@ def test_truncated_normal_draws():
     assert 0.0 < kernels.resampling_offset(7, 3) < 1.0
 
 
+def test_systematic_indices_of_no_weight_resample_nothing(baxter):
+    """A total weight of 0, inf or NaN (every likelihood underflowed, or a poisoned one) gives index 0 for every
+    copy, without touching memory outside the output; the raw seed_pf binding refuses zero particles and
+    mismatched outputs."""
+    from torquewatch import _kernels
+
+    index = np.full(5, 7, np.int32)
+    for cdf in (np.zeros(5), np.full(5, np.nan), np.array([1.0, 2.0, 3.0, 4.0, np.inf]), np.full(5, -0.0)):
+        _kernels.systematic_indices(cdf, 0.5, index)
+        np.testing.assert_array_equal(index, 0)
+    with pytest.raises(ValueError):
+        _kernels.systematic_indices(np.zeros(0), 0.5, np.empty(0, np.int32))
+    q = np.zeros(7)
+    with pytest.raises(ValueError):
+        baxter.kernels.seed_pf_step(q, q, 0.01, 0.1, 0, 0, np.empty((0, 7)), np.empty(0), np.empty((0, 7)),
+                                    np.empty(7), np.empty(7))
+    with pytest.raises(ValueError):
+        baxter.kernels.seed_pf_step(q, q, 0.01, 0.1, 0, 0, np.empty((4, 7)), np.empty(3), np.empty((4, 7)),
+                                    np.empty(7), np.empty(7))
+
+
 def _splitmix64(z: np.ndarray) -> np.ndarray:
     with np.errstate(over="ignore"):
         z = z + np.uint64(0x9E3779B97F4A7C15)
@@ -282,11 +303,13 @@ def test_link_frames_match_pinocchio(name, moved, rng):
 @pytest.mark.parametrize("name", ARMS)
 def test_momentum_terms_match_pinocchio(name, armature, rng):
     """The compiled M q̇ and Cᵀ q̇ − g (dual-number Newton-Euler) against Pinocchio's CRBA, Coriolis matrix and
-    gravity, in motion (velocities up to the limits); also with rotor inertia (armature, part of M)."""
+    gravity, in motion (velocities up to the limits); also with rotor inertia (armature, part of M) on a tilted
+    mount."""
     robot = tw.load_robot(name)
     model = robot.pin_model
-    if armature:
+    if armature:  # and gravity off the base's z axis (a tilted mount): every component of the base's acceleration
         model.armature = np.linspace(0.1, 0.7, robot.nq)
+        model.gravity.linear = np.array([1.5, -2.0, -9.5])
         robot = tw.Robot(model, name=f"{name}_armature", urdf_path=None, base=None, tip=None,
                          link_names=robot.link_names)
     data = model.createData()

@@ -463,8 +463,9 @@ inline void uniform_pair(uint64_t key, uint64_t index, double& u1, double& u2) {
 }
 
 void truncated_normal(uint64_t key, int64_t count, double* out) {
-  // pairs in chunks of kBlock, the last one through a buffer: every draw comes from the same vector code (a
-  // loop's scalar remainder would round differently, and the two builds of _kernels split a loop differently)
+  // pairs in chunks of kBlock, the last one through a buffer: every Box-Muller pair comes from the same vector
+  // code (a loop's scalar remainder would round differently, and the two builds of _kernels split a loop
+  // differently); the few redraws outside +-3 below are scalar code, the same in both builds
   const int64_t pairs = (count + 1) / 2;
   for (int64_t first = 0; first < pairs; first += kBlock) {
     alignas(64) double even[kBlock], odd[kBlock];
@@ -523,7 +524,18 @@ inline double cumulative_weights(const double* ll, double max_ll, int64_t n, dou
 // one, should rounding put u_k above cdf_{n-1}). No search loop, whose exit branch mispredicts about once per
 // particle: count_i = #{k : u_k <= cdf_i} in one vector pass (a floor, then the exact comparisons with the
 // neighbouring u_k), particle i + 1's first copy marked at count_i, and a running max over the marks.
+// A total weight of 0 (every log-likelihood -inf), inf or NaN has no resampling: every index is 0 (the search
+// loop's result before). The test is on the bits: -ffast-math may fold comparisons with inf and NaN away.
+// The corrections compare (u0 + k) scale with c as written; the tests hold them to numpy's searchsorted at the
+// boundaries, which would catch a reassociation by the compiler.
 inline void systematic_indices(const double* cdf, int64_t n, double u0, int32_t* index) {
+  if (n < 1) return;
+  const uint64_t total_bits = __builtin_bit_cast(uint64_t, cdf[n - 1]);
+  constexpr uint64_t kExp = 0x7FF0000000000000ull;
+  if (total_bits == 0 || (total_bits >> 63) != 0 || (total_bits & kExp) == kExp) {  // not finite and positive
+    std::fill(index, index + n, 0);
+    return;
+  }
   const double total = cdf[n - 1], rows = static_cast<double>(n);
   const double scale = total / rows, inv_scale = rows / total;
   std::vector<int32_t> count(static_cast<size_t>(n));

@@ -154,8 +154,12 @@ class ChainKernels {
                       Out2 particles_out, Out1 loglik_out, Out2 prior_out, Out1 mean_out,
                       Out1 predicted_out) const {
     const int n = static_cast<int>(particles_out.shape(0));
-    if (q_ref.shape(0) != static_cast<size_t>(ch_.nq) || tau.shape(0) != static_cast<size_t>(ch_.nq))
-      throw std::invalid_argument("q_ref, tau: expected nq values");
+    const size_t nq = static_cast<size_t>(ch_.nq), rows = particles_out.shape(0);
+    if (q_ref.shape(0) != nq || tau.shape(0) != nq) throw std::invalid_argument("q_ref, tau: expected nq values");
+    if (rows < 1 || particles_out.shape(1) != nq || prior_out.shape(0) != rows || prior_out.shape(1) != nq ||
+        loglik_out.shape(0) != rows || mean_out.shape(0) != nq || predicted_out.shape(0) != nq)
+      throw std::invalid_argument("particles_out, loglik_out, prior_out, mean_out, predicted_out: expected "
+                                  "(N, nq), (N,), (N, nq), (nq,), (nq,) with N >= 1");
     nb::gil_scoped_release release;
     return seed_pf_rows(ch_, q_ref.data(), tau.data(), sigma_q, sigma_tau, seed, step, n, particles_out.data(),
                         loglik_out.data(), prior_out.data(), mean_out.data(), predicted_out.data());

@@ -93,7 +93,8 @@ class Sample:
     q_cmd: Any = None
 
     def checked(self, nq: int) -> "Sample":
-        """Return a copy with float64 arrays of shape ``(nq,)``.
+        """Return the sample with float64 arrays of shape ``(nq,)``: itself when its fields already are, else a
+        converted copy.
 
         Shapes and types are checked (:class:`InputError`); values are not: NaN/inf samples are a
         sensor fault that detectors report in their Decision.
