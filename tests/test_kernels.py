@@ -197,7 +197,8 @@ def test_systematic_indices_of_no_weight_resample_nothing(baxter):
     from torquewatch import _kernels
 
     index = np.full(5, 7, np.int32)
-    for cdf in (np.zeros(5), np.full(5, np.nan), np.array([1.0, 2.0, 3.0, 4.0, np.inf]), np.full(5, -0.0)):
+    for cdf in (np.zeros(5), np.full(5, np.nan), np.array([1.0, 2.0, 3.0, 4.0, np.inf]), np.full(5, -0.0),
+                np.array([0.0, 0.0, 0.0, 0.0, 1e-310])):  # the last: n / total would overflow
         _kernels.systematic_indices(cdf, 0.5, index)
         np.testing.assert_array_equal(index, 0)
     with pytest.raises(ValueError):

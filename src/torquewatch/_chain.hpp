@@ -524,19 +524,21 @@ inline double cumulative_weights(const double* ll, double max_ll, int64_t n, dou
 // one, should rounding put u_k above cdf_{n-1}). No search loop, whose exit branch mispredicts about once per
 // particle: count_i = #{k : u_k <= cdf_i} in one vector pass (a floor, then the exact comparisons with the
 // neighbouring u_k), particle i + 1's first copy marked at count_i, and a running max over the marks.
-// A total weight of 0 (every log-likelihood -inf), inf or NaN has no resampling: every index is 0 (the search
-// loop's result before). The test is on the bits: -ffast-math may fold comparisons with inf and NaN away.
+// A total weight of 0 (every log-likelihood -inf), inf, NaN or below 1e-290 has no resampling: every index is 0
+// (the search loop's result before). The test is on the bits: -ffast-math may fold comparisons with inf and NaN away.
 // The corrections compare (u0 + k) scale with c as written; the tests hold them to numpy's searchsorted at the
 // boundaries, which would catch a reassociation by the compiler.
 inline void systematic_indices(const double* cdf, int64_t n, double u0, int32_t* index) {
   if (n < 1) return;
   const uint64_t total_bits = __builtin_bit_cast(uint64_t, cdf[n - 1]);
   constexpr uint64_t kExp = 0x7FF0000000000000ull;
-  if (total_bits == 0 || (total_bits >> 63) != 0 || (total_bits & kExp) == kExp) {  // not finite and positive
+  const double total = cdf[n - 1], rows = static_cast<double>(n);
+  // not finite and positive, or so small that n / total would overflow (the filters' totals are >= 1: their
+  // weights are relative to the largest)
+  if ((total_bits >> 63) != 0 || (total_bits & kExp) == kExp || total < 1e-290) {
     std::fill(index, index + n, 0);
     return;
   }
-  const double total = cdf[n - 1], rows = static_cast<double>(n);
   const double scale = total / rows, inv_scale = rows / total;
   std::vector<int32_t> count(static_cast<size_t>(n));
   TW_SIMD for (int64_t i = 0; i < n; ++i) {
