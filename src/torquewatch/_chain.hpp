@@ -79,18 +79,24 @@ using Out3 = nb::ndarray<double, nb::ndim<3>, nb::c_contig, nb::device::cpu>;
 using InRows = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;   // (nq,) or (N, nq)
 using OutRows = nb::ndarray<double, nb::c_contig, nb::device::cpu>;
 
+// NaN or inf, tested on the exponent bits (all ones): -ffast-math may fold std::isfinite and comparisons with
+// NaN away, but not integer tests
+inline bool non_finite(double x) {
+  constexpr uint64_t kExponentBits = 0x7FF0000000000000ull;
+  return (__builtin_bit_cast(uint64_t, x) & kExponentBits) == kExponentBits;
+}
+
 // ---------------------------------------------------------------------------------------------
 // Block helpers: gather (N, nq) rows into [nq][kBlock] lanes, padding the tail with zeros.
-// Returns false when a value is NaN or inf (tested on the exponent bits, which fast-math keeps).
+// Returns false when a value is NaN or inf.
 inline bool gather(const double* src, int n_rows, int row0, int nq, double (*dst)[kBlock]) {
   const int valid = std::min(kBlock, n_rows - row0);
   uint64_t exponent_all_ones = 0;
-  constexpr uint64_t kExp = 0x7FF0000000000000ull;
   if (valid == kBlock) {
     const double* base = src + static_cast<int64_t>(row0) * nq;
     // finiteness over the block's contiguous kBlock * nq values (one vector reduction), then a transpose
     _Pragma("omp simd reduction(|:exponent_all_ones)") for (int i = 0; i < kBlock * nq; ++i)
-      exponent_all_ones |= static_cast<uint64_t>((__builtin_bit_cast(uint64_t, base[i]) & kExp) == kExp);
+      exponent_all_ones |= static_cast<uint64_t>(non_finite(base[i]));
     for (int j = 0; j < nq; ++j) {
       TW_SIMD for (int l = 0; l < kBlock; ++l) dst[j][l] = base[l * nq + j];  // a strided gather per joint
     }
@@ -98,7 +104,7 @@ inline bool gather(const double* src, int n_rows, int row0, int nq, double (*dst
     for (int j = 0; j < nq; ++j)
       for (int l = 0; l < kBlock; ++l) {
         const double v = l < valid ? src[(row0 + l) * nq + j] : 0.0;
-        exponent_all_ones |= static_cast<uint64_t>((__builtin_bit_cast(uint64_t, v) & kExp) == kExp);
+        exponent_all_ones |= static_cast<uint64_t>(non_finite(v));
         dst[j][l] = v;
       }
   }
@@ -525,17 +531,14 @@ inline double cumulative_weights(const double* ll, double max_ll, int64_t n, dou
 // particle: count_i = #{k : u_k <= cdf_i} in one vector pass (a floor, then the exact comparisons with the
 // neighbouring u_k), particle i + 1's first copy marked at count_i, and a running max over the marks.
 // A total weight of 0 (every log-likelihood -inf), inf, NaN or below 1e-290 has no resampling: every index is 0
-// (the search loop's result before). The test is on the bits: -ffast-math may fold comparisons with inf and NaN away.
-// The corrections compare (u0 + k) scale with c as written; the tests hold them to numpy's searchsorted at the
+// (the search loop's result before). The corrections compare (u0 + k) scale with c as written; the tests hold them to numpy's searchsorted at the
 // boundaries, which would catch a reassociation by the compiler.
 inline void systematic_indices(const double* cdf, int64_t n, double u0, int32_t* index) {
   if (n < 1) return;
-  const uint64_t total_bits = __builtin_bit_cast(uint64_t, cdf[n - 1]);
-  constexpr uint64_t kExp = 0x7FF0000000000000ull;
   const double total = cdf[n - 1], rows = static_cast<double>(n);
-  // not finite and positive, or so small that n / total would overflow (the filters' totals are >= 1: their
+  // not finite, not positive, or so small that n / total would overflow (the filters' totals are >= 1: their
   // weights are relative to the largest)
-  if ((total_bits >> 63) != 0 || (total_bits & kExp) == kExp || total < 1e-290) {
+  if (non_finite(total) || total < 1e-290) {
     std::fill(index, index + n, 0);
     return;
   }
