@@ -16,7 +16,13 @@ import numpy as np
 __all__ = ["InputError", "UnreadableFileError", "Sample", "SampleLog", "as_joint_array", "as_joint_vector"]
 
 
-_FLOAT64 = np.dtype(np.float64)  # numpy's native float64 descriptor (an array's dtype is this object)
+_FLOAT64 = np.dtype(np.float64)  # numpy's native float64 descriptor (an array's dtype is usually this object)
+
+
+def _is_joint_vector(value: Any, nq: int) -> bool:
+    """A plain ndarray of native float64 and shape (nq,): what a checked sample holds, used as it is."""
+    return (type(value) is np.ndarray and (value.dtype is _FLOAT64 or value.dtype == _FLOAT64)
+            and value.shape == (nq,))
 
 
 class InputError(ValueError):
@@ -99,14 +105,10 @@ class Sample:
         Shapes and types are checked (:class:`InputError`); values are not: NaN/inf samples are a
         sensor fault that detectors report in their Decision.
         """
-        t, q, tau, qd, q_cmd = self.t, self.q, self.tau, self.qd, self.q_cmd
-        shape = (nq,)
+        qd, q_cmd = self.qd, self.q_cmd
         # the common case first (every sample of a stream): float64 arrays of the right shape, nothing to convert
-        if (type(t) is float and type(q) is np.ndarray and q.dtype is _FLOAT64 and q.shape == shape
-                and type(tau) is np.ndarray and tau.dtype is _FLOAT64 and tau.shape == shape
-                and (qd is None or (type(qd) is np.ndarray and qd.dtype is _FLOAT64 and qd.shape == shape))
-                and (q_cmd is None or (type(q_cmd) is np.ndarray and q_cmd.dtype is _FLOAT64
-                                       and q_cmd.shape == shape))):
+        if (type(self.t) is float and _is_joint_vector(self.q, nq) and _is_joint_vector(self.tau, nq)
+                and (qd is None or _is_joint_vector(qd, nq)) and (q_cmd is None or _is_joint_vector(q_cmd, nq))):
             return self
         try:
             t = float(self.t)
@@ -120,7 +122,7 @@ class Sample:
                 if name in ("q", "tau"):
                     raise InputError(f"{name}: required")
                 fields[name] = None
-            elif type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (nq,):
+            elif _is_joint_vector(value, nq):
                 fields[name] = value  # already what we need
             else:
                 fields[name] = as_joint_vector(value, name, nq, check_finite=False)
