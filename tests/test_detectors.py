@@ -145,12 +145,11 @@ def _chain_urdf(n_joints: int) -> str:
   <link name="link{i}"><inertial><origin xyz="0.02 0.01 0.1"/><mass value="{2.0 - 0.1 * i:.2f}"/>
     <inertia ixx="0.02" ixy="0.001" ixz="0" iyy="0.03" iyz="0" izz="0.01"/></inertial></link>'''
                     for i in range(n_joints + 1))
+    axes = ("0 0 1", "0 1 0", "1 0 0")
     joints = "".join(f'''
   <joint name="j{i}" type="revolute"><parent link="link{i}"/><child link="link{i + 1}"/>
-    <origin xyz="0 0.01 0.2" rpy="0.1 0 0.2"/><axis xyz="{"001" if i % 3 == 0 else "010" if i % 3 == 1 else "100"}"/>
-    <limit lower="-2" upper="2" effort="50" velocity="2"/></joint>'''.replace('xyz="001"', 'xyz="0 0 1"')
-                     .replace('xyz="010"', 'xyz="0 1 0"').replace('xyz="100"', 'xyz="1 0 0"')
-                     for i in range(n_joints))
+    <origin xyz="0 0.01 0.2" rpy="0.1 0 0.2"/><axis xyz="{axes[i % 3]}"/>
+    <limit lower="-2" upper="2" effort="50" velocity="2"/></joint>''' for i in range(n_joints))
     return f'<?xml version="1.0"?><robot name="chain{n_joints}">{links}{joints}\n</robot>\n'
 
 
