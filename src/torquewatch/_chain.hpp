@@ -55,6 +55,10 @@ struct Chain {
   double g[3];           // gravity in the base frame (m/s^2)
   double g0[3];          // R_0^T g: gravity in joint 0's frame before its rotation
   double subtree_mass[kMaxJoints + 1];
+  // a full block's transposes as index tables (the loops then compile to vector gathers with contiguous stores):
+  // lane layout [j][l] (offset j kBlock + l) <- row layout (offset l nq + j), and back
+  int32_t row_of_lane[kBlock * kMaxJoints];
+  int32_t lane_of_row[kBlock * kMaxJoints];
 };
 
 bool gravity_rows_wide(const Chain& ch, const double* q, int n, double* out);
@@ -89,17 +93,17 @@ inline bool non_finite(double x) {
 // ---------------------------------------------------------------------------------------------
 // Block helpers: gather (N, nq) rows into [nq][kBlock] lanes, padding the tail with zeros.
 // Returns false when a value is NaN or inf.
-inline bool gather(const double* src, int n_rows, int row0, int nq, double (*dst)[kBlock]) {
+inline bool gather(const Chain& ch, const double* src, int n_rows, int row0, double (*dst)[kBlock]) {
+  const int nq = ch.nq;
   const int valid = std::min(kBlock, n_rows - row0);
   uint64_t exponent_all_ones = 0;
   if (valid == kBlock) {
     const double* base = src + static_cast<int64_t>(row0) * nq;
-    // finiteness over the block's contiguous kBlock * nq values (one vector reduction), then a transpose
+    // finiteness over the block's contiguous kBlock * nq values (one vector reduction), then the transpose
     _Pragma("omp simd reduction(|:exponent_all_ones)") for (int i = 0; i < kBlock * nq; ++i)
       exponent_all_ones |= static_cast<uint64_t>(non_finite(base[i]));
-    for (int j = 0; j < nq; ++j) {
-      TW_SIMD for (int l = 0; l < kBlock; ++l) dst[j][l] = base[l * nq + j];  // a strided gather per joint
-    }
+    double* lanes = dst[0];
+    TW_SIMD for (int o = 0; o < kBlock * nq; ++o) lanes[o] = base[ch.row_of_lane[o]];
   } else {
     for (int j = 0; j < nq; ++j)
       for (int l = 0; l < kBlock; ++l) {
@@ -111,13 +115,13 @@ inline bool gather(const double* src, int n_rows, int row0, int nq, double (*dst
   return exponent_all_ones == 0;
 }
 
-inline void scatter(const double (*src)[kBlock], int n_rows, int row0, int nq, double* dst) {
+inline void scatter(const Chain& ch, const double (*src)[kBlock], int n_rows, int row0, double* dst) {
+  const int nq = ch.nq;
   const int valid = std::min(kBlock, n_rows - row0);
   if (valid == kBlock) {
     double* base = dst + static_cast<int64_t>(row0) * nq;
-    for (int j = 0; j < nq; ++j) {
-      TW_SIMD for (int l = 0; l < kBlock; ++l) base[l * nq + j] = src[j][l];
-    }
+    const double* lanes = src[0];
+    TW_SIMD for (int i = 0; i < kBlock * nq; ++i) base[i] = lanes[ch.lane_of_row[i]];
     return;
   }
   for (int l = 0; l < valid; ++l)
@@ -315,6 +319,11 @@ Chain make_chain(In3 R, In2 p, In1 mass, In2 com, In3 inertia, In1 armature, In1
     if (Jj.permutation)
       for (int a = 0; a < 3; ++a) Jj.row_of[Jj.col[a]] = a;
   }
+  for (int j = 0; j < nq; ++j)
+    for (int l = 0; l < kBlock; ++l) {
+      ch.row_of_lane[j * kBlock + l] = l * nq + j;
+      ch.lane_of_row[l * nq + j] = j * kBlock + l;
+    }
   // joint 0's gravity before its own rotation, R_0^T g: the same for every configuration
   for (int a = 0; a < 3; ++a)
     ch.g0[a] = ch.J[0].R[a] * ch.g[0] + ch.J[0].R[3 + a] * ch.g[1] + ch.J[0].R[6 + a] * ch.g[2];
@@ -563,10 +572,10 @@ inline void systematic_indices(const double* cdf, int64_t n, double u0, int32_t*
 inline bool gravity_rows(const Chain& ch, const double* q, int n, double* out) {
   alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock], tb[kMaxJoints][kBlock];
   for (int row = 0; row < n; row += kBlock) {
-    if (!gather(q, n, row, ch.nq, qb)) return false;
+    if (!gather(ch, q, n, row, qb)) return false;
     sincos_block(ch.nq, qb, cs, sn);
     gravity_block(ch, cs, sn, tb);
-    scatter(tb, n, row, ch.nq, out);
+    scatter(ch, tb, n, row, out);
   }
   return true;
 }
@@ -576,11 +585,11 @@ inline bool inverse_dynamics_rows(const Chain& ch, const double* q, const double
   alignas(64) double qb[kMaxJoints][kBlock], vb[kMaxJoints][kBlock], ab[kMaxJoints][kBlock],
       cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock], tb[kMaxJoints][kBlock];
   for (int row = 0; row < n; row += kBlock) {
-    const bool finite = gather(q, n, row, ch.nq, qb) & gather(qd, n, row, ch.nq, vb) & gather(qdd, n, row, ch.nq, ab);
+    const bool finite = gather(ch, q, n, row, qb) & gather(ch, qd, n, row, vb) & gather(ch, qdd, n, row, ab);
     if (!finite) return false;
     sincos_block(ch.nq, qb, cs, sn);
     rnea_block(ch, cs, sn, vb, ab, true, tb);
-    scatter(tb, n, row, ch.nq, out);
+    scatter(ch, tb, n, row, out);
   }
   return true;
 }

@@ -323,8 +323,8 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
   const double edge_norm = 1.0 / std::sqrt(1.0 + fs.mu * fs.mu);
   for (int64_t row = 0; row < count; row += kBlock) {
     const int valid = static_cast<int>(std::min<int64_t>(kBlock, count - row));
-    alignas(64) double D[4][3][kBlock], B[3][kMaxJoints][kBlock];
-    for (int l = 0; l < kBlock; ++l) {
+    alignas(64) double D[4][3][kBlock], B[3][kMaxJoints][kBlock], nv[3][kBlock];
+    for (int l = 0; l < kBlock; ++l) {  // per lane: its link's rotation and Jacobian (a gather by link)
       const int64_t i = row + std::min(l, valid - 1);
       const int k = links[i];
       const double* R = lf.R + 9 * k;
@@ -332,20 +332,7 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
       double r[3], nw[3];
       rotate(R, points + 3 * i, r);
       rotate(R, normals + 3 * i, nw);
-      double helper[3] = {1.0, 0.0, 0.0};
-      if (std::fabs(nw[0]) > 0.9) helper[0] = 0.0, helper[1] = 1.0;
-      double t1[3] = {nw[1] * helper[2] - nw[2] * helper[1], nw[2] * helper[0] - nw[0] * helper[2],
-                      nw[0] * helper[1] - nw[1] * helper[0]};
-      const double t1n = 1.0 / std::sqrt(t1[0] * t1[0] + t1[1] * t1[1] + t1[2] * t1[2]);
-      for (double& c : t1) c *= t1n;
-      const double t2[3] = {nw[1] * t1[2] - nw[2] * t1[1], nw[2] * t1[0] - nw[0] * t1[2],
-                            nw[0] * t1[1] - nw[1] * t1[0]};
-      for (int c = 0; c < 3; ++c) {  // friction pyramid edges: -n + mu (+-t1 or +-t2), unit length
-        D[0][c][l] = edge_norm * (-nw[c] + fs.mu * t1[c]);
-        D[1][c][l] = edge_norm * (-nw[c] - fs.mu * t1[c]);
-        D[2][c][l] = edge_norm * (-nw[c] + fs.mu * t2[c]);
-        D[3][c][l] = edge_norm * (-nw[c] - fs.mu * t2[c]);
-      }
+      for (int c = 0; c < 3; ++c) nv[c][l] = nw[c];
       for (int j = 0; j < nq; ++j) {  // B = J_c W (3 x nq), with J_c column j = Jv_j - r x Jw_j
         const double wx = J[3 * nq + j], wy = J[4 * nq + j], wz = J[5 * nq + j];
         B[0][j][l] = w[j] * (J[0 * nq + j] - (r[1] * wz - r[2] * wy));
@@ -353,22 +340,56 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
         B[2][j][l] = w[j] * (J[2 * nq + j] - (r[0] * wy - r[1] * wx));
       }
     }
-    // force-space normal equations G3 = B B^T (3 x 3), h3 = B yw
+    // friction pyramid edges around the world normal n: -n + mu (+-t1 or +-t2), unit length, with the tangents
+    // t1 = n x helper / |n x helper| (helper e_x, or e_y when n is near e_x) and t2 = n x t1 (lane-parallel)
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      const double nx = nv[0][l], ny = nv[1][l], nz = nv[2][l];
+      const bool near_x = std::fabs(nx) > 0.9;
+      const double hx = near_x ? 0.0 : 1.0, hy = near_x ? 1.0 : 0.0;  // helper's z is 0
+      double t1x = -nz * hy, t1y = nz * hx, t1z = nx * hy - ny * hx;
+      const double t1n = 1.0 / std::sqrt(t1x * t1x + t1y * t1y + t1z * t1z);
+      t1x *= t1n, t1y *= t1n, t1z *= t1n;
+      const double t2x = ny * t1z - nz * t1y, t2y = nz * t1x - nx * t1z, t2z = nx * t1y - ny * t1x;
+      D[0][0][l] = edge_norm * (-nx + fs.mu * t1x);
+      D[0][1][l] = edge_norm * (-ny + fs.mu * t1y);
+      D[0][2][l] = edge_norm * (-nz + fs.mu * t1z);
+      D[1][0][l] = edge_norm * (-nx - fs.mu * t1x);
+      D[1][1][l] = edge_norm * (-ny - fs.mu * t1y);
+      D[1][2][l] = edge_norm * (-nz - fs.mu * t1z);
+      D[2][0][l] = edge_norm * (-nx + fs.mu * t2x);
+      D[2][1][l] = edge_norm * (-ny + fs.mu * t2y);
+      D[2][2][l] = edge_norm * (-nz + fs.mu * t2z);
+      D[3][0][l] = edge_norm * (-nx - fs.mu * t2x);
+      D[3][1][l] = edge_norm * (-ny - fs.mu * t2y);
+      D[3][2][l] = edge_norm * (-nz - fs.mu * t2z);
+    }
+    // force-space normal equations G3 = B B^T (3 x 3), h3 = B yw: sums over joints, lane-parallel
     alignas(64) double G3[3][3][kBlock], h3[3][kBlock];
-    for (int c = 0; c < 3; ++c) {
-      for (int d = c; d < 3; ++d) {
-        TW_SIMD for (int l = 0; l < kBlock; ++l) {
-          double sum = 0.0;
-          for (int j = 0; j < nq; ++j) sum += B[c][j][l] * B[d][j][l];
-          G3[c][d][l] = sum;
-          G3[d][c][l] = sum;
-        }
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      for (int c = 0; c < 3; ++c) {
+        h3[c][l] = 0.0;
+        for (int d = 0; d < 3; ++d) G3[c][d][l] = 0.0;
       }
+    }
+    for (int j = 0; j < nq; ++j) {
+      const double ywj = yw[j];
       TW_SIMD for (int l = 0; l < kBlock; ++l) {
-        double sum = 0.0;
-        for (int j = 0; j < nq; ++j) sum += B[c][j][l] * yw[j];
-        h3[c][l] = sum;
+        const double b0 = B[0][j][l], b1 = B[1][j][l], b2 = B[2][j][l];
+        G3[0][0][l] += b0 * b0;
+        G3[0][1][l] += b0 * b1;
+        G3[0][2][l] += b0 * b2;
+        G3[1][1][l] += b1 * b1;
+        G3[1][2][l] += b1 * b2;
+        G3[2][2][l] += b2 * b2;
+        h3[0][l] += b0 * ywj;
+        h3[1][l] += b1 * ywj;
+        h3[2][l] += b2 * ywj;
       }
+    }
+    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      G3[1][0][l] = G3[0][1][l];
+      G3[2][0][l] = G3[0][2][l];
+      G3[2][1][l] = G3[1][2][l];
     }
     // edge space: G = D^T G3 D + ridge I (4 x 4), h = D^T h3
     alignas(64) double G[4][4][kBlock], h[4][kBlock], yy[kBlock], best_cost[kBlock], best[4][kBlock];
@@ -430,32 +451,31 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
 // is the capsule's cylinder, plus its end hemisphere where end_cap[k] (the last link's tip): the other ends
 // lie inside the next or previous link's capsule, where a contact belongs to that link.
 inline void project_to_capsule(const Capsules& cap, int k, const double* p, double* point, double* normal) {
-  const double* s = cap.start + 3 * k;
-  const double* ax = cap.axis + 3 * k;
+  const double sx = cap.start[3 * k], sy = cap.start[3 * k + 1], sz = cap.start[3 * k + 2];
+  const double ax = cap.axis[3 * k], ay = cap.axis[3 * k + 1], az = cap.axis[3 * k + 2];
   const double radius = cap.radius[k];
-  const double len2 = ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2];
-  const double t_free = len2 > 1e-12 ? ((p[0] - s[0]) * ax[0] + (p[1] - s[1]) * ax[1] + (p[2] - s[2]) * ax[2]) / len2 : 1.0;
-  const bool on_cap = cap.end_cap[k] > 0.5 && t_free > 1.0;
+  const double px = p[0], py = p[1], pz = p[2];
+  const double len2 = ax * ax + ay * ay + az * az;
+  const bool has_axis = len2 > 1e-12;
+  const double t_free = has_axis ? ((px - sx) * ax + (py - sy) * ay + (pz - sz) * az) / len2 : 1.0;
   const double t = std::min(1.0, std::max(0.0, t_free));
-  double d[3], c[3];
-  for (int a = 0; a < 3; ++a) {
-    c[a] = s[a] + t * ax[a];
-    d[a] = p[a] - c[a];
-  }
-  if (!on_cap && len2 > 1e-12) {  // on the cylinder: the radial direction only
-    const double along = (d[0] * ax[0] + d[1] * ax[1] + d[2] * ax[2]) / len2;
-    for (int a = 0; a < 3; ++a) d[a] -= along * ax[a];
-  }
-  const double dn = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+  const double cx = sx + t * ax, cy = sy + t * ay, cz = sz + t * az;
+  double dx = px - cx, dy = py - cy, dz = pz - cz;
+  // on the cylinder (not the end cap, and a capsule with an axis): the radial direction only; the tests in
+  // one number (end_cap is 0 or 1), so that the loop over particles vectorizes (GCC folds a select on end_cap
+  // into a mask conversion it does not vectorize)
+  const double beyond_cap = t_free * cap.end_cap[k];  // > 1 beyond the end, where the end is a cap
+  const double radial = beyond_cap > 1.0 ? 0.0 : (has_axis ? 1.0 : 0.0);
+  const double along = radial > 0.0 ? (dx * ax + dy * ay + dz * az) / len2 : 0.0;
+  dx -= along * ax, dy -= along * ay, dz -= along * az;
+  const double dn = std::sqrt(dx * dx + dy * dy + dz * dz);
   if (dn < 1e-9) {  // on the axis: leave along the capsule's u direction
-    for (int a = 0; a < 3; ++a) d[a] = cap.u[3 * k + a];
+    dx = cap.u[3 * k], dy = cap.u[3 * k + 1], dz = cap.u[3 * k + 2];
   } else {
-    for (double& x : d) x /= dn;
+    dx /= dn, dy /= dn, dz /= dn;
   }
-  for (int a = 0; a < 3; ++a) {
-    normal[a] = d[a];
-    point[a] = c[a] + radius * d[a];
-  }
+  normal[0] = dx, normal[1] = dy, normal[2] = dz;
+  point[0] = cx + radius * dx, point[1] = cy + radius * dy, point[2] = cz + radius * dz;
 }
 
 // A point uniformly distributed on link k's contact surface (above) from 2 uniforms in (0, 1).
@@ -538,6 +558,9 @@ double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, I
   truncated_normal(key, 3 * n, noise.data());
   const uint64_t birth_key = key ^ kBirthStream;
   double running_max = std::numeric_limits<double>::lowest();
+  // the proposed points before their projection (in place of the noise they used), then every projection in one
+  // lane-parallel pass (the capsules gathered by link)
+  double* raw = noise.data();
   for (int64_t i = 0; i < n; ++i) {
     const double u_birth = uniform_open(birth_key, static_cast<uint64_t>(4 * i));
     if (u_birth < birth_fraction || lk_in[i] < 0) {
@@ -545,17 +568,14 @@ double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, I
       const int k = std::min(nq - 1, static_cast<int>(u_link * nq));
       const double u1 = uniform_open(birth_key, static_cast<uint64_t>(4 * i + 2));
       const double u2 = uniform_open(birth_key, static_cast<uint64_t>(4 * i + 3));
-      double raw[3];
-      capsule_surface_point(cap, k, u1, u2, raw);
+      capsule_surface_point(cap, k, u1, u2, raw + 3 * i);
       lk[i] = k;
-      project_to_capsule(cap, k, raw, p + 3 * i, nr + 3 * i);
     } else {
-      double moved[3];
-      for (int a = 0; a < 3; ++a) moved[a] = p_in[3 * i + a] + diffusion * noise[3 * i + a];
+      for (int a = 0; a < 3; ++a) raw[3 * i + a] = p_in[3 * i + a] + diffusion * raw[3 * i + a];
       lk[i] = lk_in[i];
-      project_to_capsule(cap, lk_in[i], moved, p + 3 * i, nr + 3 * i);
     }
   }
+  TW_SIMD for (int64_t i = 0; i < n; ++i) project_to_capsule(cap, lk[i], raw + 3 * i, p + 3 * i, nr + 3 * i);
   fit_contacts_block(lf, fs, yp, wp, lk, p, nr, n, f, ll);
   for (int64_t i = 0; i < n; ++i) {
     ll[i] *= -0.5;
