@@ -26,6 +26,34 @@ def robot():
 
 
 # -- the constrained fit -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["baxter_left", "panda"])  # panda: links 0 and 4 have zero-length capsules
+def test_the_compiled_projection_matches_the_surface_beyond_both_ends(name):
+    """The kernel's lane-parallel projection of proposed points onto the capsules (no diffusion, no births: the
+    given points are projected) equals ContactSurface.project on points from 0.6 of a link before its start to
+    0.6 beyond its end (the end cap of the last link, the flat ends of the others, zero-length links), over full
+    blocks and a tail."""
+    from torquewatch import _kernels
+
+    robot = tw.load_robot(name)
+    nq, surface = robot.nq, ContactSurface(robot)
+    rng = np.random.default_rng(0)
+    n = 16 * 5 + 3
+    link = np.resize(np.arange(nq, dtype=np.int32), n)
+    t = rng.uniform(-0.6, 1.6, n)
+    raw = surface.start[link] + t[:, None] * surface.axis[link] + rng.normal(scale=0.05, size=(n, 3))
+    frames = surface.frames(robot.named_poses["mid_range"])
+    out = [np.empty(n, np.int32), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty(n),
+           np.empty(n, np.int32)]
+    _kernels.dynamics_pf_step(frames.rotation, frames.origin, frames.jacobian, surface.start, surface.axis,
+                              surface.radius, surface.u, surface.v, surface.end_cap, link, raw, np.ones(nq),
+                              np.ones(nq), 0.6, 1e-6, 80.0, 0.0, 0.0, 1, 1, *out)
+    point, normal = surface.project(link, raw)
+    np.testing.assert_array_equal(out[0], link)
+    np.testing.assert_allclose(out[1], point, atol=1e-12)
+    np.testing.assert_allclose(out[2], normal, atol=1e-12)
+    assert np.isfinite(out[3]).all() and np.isfinite(out[4]).all()
+
+
 def test_compiled_fit_matches_scipy_nnls_and_respects_cone_and_bound(robot):
     rng = np.random.default_rng(3)
     surface = ContactSurface(robot)

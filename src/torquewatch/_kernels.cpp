@@ -197,7 +197,8 @@ struct LinkFrames {  // the links' placements and frame Jacobians at the current
 };
 
 struct Capsules {  // per link, in the link frame: start (3), axis = end - start (3), radius, tangent basis u, v,
-                   // end_cap (1: the end hemisphere is contact surface)
+                   // end_cap (1: the end hemisphere is contact surface, else exactly 0: project_to_capsule
+                   // multiplies by it)
   const double* start;
   const double* axis;
   const double* radius;

@@ -83,7 +83,8 @@ class LinkFrames:
 class ContactSurface:
     """The contact geometry of a robot (immutable): per link a capsule in the link frame, as arrays
     start (nq, 3), axis = end − start (nq, 3), radius (nq,), a tangent basis u, v (nq, 3) of the axis, and
-    end_cap (nq,) 1.0 where the end hemisphere is contact surface. A link's surface is its cylinder, plus
+    end_cap (nq,) 1.0 where the end hemisphere is contact surface, else 0.0 (exactly: the compiled projection
+    multiplies by it). A link's surface is its cylinder, plus
     the end hemisphere of the last link (the tip): the other ends lie inside the neighbouring link's
     capsule, and a contact there belongs to that neighbour."""
 
