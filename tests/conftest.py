@@ -1,6 +1,10 @@
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+# one BLAS/OpenMP thread per process (before numpy is imported; the CLI subprocesses inherit it): `make test`
+# runs two workers on two cores, and OpenBLAS's idle threads spin on the core the other worker needs
+for _threads in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_threads, "1")
 
 import numpy as np
 import pytest

@@ -104,12 +104,12 @@ def test_an_interrupted_simulation_keeps_its_samples(tmp_path, sig):
 
     import torquewatch as tw
 
-    code, _, err = _interrupt_after(["simulate", "--duration", "600", "--out", str(tmp_path / "run.npz")], 3.0, sig,
+    code, _, err = _interrupt_after(["simulate", "--duration", "600", "--out", str(tmp_path / "run.npz")], 1.0, sig,
                                     after_line="simulating free")
     assert code == 130 and "interrupted at t =" in err and "Traceback" not in err
     log, meta = read_log(tmp_path / "run.npz")
     assert 10.0 < log.duration < 600.0 and meta["scenario"] == "free"
-    code, _, err = _interrupt_after(["simulate", "--duration", "600", "--bag", str(tmp_path / "run.bag")], 3.0, sig,
+    code, _, err = _interrupt_after(["simulate", "--duration", "600", "--bag", str(tmp_path / "run.bag")], 1.0, sig,
                                     after_line="simulating free")
     assert code == 130 and "interrupted" in err
     bag = read_bag(tmp_path / "run.bag", tw.load_robot("baxter_left").joint_names)

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -173,12 +174,18 @@ def _crash_on_the_second_hold(robot_name, arm, scenario, configs, reactions=()):
 
     from torquewatch.evaluate import suite
 
+    finished = Path(os.environ["TW_TEST_PUSH_FINISHED"])
     if scenario.kind == "hold":  # once the push scenario beside it has finished (a broken pool loses the rest)
         import time
 
-        time.sleep(6.0)
+        deadline = time.monotonic() + 300
+        while not finished.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)  # its result on its way to the parent
         os.kill(os.getpid(), signal.SIGKILL)
-    return suite._real_run_scenario(robot_name, arm, scenario, configs, reactions)
+    result = suite._real_run_scenario(robot_name, arm, scenario, configs, reactions)
+    finished.touch()
+    return result
 
 
 def test_a_crashed_worker_is_named_with_its_cause_and_the_finished_scenarios_kept(tmp_path, monkeypatch):
@@ -189,6 +196,7 @@ def test_a_crashed_worker_is_named_with_its_cause_and_the_finished_scenarios_kep
 
     monkeypatch.setattr(suite, "_real_run_scenario", suite._run_scenario, raising=False)
     monkeypatch.setattr(suite, "_run_scenario", _crash_on_the_second_hold)  # forked workers inherit it
+    monkeypatch.setenv("TW_TEST_PUSH_FINISHED", str(tmp_path / "push-finished"))
     with pytest.raises(suite.ScenarioFailed) as failure:
         run_suite("smoke", jobs=2, detectors=("momentum_observer",))
     assert "scenario 2 of 2 (hold on baxter_3pct" in failure.value.task
@@ -196,13 +204,14 @@ def test_a_crashed_worker_is_named_with_its_cause_and_the_finished_scenarios_kep
     kept = failure.value.evaluation
     assert [r["scenario"]["kind"] for r in kept["results"]] == ["push"]
     assert kept["metrics"]["failed"]["cause"] == failure.value.cause and kept["metrics"]["scenarios"] == 1
-    result = CliRunner().invoke(app, ["evaluate", "--suite", "smoke", "--out", str(tmp_path), "--jobs", "2",
+    (tmp_path / "push-finished").unlink()
+    result = CliRunner().invoke(app, ["evaluate", "--suite", "smoke", "--out", str(tmp_path / "ev"), "--jobs", "2",
                                       "--detector", "momentum_observer"])
     assert result.exit_code == 1, result.output
     assert "scenario 2 of 2 (hold on baxter_3pct" in result.output and "SIGKILL" in result.output
     assert "Traceback" not in result.output and "KeyboardInterrupt" not in result.output
-    assert json.loads((tmp_path / "metrics.json").read_text())["scenarios"] == 1
-    assert "failed" in (tmp_path / "report.md").read_text()
+    assert json.loads((tmp_path / "ev" / "metrics.json").read_text())["scenarios"] == 1
+    assert "failed" in (tmp_path / "ev" / "report.md").read_text()
 
 
 def test_a_task_that_raises_is_named_on_every_runner():

@@ -479,3 +479,18 @@ def test_the_compiled_servo_gives_the_python_servos_samples(name, config, obstac
     if obstacle:  # the arm pressed on the box (MuJoCo's contacts, not only the scripted forces)
         assert sum(truth.contact for _, truth in ours[:int(3 * cfg.rate_hz)]) > 1000
     np.testing.assert_allclose(compiled.data.qpos, reference_sim.data.qpos, rtol=0, atol=1e-9)
+
+
+def test_the_compiled_loop_suspends_mujocos_timer_and_gives_it_back(robot):
+    """MuJoCo's profiler timer (the Python bindings install a clock with every MjData) is off while the compiled
+    servo steps (its steps are counted without durations) and on again after it, for MuJoCo called directly."""
+    sim = ArmSimulator(robot, SimConfig(seed=0))
+    step = sim.data.timer[int(mujoco.mjtTimer.mjTIMER_STEP)]
+    sim.command(random_targets(robot, np.random.default_rng(0), 1, start=sim.data.qpos[:robot.nq].copy())[0])
+    counted, timed = int(step.number), float(step.duration)
+    sim.run_steps(200)
+    assert int(step.number) == counted + 200  # the steps ran through MuJoCo's mj_step, unmeasured
+    assert float(step.duration) == timed
+    for _ in range(20):
+        mujoco.mj_step(sim.model, sim.data)
+    assert int(step.number) == counted + 220 and float(step.duration) > timed

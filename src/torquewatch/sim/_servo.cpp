@@ -12,9 +12,46 @@
 // Python objects' own (their `_address`), which must outlive this object.
 #include <mujoco/mujoco.h>
 
+#include <mutex>
+
 #include "../_chain.hpp"
 
 namespace {
+
+// MuJoCo calls its timer callback mjcb_time at every stage of a step (the profiler's mjData.timer), and the Python
+// bindings install one (a clock_gettime) with every MjData: about 7 % of this loop's step went to reading a
+// clock no one reads. While any servo loop runs the callback is suspended (the first loop in saves it, the last
+// one out restores it); mjData.timer then counts these steps without their durations.
+class TimerSuspended {
+ public:
+  TimerSuspended() {
+    std::lock_guard<std::mutex> lock(mutex());
+    if (depth()++ == 0) {
+      saved() = mjcb_time;
+      mjcb_time = nullptr;
+    }
+  }
+  ~TimerSuspended() {
+    std::lock_guard<std::mutex> lock(mutex());
+    if (--depth() == 0) mjcb_time = saved();
+  }
+  TimerSuspended(const TimerSuspended&) = delete;
+  TimerSuspended& operator=(const TimerSuspended&) = delete;
+
+ private:
+  static std::mutex& mutex() {
+    static std::mutex m;
+    return m;
+  }
+  static int& depth() {
+    static int d = 0;
+    return d;
+  }
+  static mjfTime& saved() {
+    static mjfTime f = nullptr;
+    return f;
+  }
+};
 
 using In1i = nb::ndarray<const int32_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
 using Out1u8 = nb::ndarray<uint8_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
@@ -127,6 +164,7 @@ class ServoLoop {
     double* qpos = d_->qpos;
     double* ctrl = d_->ctrl;
     nb::gil_scoped_release release;
+    const TimerSuspended no_timer;
     double qb[kMaxJoints][1] = {}, cs[kMaxJoints][1], sn[kMaxJoints][1], tb[kMaxJoints][1];  // one configuration
     for (int64_t s = 0; s < n; ++s, ++step, ++index) {
       const double* sp = sp_all + std::min(index, n_setpoints - 1) * nq;
