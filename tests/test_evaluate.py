@@ -181,7 +181,7 @@ def _crash_on_the_second_hold(robot_name, arm, scenario, configs, reactions=()):
         deadline = time.monotonic() + 300
         while not finished.exists() and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(1.0)  # its result on its way to the parent
+        time.sleep(2.0)  # its result on its way to the parent
         os.kill(os.getpid(), signal.SIGKILL)
     result = suite._real_run_scenario(robot_name, arm, scenario, configs, reactions)
     finished.touch()

@@ -494,3 +494,56 @@ def test_the_compiled_loop_suspends_mujocos_timer_and_gives_it_back(robot):
     for _ in range(20):
         mujoco.mj_step(sim.model, sim.data)
     assert int(step.number) == counted + 220 and float(step.duration) > timed
+
+
+def test_loops_on_two_threads_give_mujocos_timer_back_once_both_are_done(robot):
+    """Two servo loops overlapping on two threads (the GIL is released while they step): the timer comes back
+    after the last one, not when the first one ends (nor lost when their suspensions interleave)."""
+    import threading
+
+    sims = [ArmSimulator(robot, SimConfig(seed=seed)) for seed in (1, 2)]
+    for sim in sims:
+        sim.command(random_targets(robot, np.random.default_rng(0), 1, start=sim.data.qpos[:robot.nq].copy())[0])
+
+    def run(sim):
+        for _ in range(200):
+            sim.run_steps(50)
+
+    threads = [threading.Thread(target=run, args=(sim,)) for sim in sims]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    step = sims[0].data.timer[int(mujoco.mjtTimer.mjTIMER_STEP)]
+    timed = float(step.duration)
+    for _ in range(20):
+        mujoco.mj_step(sims[0].model, sims[0].data)
+    assert float(step.duration) > timed
+
+
+def test_a_timer_installed_while_the_loop_runs_is_kept(robot):
+    """A profiler callback that the user installs while a servo loop steps on another thread is the one MuJoCo calls
+    afterwards: the loop's end does not put back the one it suspended."""
+    import threading
+    import time
+
+    sim = ArmSimulator(robot, SimConfig(seed=3))
+    sim.command(random_targets(robot, np.random.default_rng(0), 1, start=sim.data.qpos[:robot.nq].copy())[0])
+    calls = []
+
+    def user_timer() -> float:
+        calls.append(1)
+        return time.perf_counter()
+
+    worker = threading.Thread(target=sim.run_steps, args=(40_000,))
+    try:
+        worker.start()
+        time.sleep(0.02)  # the loop is stepping (about 0.2 s of work; then slower: the callback takes the GIL)
+        mujoco.set_mjcb_time(user_timer)
+        worker.join()
+        before = len(calls)  # it was called by the rest of the loop's steps too
+        mujoco.mj_step(sim.model, sim.data)
+        assert len(calls) > before  # the user's callback, not the bindings' clock the loop had suspended
+    finally:
+        worker.join()
+        mujoco.set_mjcb_time(None)

@@ -19,9 +19,11 @@
 namespace {
 
 // MuJoCo calls its timer callback mjcb_time at every stage of a step (the profiler's mjData.timer), and the Python
-// bindings install one (a clock_gettime) with every MjData: about 7 % of this loop's step went to reading a
-// clock no one reads. While any servo loop runs the callback is suspended (the first loop in saves it, the last
-// one out restores it); mjData.timer then counts these steps without their durations.
+// bindings install one (a clock_gettime) when an MjData is created and none is set: about 7 % of this loop's step
+// went to reading a clock no one reads. While any servo loop runs the callback is suspended (the first loop in
+// saves it, the last one out restores it, unless another callback was installed meanwhile); mjData.timer then
+// counts these steps without their durations. The callback is one pointer for the process: other threads'
+// MuJoCo steps are not timed meanwhile either (a step straddling the switch gets a meaningless duration).
 class TimerSuspended {
  public:
   TimerSuspended() {
@@ -33,7 +35,7 @@ class TimerSuspended {
   }
   ~TimerSuspended() {
     std::lock_guard<std::mutex> lock(mutex());
-    if (--depth() == 0) mjcb_time = saved();
+    if (--depth() == 0 && mjcb_time == nullptr) mjcb_time = saved();
   }
   TimerSuspended(const TimerSuspended&) = delete;
   TimerSuspended& operator=(const TimerSuspended&) = delete;
