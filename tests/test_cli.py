@@ -41,6 +41,23 @@ def test_bench_quick_json_schema():
         assert abs(row["speedup_vs_pinocchio_loop"] - row["pinocchio_loop_us"] / row["us"]) < 1e-6 * row["speedup_vs_pinocchio_loop"]
 
 
+def test_bench_table_gives_the_simulators_real_time_factor():
+    """The table (not only the JSON) says how many times real time the simulator ran: n steps of 1 ms."""
+    result = subprocess.run([sys.executable, "-m", "torquewatch", "bench", "--quick", "--kernel", "simulate",
+                             "--kernel", "residual_update"], capture_output=True, text=True, timeout=600,
+                            env={**__import__("os").environ, "COLUMNS": "200"})
+    assert result.returncode == 0, result.stderr
+    assert "real time" in result.stdout
+    rows = [[cell.strip() for cell in line.split("│")[1:-1]] for line in result.stdout.splitlines()
+            if line.startswith("│")]
+    simulate = {int(row[1]): row for row in rows if row[0] == "simulate"}
+    assert set(simulate) == {100, 1000, 10000}
+    for n, row in simulate.items():
+        assert row[5].endswith("×") and abs(float(row[5][:-1]) - n * 1e3 / float(row[2])) <= 0.6  # both rounded
+    assert [row[1] for row in rows if row[0] == "residual_update"] == ["1"]  # a per-sample update: no factor
+    assert [row[5] for row in rows if row[0] == "residual_update"] == [""]
+
+
 import pytest
 
 

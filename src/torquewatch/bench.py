@@ -15,7 +15,8 @@ import numpy as np
 
 from .model import Robot
 
-__all__ = ["BenchResult", "run_benchmarks", "cpu_description", "register_benchmark", "detector_stream"]
+__all__ = ["BenchResult", "run_benchmarks", "benchmark_sizes", "cpu_description", "register_benchmark",
+           "detector_stream"]
 
 SIZES = (100, 1000, 10000)
 
@@ -139,6 +140,11 @@ def _compare(ours: Callable[[], object], reference: Callable[[], object], repeat
     return best_ours, best_ref
 
 
+def benchmark_sizes(name: str, sizes: Iterable[int] = SIZES) -> tuple[int, ...]:
+    """The sizes ``name`` runs at when ``sizes`` are asked (a per-sample benchmark has its own: ``(1,)``)."""
+    return _FIXED_SIZES.get(name, tuple(sizes))
+
+
 def available_benchmarks() -> list[str]:
     """Names of the registered benchmarks (importing the detectors registers theirs)."""
     import importlib
@@ -169,7 +175,7 @@ def run_benchmarks(robot: Robot, *, kernels: Iterable[str] | None = None, sizes:
     results = []
     sizes = tuple(sizes)
     for name in names:
-        for n in _FIXED_SIZES.get(name, sizes):
+        for n in benchmark_sizes(name, sizes):
             if progress:
                 progress(name, n)
             ours, reference = _BENCHMARKS[name](robot, n, rng)

@@ -114,9 +114,10 @@ def bench(
     from .model import load_robot
 
     model = load_robot(robot)
-    names = kernel or bench_module.available_benchmarks()
+    known = bench_module.available_benchmarks()  # imports the modules that register theirs (and their sizes)
+    names = kernel or known
     with Progress(console=err_console, transient=True) as progress:
-        task = progress.add_task("benchmarking", total=len(names) * len(bench_module.SIZES))
+        task = progress.add_task("benchmarking", total=sum(len(bench_module.benchmark_sizes(name)) for name in names))
 
         def step(name: str, n: int) -> None:
             progress.update(task, advance=1, description=f"{name} n={n}")
@@ -128,11 +129,18 @@ def bench(
         _print_json(payload)
         return
     table = Table(title=f"torquewatch bench ({payload['cpu']}; {model.name})")
-    for column in ("kernel", "n", "ours (µs)", "Pinocchio loop (µs)", "speed-up"):
+    columns = ["kernel", "n", "ours (µs)", "Pinocchio loop (µs)", "speed-up"]
+    real_time = any("real_time_factor" in row for row in payload["results"])  # simulate: n steps of 1 ms
+    if real_time:
+        columns.append("real time")
+    for column in columns:
         table.add_column(column, justify="left" if column == "kernel" else "right")
-    for r in results:
-        table.add_row(r.kernel, str(r.n), f"{r.us:.1f}", f"{r.pinocchio_loop_us:.1f}",
-                      f"{r.speedup_vs_pinocchio_loop:.1f}×")
+    for row in payload["results"]:
+        cells = [row["kernel"], str(row["n"]), f"{row['us']:.1f}", f"{row['pinocchio_loop_us']:.1f}",
+                 f"{row['speedup_vs_pinocchio_loop']:.1f}×"]
+        if real_time:
+            cells.append(f"{row['real_time_factor']:.0f}×" if "real_time_factor" in row else "")
+        table.add_row(*cells)
     out_console.print(table)
     out_console.print(f"first call in a new process (import, load, gravity): {payload['first_call_s']:.2f} s")
 
