@@ -143,11 +143,12 @@ inline void sincos_lane(double x, double& s_out, double& c_out) {
   const double cr = 1.0 - 0.5 * z + z * z * (4.16666666666666019037e-02 + z * (-1.38888888888741095749e-03 +
                     z * (2.48015872894767294178e-05 + z * (-2.75573143513906633035e-07 +
                     z * (2.08757232129817482790e-09 + z * -1.13596475577881948265e-11)))));
-  // quadrant n mod 4: odd swaps sin and cos; bit 1 flips sin's sign, bit 1 of n + 1 flips cos's
-  const int64_t quadrant = static_cast<int64_t>(n);
-  const bool swap = (quadrant & 1) != 0;
-  const uint64_t sin_sign = static_cast<uint64_t>(quadrant & 2) << 62;
-  const uint64_t cos_sign = static_cast<uint64_t>((quadrant + 1) & 2) << 62;
+  // quadrant n mod 4: odd swaps sin and cos; bit 1 flips sin's sign, bit 1 of n + 1 (= bit 1 xor bit 0) cos's
+  const uint64_t quadrant = static_cast<uint64_t>(static_cast<int64_t>(n));
+  const uint64_t odd = quadrant << 63;
+  const bool swap = odd != 0;
+  const uint64_t sin_sign = (quadrant >> 1) << 63;
+  const uint64_t cos_sign = sin_sign ^ odd;
   const double s = swap ? cr : sr;
   const double c = swap ? sr : cr;
   s_out = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, s) ^ sin_sign);
