@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 
@@ -45,7 +46,7 @@ def test_bench_table_gives_the_simulators_real_time_factor():
     """The table (not only the JSON) says how many times real time the simulator ran: n steps of 1 ms."""
     result = subprocess.run([sys.executable, "-m", "torquewatch", "bench", "--quick", "--kernel", "simulate",
                              "--kernel", "residual_update"], capture_output=True, text=True, timeout=600,
-                            env={**__import__("os").environ, "COLUMNS": "200"})
+                            env={**os.environ, "COLUMNS": "200"})
     assert result.returncode == 0, result.stderr
     assert "real time" in result.stdout
     rows = [[cell.strip() for cell in line.split("│")[1:-1]] for line in result.stdout.splitlines()
@@ -84,7 +85,6 @@ def test_missing_file_is_one_line_and_exit_1(tmp_path):
 
 def _interrupt_after(args, seconds, sig, *, after_line=None):
     """Run the CLI, send ``sig`` ``seconds`` after it started (or after it printed ``after_line`` on stderr)."""
-    import os
     import signal
     import threading
     import time

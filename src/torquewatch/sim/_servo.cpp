@@ -24,35 +24,25 @@ namespace {
 // saves it, the last one out restores it, unless another callback was installed meanwhile); mjData.timer then
 // counts these steps without their durations. The callback is one pointer for the process: other threads'
 // MuJoCo steps are not timed meanwhile either (a step straddling the switch gets a meaningless duration).
+std::mutex timer_mutex;            // guards the three below
+int timer_suspensions = 0;         // servo loops running
+mjfTime timer_saved = nullptr;     // the callback they suspended
+
 class TimerSuspended {
  public:
   TimerSuspended() {
-    std::lock_guard<std::mutex> lock(mutex());
-    if (depth()++ == 0) {
-      saved() = mjcb_time;
+    std::lock_guard<std::mutex> lock(timer_mutex);
+    if (timer_suspensions++ == 0) {
+      timer_saved = mjcb_time;
       mjcb_time = nullptr;
     }
   }
   ~TimerSuspended() {
-    std::lock_guard<std::mutex> lock(mutex());
-    if (--depth() == 0 && mjcb_time == nullptr) mjcb_time = saved();
+    std::lock_guard<std::mutex> lock(timer_mutex);
+    if (--timer_suspensions == 0 && mjcb_time == nullptr) mjcb_time = timer_saved;
   }
   TimerSuspended(const TimerSuspended&) = delete;
   TimerSuspended& operator=(const TimerSuspended&) = delete;
-
- private:
-  static std::mutex& mutex() {
-    static std::mutex m;
-    return m;
-  }
-  static int& depth() {
-    static int d = 0;
-    return d;
-  }
-  static mjfTime& saved() {
-    static mjfTime f = nullptr;
-    return f;
-  }
 };
 
 using In1i = nb::ndarray<const int32_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
