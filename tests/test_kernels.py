@@ -95,6 +95,61 @@ def test_non_contiguous_and_integer_inputs(baxter, rng):
     np.testing.assert_allclose(baxter.gravity([0, 0, 0, 0, 0, 0, 0]), baxter.gravity(np.zeros(7)))
 
 
+def test_inputs_of_any_dtype_and_layout_are_converted_outputs_are_not(baxter, rng):
+    """The binding takes C-contiguous float64 through the buffer protocol and converts other inputs (a copy for
+    the call); an output it cannot write in place (another dtype or layout, read-only) is refused, never copied."""
+    q = baxter.random_configuration(70, rng)  # the 512-bit build's full blocks and a tail
+    expected = baxter.gravity(q)
+    frozen = q.copy()
+    frozen.setflags(write=False)
+    for variant in (np.asfortranarray(q), q[::-1][::-1], q.tolist(), frozen):
+        np.testing.assert_array_equal(baxter.gravity(variant), expected)
+    single = q.astype(np.float32)
+    np.testing.assert_array_equal(baxter.gravity(single), baxter.gravity(single.astype(np.float64)))
+    out = np.empty((70, 7))
+    assert baxter.kernels.gravity(single, out) and np.array_equal(out, baxter.gravity(single.astype(np.float64)))
+    read_only = np.empty((70, 7))
+    read_only.setflags(write=False)
+    for bad_out in (np.empty((70, 7), np.float32), np.empty((70, 7), order="F"), read_only):
+        with pytest.raises(TypeError):
+            baxter.kernels.gravity(q, bad_out)
+        with pytest.raises(tw.InputError, match="out:"):
+            kernels.gravity(baxter.kernels, q, out=bad_out)
+    with pytest.raises(tw.InputError, match="out:"):  # the same size, another shape
+        kernels.gravity(baxter.kernels, q[:4], out=np.empty((7, 4)))
+    with pytest.raises(ValueError):
+        baxter.kernels.gravity(q[:4], np.empty(28))
+
+
+def test_long_chains_take_the_general_transposes(rng):
+    """Chains of more than 8 joints take the table gathers (the 512-bit build transposes 8 x 8 in registers up to
+    8 joints): a random 12-joint chain, per-sample and batched builds, against Pinocchio; NaN found at joint 10."""
+    import pinocchio as pin
+
+    model = pin.Model()
+    parent, names = 0, []
+    for j in range(12):
+        placement = pin.SE3(pin.rpy.rpyToMatrix(*rng.uniform(-np.pi, np.pi, 3)), rng.uniform(-0.2, 0.2, 3))
+        axis = (pin.JointModelRX(), pin.JointModelRY(), pin.JointModelRZ())[j % 3]
+        parent = model.addJoint(parent, axis, placement, f"joint_{j}")
+        model.appendBodyToJoint(parent, pin.Inertia.Random(), pin.SE3.Identity())
+        model.addFrame(pin.Frame(f"link_{j}", parent, 0, pin.SE3.Identity(), pin.FrameType.BODY))
+        names.append(f"link_{j}")
+    model.lowerPositionLimit[:], model.upperPositionLimit[:] = -np.pi, np.pi
+    model.velocityLimit[:], model.effortLimit[:] = 2.0, 100.0
+    robot = tw.Robot(model, name="long_chain", urdf_path=None, base=None, tip=None, link_names=names)
+    data = model.createData()
+    for n in (20, 100):
+        q, qd, qdd = _random_state(robot, n, rng)
+        gravity = np.array([pin.computeGeneralizedGravity(model, data, row) for row in q])
+        np.testing.assert_allclose(robot.gravity(q), gravity, rtol=0, atol=TOL)
+        torque = np.array([pin.rnea(model, data, a, b, c) for a, b, c in zip(q, qd, qdd)])
+        np.testing.assert_allclose(robot.inverse_dynamics(q, qd, qdd), torque, rtol=0, atol=TOL)
+        q[13, 10] = np.nan
+        with pytest.raises(tw.InputError, match=r"q: non-finite value \(NaN or inf\) at index \(13, 10\)"):
+            robot.gravity(q)
+
+
 def test_out_argument_is_filled(baxter, rng):
     q = baxter.random_configuration(4, rng)
     out = np.empty((4, 7))

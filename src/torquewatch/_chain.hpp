@@ -4,7 +4,8 @@
 #pragma once
 
 #include <nanobind/nanobind.h>
-#include <nanobind/ndarray.h>
+
+#include "_arrays.hpp"
 
 #include <algorithm>
 #include <cmath>
@@ -17,6 +18,15 @@
 namespace nb = nanobind;
 
 #define TW_SIMD _Pragma("omp simd")
+
+// bytes per vector of the hand-vectorized code (Vec below): 64 in the 512-bit unit (_kernels_wide.cpp defines it)
+#ifndef TW_VECTOR_BYTES
+#define TW_VECTOR_BYTES 32
+#endif
+#if TW_VECTOR_BYTES == 64 && defined(__AVX512F__)
+#include <immintrin.h>
+#define TW_TRANSPOSE_8X8 1  // gather/scatter of full blocks by 8 x 8 transposes in registers
+#endif
 
 // The types (named: the per-sample and the wide translation units of _kernels share them); the functions below
 // are in an anonymous namespace, compiled by each unit with its own flags.
@@ -74,14 +84,15 @@ namespace {
 
 using namespace torquewatch;  // NOLINT: the shared types and constants
 
-using In2 = nb::ndarray<const double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
-using In1 = nb::ndarray<const double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
-using In3 = nb::ndarray<const double, nb::ndim<3>, nb::c_contig, nb::device::cpu>;
-using Out2 = nb::ndarray<double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
-using Out1 = nb::ndarray<double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
-using Out3 = nb::ndarray<double, nb::ndim<3>, nb::c_contig, nb::device::cpu>;
-using InRows = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;   // (nq,) or (N, nq)
-using OutRows = nb::ndarray<double, nb::c_contig, nb::device::cpu>;
+// array arguments: C-contiguous float64 through the buffer protocol (_arrays.hpp); Out* must be writable
+using In1 = Array<const double, 1>;
+using In2 = Array<const double, 2>;
+using In3 = Array<const double, 3>;
+using Out1 = Array<double, 1>;
+using Out2 = Array<double, 2>;
+using Out3 = Array<double, 3>;
+using InRows = Array<const double>;  // (nq,) or (N, nq)
+using OutRows = Array<double>;
 
 // NaN or inf, tested on the exponent bits (all ones): -ffast-math may fold std::isfinite and comparisons with
 // NaN away, but not integer tests
@@ -93,10 +104,52 @@ inline bool non_finite(double x) {
 // ---------------------------------------------------------------------------------------------
 // Block helpers: gather (N, nq) rows into [nq][kBlock] lanes, padding the tail with zeros.
 // Returns false when a value is NaN or inf.
+#if TW_TRANSPOSE_8X8
+// rows r[k] (8 values each) -> columns c[i] = (r[0][i], ..., r[7][i]): unpacks of row pairs, then two-source
+// permutes of 128-bit pairs, then of 256-bit halves (24 shuffles; vector gathers cost about twice that)
+inline void transpose8x8(const __m512d (&r)[8], __m512d (&c)[8]) {
+  __m512d t[8], u[8];
+  for (int k = 0; k < 4; ++k) {  // t[2k]: even columns of rows 2k, 2k+1; t[2k+1]: odd columns
+    t[2 * k] = _mm512_unpacklo_pd(r[2 * k], r[2 * k + 1]);
+    t[2 * k + 1] = _mm512_unpackhi_pd(r[2 * k], r[2 * k + 1]);
+  }
+  const __m512i low_pairs = _mm512_setr_epi64(0, 1, 8, 9, 4, 5, 12, 13);
+  const __m512i high_pairs = _mm512_setr_epi64(2, 3, 10, 11, 6, 7, 14, 15);
+  for (int h = 0; h < 2; ++h)  // rows 4h..4h+3: u[4h] columns 0|4, u[4h+1] 2|6, u[4h+2] 1|5, u[4h+3] 3|7
+    for (int odd = 0; odd < 2; ++odd) {
+      u[4 * h + 2 * odd] = _mm512_permutex2var_pd(t[4 * h + odd], low_pairs, t[4 * h + 2 + odd]);
+      u[4 * h + 2 * odd + 1] = _mm512_permutex2var_pd(t[4 * h + odd], high_pairs, t[4 * h + 2 + odd]);
+    }
+  constexpr int kColumnOf[4] = {0, 2, 1, 3};  // u[k] and u[k + 4] hold columns kColumnOf[k] | kColumnOf[k] + 4
+  for (int k = 0; k < 4; ++k) {
+    c[kColumnOf[k]] = _mm512_shuffle_f64x2(u[k], u[k + 4], 0x44);
+    c[kColumnOf[k] + 4] = _mm512_shuffle_f64x2(u[k], u[k + 4], 0xEE);
+  }
+}
+#endif
+
 inline bool gather(const Chain& ch, const double* src, int n_rows, int row0, double (*dst)[kBlock]) {
   const int nq = ch.nq;
   const int valid = std::min(kBlock, n_rows - row0);
   uint64_t exponent_all_ones = 0;
+#if TW_TRANSPOSE_8X8
+  if (valid == kBlock && nq <= 8) {  // rows by masked loads (zeros past nq), 8 at a time
+    const __mmask8 row_mask = static_cast<__mmask8>((1u << nq) - 1u);
+    const __m512i exponent = _mm512_set1_epi64(0x7FF0000000000000ll);
+    __mmask8 non_finite_lanes = 0;
+    for (int g = 0; g < kBlock; g += 8) {
+      __m512d r[8], c[8];
+      for (int k = 0; k < 8; ++k) {
+        r[k] = _mm512_maskz_loadu_pd(row_mask, src + static_cast<int64_t>(row0 + g + k) * nq);
+        const __m512i bits = _mm512_and_si512(_mm512_castpd_si512(r[k]), exponent);
+        non_finite_lanes |= _mm512_cmpeq_epi64_mask(bits, exponent);
+      }
+      transpose8x8(r, c);
+      for (int j = 0; j < nq; ++j) _mm512_store_pd(dst[j] + g, c[j]);
+    }
+    return non_finite_lanes == 0;
+  }
+#endif
   if (valid == kBlock) {
     const double* base = src + static_cast<int64_t>(row0) * nq;
     // finiteness over the block's contiguous kBlock * nq values (one vector reduction), then the transpose
@@ -118,6 +171,18 @@ inline bool gather(const Chain& ch, const double* src, int n_rows, int row0, dou
 inline void scatter(const Chain& ch, const double (*src)[kBlock], int n_rows, int row0, double* dst) {
   const int nq = ch.nq;
   const int valid = std::min(kBlock, n_rows - row0);
+#if TW_TRANSPOSE_8X8
+  if (valid == kBlock && nq <= 8) {  // the gather's transpose back, rows by masked stores
+    const __mmask8 row_mask = static_cast<__mmask8>((1u << nq) - 1u);
+    for (int g = 0; g < kBlock; g += 8) {
+      __m512d c[8], r[8];
+      for (int j = 0; j < 8; ++j) c[j] = j < nq ? _mm512_load_pd(src[j] + g) : _mm512_setzero_pd();
+      transpose8x8(c, r);
+      for (int k = 0; k < 8; ++k) _mm512_mask_storeu_pd(dst + static_cast<int64_t>(row0 + g + k) * nq, row_mask, r[k]);
+    }
+    return;
+  }
+#endif
   if (valid == kBlock) {
     double* base = dst + static_cast<int64_t>(row0) * nq;
     const double* lanes = src[0];
@@ -183,12 +248,97 @@ inline void sincos_block(int nq, const double (*q)[L], double (*cs)[L], double (
 }
 
 // ---------------------------------------------------------------------------------------------
+// A block's lanes as whole vectors (GCC vector extensions) of TW_VECTOR_BYTES. Code written over these keeps a chain's running values in registers
+// across the joints, where loops over lanes per joint would store and reload them at every joint.
+typedef double Vec __attribute__((vector_size(TW_VECTOR_BYTES)));
+constexpr int kVecLanes = TW_VECTOR_BYTES / 8;
+constexpr int kVecs = kBlock / kVecLanes;  // vectors per block, independent chains in flight
+static_assert(kBlock % kVecLanes == 0, "a block holds whole vectors");
+
+inline Vec load_vec(const double* p) {
+  Vec v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+inline void store_vec(double* p, Vec v) { std::memcpy(p, &v, sizeof v); }
+inline Vec splat(double x) { return Vec{} + x; }
+
+// ---------------------------------------------------------------------------------------------
+// Gravity torque g(q) for one block of kBlock lanes, over whole vectors (the recursions of gravity_block below,
+// the same operations in the same order: the same results): the frame's gravity and the subtree moment stay in
+// registers from joint to joint; only g_j's x and y (for the backward pass) and the torques go to memory.
+inline void gravity_block_vectors(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[kBlock],
+                                  double (*tau)[kBlock]) {
+  const int nq = ch.nq;
+  Vec gx[kMaxJoints][kVecs], gy[kMaxJoints][kVecs];
+  Vec px[kVecs], py[kVecs], pz[kVecs];  // g_{j-1}, then g_j
+  for (int j = 0; j < nq; ++j) {
+    const Joint& Jj = ch.J[j];
+    const double* R = Jj.R;
+    for (int v = 0; v < kVecs; ++v) {
+      const Vec c = load_vec(cs[j] + v * kVecLanes), s = load_vec(sn[j] + v * kVecLanes);
+      Vec vx, vy, vz;
+      if (j == 0) {  // v = R_0^T g is a constant
+        vx = splat(ch.g0[0]);
+        vy = splat(ch.g0[1]);
+        vz = splat(ch.g0[2]);
+      } else if (Jj.permutation) {  // v = R^T p: v_b = sgn[a] p_a for the row a with col[a] = b
+        const int a0 = Jj.row_of[0], a1 = Jj.row_of[1], a2 = Jj.row_of[2];  // uniform selects, not an indexed array
+        vx = Jj.sgn[a0] * (a0 == 0 ? px[v] : (a0 == 1 ? py[v] : pz[v]));
+        vy = Jj.sgn[a1] * (a1 == 0 ? px[v] : (a1 == 1 ? py[v] : pz[v]));
+        vz = Jj.sgn[a2] * (a2 == 0 ? px[v] : (a2 == 1 ? py[v] : pz[v]));
+      } else {
+        vx = R[0] * px[v] + R[3] * py[v] + R[6] * pz[v];  // v = R^T p
+        vy = R[1] * px[v] + R[4] * py[v] + R[7] * pz[v];
+        vz = R[2] * px[v] + R[5] * py[v] + R[8] * pz[v];
+      }
+      gx[j][v] = px[v] = c * vx + s * vy;  // Rz(q)^T v
+      gy[j][v] = py[v] = -s * vx + c * vy;
+      pz[v] = vz;
+    }
+  }
+  Vec hx[kVecs], hy[kVecs], hz[kVecs];
+  for (int j = nq - 1; j >= 0; --j) {
+    const Joint& Jj = ch.J[j];
+    for (int v = 0; v < kVecs; ++v) {
+      if (j == nq - 1) {
+        hx[v] = splat(Jj.h_const[0]);
+        hy[v] = splat(Jj.h_const[1]);
+        hz[v] = splat(Jj.h_const[2]);
+      } else {
+        const Joint& Jc = ch.J[j + 1];
+        const double* R = Jc.R;
+        const Vec c = load_vec(cs[j + 1] + v * kVecLanes), s = load_vec(sn[j + 1] + v * kVecLanes);
+        const Vec ux = c * hx[v] - s * hy[v];  // u = Rz(q_child) h_child
+        const Vec uy = s * hx[v] + c * hy[v];
+        const Vec uz = hz[v];
+        if (Jc.permutation) {  // h = h_const + R u: (R u)_a = sgn[a] u_col[a]
+          const int c0 = Jc.col[0], c1 = Jc.col[1], c2 = Jc.col[2];
+          hx[v] = Jj.h_const[0] + Jc.sgn[0] * (c0 == 0 ? ux : (c0 == 1 ? uy : uz));
+          hy[v] = Jj.h_const[1] + Jc.sgn[1] * (c1 == 0 ? ux : (c1 == 1 ? uy : uz));
+          hz[v] = Jj.h_const[2] + Jc.sgn[2] * (c2 == 0 ? ux : (c2 == 1 ? uy : uz));
+        } else {
+          hx[v] = Jj.h_const[0] + R[0] * ux + R[1] * uy + R[2] * uz;
+          hy[v] = Jj.h_const[1] + R[3] * ux + R[4] * uy + R[5] * uz;
+          hz[v] = Jj.h_const[2] + R[6] * ux + R[7] * uy + R[8] * uz;
+        }
+      }
+      store_vec(tau[j] + v * kVecLanes, hy[v] * gx[j][v] - hx[v] * gy[j][v]);
+    }
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
 // Gravity torque g(q) for one block.
 //   forward:  gravity vector in each joint frame, g_j = Rz(q_j)^T R_j^T g_{j-1}
 //   backward: subtree first moment h_j = m_j c_j + M_{j+1} p_{j+1} + R_{j+1} Rz(q_{j+1}) h_{j+1}
 //   torque:   g(q)_j = dV/dq_j = -e_z . (h_j x g_j)
 template <int L = kBlock>
 void gravity_block(const Chain& ch, const double (*cs)[L], const double (*sn)[L], double (*tau)[L]) {
+  if constexpr (L == kBlock) {
+    gravity_block_vectors(ch, cs, sn, tau);
+    return;
+  }
   const int nq = ch.nq;
   alignas(64) double gx[kMaxJoints][L], gy[kMaxJoints][L], gz[kMaxJoints][L];
   for (int j = 0; j < nq; ++j) {
@@ -267,7 +417,8 @@ void gravity_block(const Chain& ch, const double (*cs)[L], const double (*sn)[L]
 }
 
 // ---------------------------------------------------------------------------------------------
-Chain make_chain(In3 R, In2 p, In1 mass, In2 com, In3 inertia, In1 armature, In1 gravity) {
+Chain make_chain(const In3& R, const In2& p, const In1& mass, const In2& com, const In3& inertia, const In1& armature,
+                 const In1& gravity) {
   const int nq = static_cast<int>(mass.shape(0));
   if (nq < 1 || nq > kMaxJoints) throw std::invalid_argument("chain must have 1..16 joints");
   Chain ch;

@@ -4,8 +4,9 @@
 // joint turns about its own local z. Configurations are processed in blocks of kBlock lanes held in
 // structure-of-arrays form ([joint][lane]); every inner loop runs over lanes and is `omp simd`.
 //
-// The kernels trust their inputs: shapes, finiteness and contiguity are checked in Python
-// (torquewatch.kernels) before any call, because fast-math code does not see NaN.
+// Arguments are C-contiguous arrays of the declared dtype (_arrays.hpp: inputs converted, outputs refused); each
+// entry point checks the shapes it reads, and gravity and RNEA report NaN or inf (tested on the exponent bits:
+// fast-math code does not see NaN). torquewatch.kernels turns a refusal into an InputError that names the field.
 #include "_chain.hpp"
 
 namespace {
@@ -124,8 +125,10 @@ class ChainKernels {
   // Configurations as rows of nq values: an (nq,) or (N, nq) array (the Python side checks shapes and names
   // the field; this guards the memory)
   int rows(const InRows& q, const OutRows& out) const {
-    if (q.ndim() < 1 || q.shape(q.ndim() - 1) != static_cast<size_t>(ch_.nq) || out.size() != q.size())
-      throw std::invalid_argument("q, out: expected rows of nq values, of the same size");
+    bool same = (q.ndim() == 1 || q.ndim() == 2) && q.shape(q.ndim() - 1) == static_cast<size_t>(ch_.nq) &&
+                out.ndim() == q.ndim();
+    for (size_t axis = 0; same && axis < q.ndim(); ++axis) same = out.shape(axis) == q.shape(axis);
+    if (!same) throw std::invalid_argument("q, out: expected (nq,) or (N, nq), the same shape");
     return static_cast<int>(q.size() / ch_.nq);
   }
 
@@ -138,7 +141,10 @@ class ChainKernels {
 
   bool inverse_dynamics(InRows q, InRows qd, InRows qdd, OutRows out) const {
     const int n = rows(q, out);
-    if (qd.size() != q.size() || qdd.size() != q.size()) throw std::invalid_argument("qd, qdd: sizes differ from q's");
+    bool same = qd.ndim() == q.ndim() && qdd.ndim() == q.ndim();
+    for (size_t axis = 0; same && axis < q.ndim(); ++axis)
+      same = qd.shape(axis) == q.shape(axis) && qdd.shape(axis) == q.shape(axis);
+    if (!same) throw std::invalid_argument("qd, qdd: expected the shape of q");
     nb::gil_scoped_release release;
     return n >= kWideRows ? inverse_dynamics_rows_wide(ch_, q.data(), qd.data(), qdd.data(), n, out.data())
                           : inverse_dynamics_rows(ch_, q.data(), qd.data(), qdd.data(), n, out.data());
@@ -513,8 +519,8 @@ void draw_birth_uniforms(uint64_t seed, uint64_t step, Out1 out) {
   for (int64_t i = 0; i < static_cast<int64_t>(out.shape(0)); ++i) out(i) = uniform_open(key, static_cast<uint64_t>(i));
 }
 
-using In1i = nb::ndarray<const int32_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
-using Out1i = nb::ndarray<int32_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+using In1i = Array<const int32_t, 1>;
+using Out1i = Array<int32_t, 1>;
 
 // Fit every hypothesis (link[i], point[i], normal[i]) to y: force_out (P, 3), cost_out (P,).
 void contact_fit(In3 rotation, In2 origin, In3 jacobian, In1i link, In2 point, In2 normal, In1 y, In1 weight,
@@ -606,12 +612,11 @@ NB_MODULE(_kernels, m) {
            nb::arg("armature"), nb::arg("gravity"))
       .def_prop_ro("nq", &ChainKernels::nq)
       .def("gravity", &ChainKernels::gravity, nb::arg("q"), nb::arg("out"))
-      // outputs .noconvert(): a non-contiguous or non-float64 array is refused, not silently copied and lost
       .def("momentum_terms", &ChainKernels::momentum_terms, nb::arg("q"), nb::arg("qd"),
-           nb::arg("momentum_out").noconvert(), nb::arg("coriolis_gravity_out").noconvert())
+           nb::arg("momentum_out"), nb::arg("coriolis_gravity_out"))
       .def("set_link_offsets", &ChainKernels::set_link_offsets, nb::arg("rotation"), nb::arg("translation"))
-      .def("link_frames", &ChainKernels::link_frames, nb::arg("q"), nb::arg("rotation_out").noconvert(),
-           nb::arg("origin_out").noconvert(), nb::arg("jacobian_out").noconvert())
+      .def("link_frames", &ChainKernels::link_frames, nb::arg("q"), nb::arg("rotation_out"),
+           nb::arg("origin_out"), nb::arg("jacobian_out"))
       .def("inverse_dynamics", &ChainKernels::inverse_dynamics, nb::arg("q"), nb::arg("qd"), nb::arg("qdd"),
            nb::arg("out"))
       .def("seed_pf_step", &ChainKernels::seed_pf_step, nb::arg("q_ref"), nb::arg("tau"), nb::arg("sigma_q"),
@@ -620,7 +625,7 @@ NB_MODULE(_kernels, m) {
   m.def("draw_truncated_normal", &draw_truncated_normal, nb::arg("seed"), nb::arg("step"), nb::arg("out"));
   m.def("resampling_offset", &resampling_offset, nb::arg("seed"), nb::arg("step"));
   m.def("systematic_indices", &systematic_indices_of, nb::arg("cdf"), nb::arg("u0"),
-        nb::arg("index_out").noconvert());
+        nb::arg("index_out"));
   m.def("draw_birth_uniforms", &draw_birth_uniforms, nb::arg("seed"), nb::arg("step"), nb::arg("out"));
   m.def("contact_fit", &contact_fit, nb::arg("rotation"), nb::arg("origin"), nb::arg("jacobian"), nb::arg("link"),
         nb::arg("point"), nb::arg("normal"), nb::arg("y"), nb::arg("weight"), nb::arg("mu"), nb::arg("ridge"),

@@ -2,6 +2,7 @@
 // particles at once, where the vector width pays. The per-sample kernels (_kernels.cpp) use 256-bit vectors:
 // AVX-512 arithmetic lowers the core's clock for a while, and the Python code around a per-sample call (the
 // detectors' updates) then runs slower too.
+#define TW_VECTOR_BYTES 64  // 512-bit vectors in this unit
 #include "_chain.hpp"
 
 #include <immintrin.h>

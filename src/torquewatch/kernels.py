@@ -1,7 +1,9 @@
 """Pure batched dynamics kernels over ``(N, nq)`` arrays (compiled, SIMD over configurations).
 
-The compiled code (``torquewatch._kernels``) trusts its inputs; the functions here check shapes and
-finiteness first and return new arrays (or fill ``out``). An ``(nq,)`` input returns ``(nq,)``.
+The compiled code (``torquewatch._kernels``) takes C-contiguous arrays (converting inputs of other dtypes or
+layouts), refuses wrong shapes and reports a NaN or inf without saying where; the functions here turn each refusal
+into an :class:`InputError` naming the field (and the index of a non-finite value), and return new arrays (or
+fill ``out``). An ``(nq,)`` input returns ``(nq,)``.
 Use them through :class:`torquewatch.Robot` unless you hold a ``ChainKernels`` yourself.
 """
 
@@ -22,8 +24,9 @@ MAX_JOINTS: int = _kernels.MAX_JOINTS
 def _out(out: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
     if out is None:
         return np.empty(shape)
-    if out.shape != shape or out.dtype != np.float64 or not out.flags.c_contiguous:
-        raise InputError(f"out: expected a C-contiguous float64 array of shape {shape}")
+    if (not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float64
+            or not out.flags.c_contiguous or not out.flags.writeable):
+        raise InputError(f"out: expected a writable C-contiguous float64 array of shape {shape}")
     return out
 
 
@@ -63,9 +66,14 @@ def gravity(chain: ChainKernels, q: np.ndarray, *, out: np.ndarray | None = None
     InputError
         Wrong shape or a NaN/inf value (the message names ``q`` and the index).
     """
-    q = _joint_array(q, "q", chain.nq)
-    result = _out(out, q.shape)
-    if not chain.gravity(q, result):
+    try:  # an (nq,) or (N, nq) array (of any dtype and layout: the binding converts it) takes no Python checks
+        result = np.empty(q.shape) if out is None else out
+        finite = chain.gravity(q, result)
+    except (AttributeError, TypeError, ValueError):  # not an array, a wrong shape, or `out` unusable: say which
+        q = _joint_array(q, "q", chain.nq)
+        result = _out(out, q.shape)
+        finite = chain.gravity(q, result)
+    if not finite:
         _raise_non_finite(q=q)
     return result
 
@@ -90,14 +98,19 @@ def inverse_dynamics(chain: ChainKernels, q: np.ndarray, qd: np.ndarray, qdd: np
     InputError
         Wrong or mismatched shapes, or a NaN/inf value (the message names the field).
     """
-    q = _joint_array(q, "q", chain.nq)
-    qd = _joint_array(qd, "qd", chain.nq)
-    qdd = _joint_array(qdd, "qdd", chain.nq)
-    for name, arr in (("qd", qd), ("qdd", qdd)):
-        if arr.shape != q.shape:
-            raise InputError(f"{name}: expected the shape of q {q.shape}, got {arr.shape}")
-    result = _out(out, q.shape)
-    if not chain.inverse_dynamics(q, qd, qdd, result):
+    try:  # as in gravity: arrays of the right shapes take no Python checks
+        result = np.empty(q.shape) if out is None else out
+        finite = chain.inverse_dynamics(q, qd, qdd, result)
+    except (AttributeError, TypeError, ValueError):
+        q = _joint_array(q, "q", chain.nq)
+        qd = _joint_array(qd, "qd", chain.nq)
+        qdd = _joint_array(qdd, "qdd", chain.nq)
+        for name, arr in (("qd", qd), ("qdd", qdd)):
+            if arr.shape != q.shape:
+                raise InputError(f"{name}: expected the shape of q {q.shape}, got {arr.shape}")
+        result = _out(out, q.shape)
+        finite = chain.inverse_dynamics(q, qd, qdd, result)
+    if not finite:
         _raise_non_finite(q=q, qd=qd, qdd=qdd)
     return result
 

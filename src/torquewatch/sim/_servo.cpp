@@ -45,8 +45,8 @@ class TimerSuspended {
   TimerSuspended& operator=(const TimerSuspended&) = delete;
 };
 
-using In1i = nb::ndarray<const int32_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
-using Out1u8 = nb::ndarray<uint8_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+using In1i = Array<const int32_t, 1>;
+using Out1u8 = Array<uint8_t, 1>;
 
 constexpr double kContactOnN = 1.0;  // sim.simulator.CONTACT_ON_N
 
@@ -60,7 +60,7 @@ struct Spring {  // sim.simulator.GeometricSpring
   }
 };
 
-Spring make_spring(In1 p) {
+Spring make_spring(const In1& p) {
   if (p.shape(0) != 5) throw std::invalid_argument("spring: expected 5 parameters");
   return Spring{p(0), p(1), p(2), p(3), p(4)};
 }
@@ -118,11 +118,13 @@ class ServoLoop {
       if (n != 3) throw std::invalid_argument("point forces: expected (K, 3) vectors");
     for (size_t i = 0; i < k; ++i)
       if (body(i) < 0 || body(i) >= m_->nbody) throw std::invalid_argument("body: index out of range");
-    setpoints_ = setpoints;
-    torque_command_ = torque_command;
-    integral_ = integral;
-    forces_ = Forces{body, point_local, push_force, anchor, until, is_hold, stiffness, damping, max_force, slack,
-                     last_force, last_point, touching};
+    setpoints_ = std::move(setpoints);
+    torque_command_ = std::move(torque_command);
+    integral_ = std::move(integral);
+    forces_ = Forces{std::move(body), std::move(point_local), std::move(push_force), std::move(anchor),
+                     std::move(until), std::move(is_hold), std::move(stiffness), std::move(damping),
+                     std::move(max_force), std::move(slack), std::move(last_force), std::move(last_point),
+                     std::move(touching)};
     configured_ = true;
   }
 
@@ -134,7 +136,8 @@ class ServoLoop {
     const size_t nq = static_cast<size_t>(nq_);
     for (size_t n : {offset.shape(0), drift.shape(0), q_out.shape(0), qd_out.shape(0), tau_out.shape(0)})
       if (n != nq) throw std::invalid_argument("sensors: expected nq values in every array");
-    sensors_ = Sensors{resolution, offset, drift, drift_decay, drift_gain, has_drift, q_out, qd_out, tau_out};
+    sensors_ = Sensors{resolution,   std::move(offset), std::move(drift), drift_decay, drift_gain,
+                       has_drift,    std::move(q_out),  std::move(qd_out), std::move(tau_out)};
     sensors_set_ = true;
   }
 
