@@ -26,6 +26,9 @@ target_compile_options(_kernels PRIVATE -O3 -ffast-math -fopenmp-simd -fno-trapp
 set_source_files_properties(src/torquewatch/_kernels_wide.cpp PROPERTIES COMPILE_OPTIONS "-mprefer-vector-width=512")
 if(TORQUEWATCH_NATIVE)
   target_compile_options(_kernels PRIVATE -march=native)
+else()
+  # the inline helpers that pass 256/512-bit vectors (Vec in _chain.hpp) are never called across the ABI
+  target_compile_options(_kernels PRIVATE -Wno-psabi)
 endif()
 install(TARGETS _kernels LIBRARY DESTINATION torquewatch)
 

@@ -54,6 +54,19 @@ def test_gravity_compensation_holds_a_pose(name):
     assert np.max(np.abs(final - start)) < 1e-3
 
 
+@pytest.mark.parametrize("name", ["baxter_left", "ur5"])
+def test_the_compiled_feed_forward_holds_an_exact_arm_without_integral_action(name):
+    """The servo's gravity (compiled, one configuration) against MuJoCo's physics: on an arm exactly as modelled,
+    without integral action, the PD has nothing to correct, so the arm stays within 1e-6 rad of its pose (3 %
+    model error moves it by about 1e-3 rad)."""
+    robot = tw.load_robot(name)
+    start = robot.random_configuration(1, np.random.default_rng(5), margin=0.3)[0]
+    sim = ArmSimulator(robot, SimConfig(seed=5, model_error=0.0, spring_error=0.0, integral_gain=0.0,
+                                        torque_noise=0.0, velocity_noise=0.0, encoder_resolution=0.0), start=start)
+    _settle(sim, 2.0)
+    assert np.max(np.abs(sim.data.qpos - start)) < 1e-6
+
+
 def test_servo_compensates_gravity_with_the_nominal_model_only(robot):
     """Baxter's controller knows its URDF (and its spring model), not the arm: the feed-forward is the nominal
     gravity less the controller's spring, and without integral action an unmodelled payload makes the arm sag."""

@@ -106,7 +106,7 @@ inline bool non_finite(double x) {
 // Returns false when a value is NaN or inf.
 #if TW_TRANSPOSE_8X8
 // rows r[k] (8 values each) -> columns c[i] = (r[0][i], ..., r[7][i]): unpacks of row pairs, then two-source
-// permutes of 128-bit pairs, then of 256-bit halves (24 shuffles; vector gathers cost about twice that)
+// permutes of 128-bit pairs, then of 256-bit halves: 24 shuffles for 8 rows, in place of nq vector gathers
 inline void transpose8x8(const __m512d (&r)[8], __m512d (&c)[8]) {
   __m512d t[8], u[8];
   for (int k = 0; k < 4; ++k) {  // t[2k]: even columns of rows 2k, 2k+1; t[2k+1]: odd columns
@@ -248,40 +248,52 @@ inline void sincos_block(int nq, const double (*q)[L], double (*cs)[L], double (
 }
 
 // ---------------------------------------------------------------------------------------------
-// A block's lanes as whole vectors (GCC vector extensions) of TW_VECTOR_BYTES. Code written over these keeps a chain's running values in registers
-// across the joints, where loops over lanes per joint would store and reload them at every joint.
+// A block's lanes as whole vectors (GCC vector extensions) of TW_VECTOR_BYTES. Recursions written over these keep
+// their running values in registers from joint to joint, where loops over the lanes at each joint would store
+// and reload them at every joint. The same code runs on plain doubles for the servo's one configuration.
 typedef double Vec __attribute__((vector_size(TW_VECTOR_BYTES)));
 constexpr int kVecLanes = TW_VECTOR_BYTES / 8;
-constexpr int kVecs = kBlock / kVecLanes;  // vectors per block, independent chains in flight
 static_assert(kBlock % kVecLanes == 0, "a block holds whole vectors");
 
-inline Vec load_vec(const double* p) {
-  Vec v;
+template <typename V>
+inline V load_lanes(const double* p) {
+  V v;
   std::memcpy(&v, p, sizeof v);
   return v;
 }
-inline void store_vec(double* p, Vec v) { std::memcpy(p, &v, sizeof v); }
-inline Vec splat(double x) { return Vec{} + x; }
+template <typename V>
+inline void store_lanes(double* p, V v) {
+  std::memcpy(p, &v, sizeof v);
+}
+template <typename V>
+inline V splat(double x) {
+  return V{} + x;
+}
 
 // ---------------------------------------------------------------------------------------------
-// Gravity torque g(q) for one block of kBlock lanes, over whole vectors (the recursions of gravity_block below,
-// the same operations in the same order: the same results): the frame's gravity and the subtree moment stay in
-// registers from joint to joint; only g_j's x and y (for the backward pass) and the torques go to memory.
-inline void gravity_block_vectors(const Chain& ch, const double (*cs)[kBlock], const double (*sn)[kBlock],
-                                  double (*tau)[kBlock]) {
+// Gravity torque g(q) for one block of L lanes (kBlock, or 1 for the servo), over values V of several lanes
+// (Vec) or one (double); L / lanes of V independent recursions in flight.
+//   forward:  gravity vector in each joint frame, g_j = Rz(q_j)^T R_j^T g_{j-1}
+//   backward: subtree first moment h_j = m_j c_j + M_{j+1} p_{j+1} + R_{j+1} Rz(q_{j+1}) h_{j+1}
+//   torque:   g(q)_j = dV/dq_j = -e_z . (h_j x g_j)
+// Only g_j's x and y (for the backward pass) and the torques go to memory.
+template <typename V, int L>
+void gravity_recursion(const Chain& ch, const double (*cs)[L], const double (*sn)[L], double (*tau)[L]) {
+  constexpr int lanes = static_cast<int>(sizeof(V) / sizeof(double)), nv = L / lanes;
+  static_assert(L % lanes == 0, "whole values per block");
   const int nq = ch.nq;
-  Vec gx[kMaxJoints][kVecs], gy[kMaxJoints][kVecs];
-  Vec px[kVecs], py[kVecs], pz[kVecs];  // g_{j-1}, then g_j
+  V gx[kMaxJoints][nv], gy[kMaxJoints][nv];
+  V px[nv], py[nv], pz[nv];  // g_{j-1}, then g_j
   for (int j = 0; j < nq; ++j) {
     const Joint& Jj = ch.J[j];
     const double* R = Jj.R;
-    for (int v = 0; v < kVecs; ++v) {
-      const Vec c = load_vec(cs[j] + v * kVecLanes), s = load_vec(sn[j] + v * kVecLanes);
-      Vec vx, vy, vz;
+    for (int v = 0; v < nv; ++v) {
+      const V c = load_lanes<V>(cs[j] + v * lanes), s = load_lanes<V>(sn[j] + v * lanes);
+      V vx, vy, vz;
       if (j == 0) {  // v = R_0^T g is a constant
-        vx = splat(ch.g0[0]);
-        vy = splat(ch.g0[1]);
-        vz = splat(ch.g0[2]);
+        vx = splat<V>(ch.g0[0]);
+        vy = splat<V>(ch.g0[1]);
+        vz = splat<V>(ch.g0[2]);
       } else if (Jj.permutation) {  // v = R^T p: v_b = sgn[a] p_a for the row a with col[a] = b
         const int a0 = Jj.row_of[0], a1 = Jj.row_of[1], a2 = Jj.row_of[2];  // uniform selects, not an indexed array
         vx = Jj.sgn[a0] * (a0 == 0 ? px[v] : (a0 == 1 ? py[v] : pz[v]));
@@ -297,21 +309,21 @@ inline void gravity_block_vectors(const Chain& ch, const double (*cs)[kBlock], c
       pz[v] = vz;
     }
   }
-  Vec hx[kVecs], hy[kVecs], hz[kVecs];
+  V hx[nv], hy[nv], hz[nv];
   for (int j = nq - 1; j >= 0; --j) {
     const Joint& Jj = ch.J[j];
-    for (int v = 0; v < kVecs; ++v) {
+    for (int v = 0; v < nv; ++v) {
       if (j == nq - 1) {
-        hx[v] = splat(Jj.h_const[0]);
-        hy[v] = splat(Jj.h_const[1]);
-        hz[v] = splat(Jj.h_const[2]);
+        hx[v] = splat<V>(Jj.h_const[0]);
+        hy[v] = splat<V>(Jj.h_const[1]);
+        hz[v] = splat<V>(Jj.h_const[2]);
       } else {
         const Joint& Jc = ch.J[j + 1];
         const double* R = Jc.R;
-        const Vec c = load_vec(cs[j + 1] + v * kVecLanes), s = load_vec(sn[j + 1] + v * kVecLanes);
-        const Vec ux = c * hx[v] - s * hy[v];  // u = Rz(q_child) h_child
-        const Vec uy = s * hx[v] + c * hy[v];
-        const Vec uz = hz[v];
+        const V c = load_lanes<V>(cs[j + 1] + v * lanes), s = load_lanes<V>(sn[j + 1] + v * lanes);
+        const V ux = c * hx[v] - s * hy[v];  // u = Rz(q_child) h_child
+        const V uy = s * hx[v] + c * hy[v];
+        const V uz = hz[v];
         if (Jc.permutation) {  // h = h_const + R u: (R u)_a = sgn[a] u_col[a]
           const int c0 = Jc.col[0], c1 = Jc.col[1], c2 = Jc.col[2];
           hx[v] = Jj.h_const[0] + Jc.sgn[0] * (c0 == 0 ? ux : (c0 == 1 ? uy : uz));
@@ -323,96 +335,17 @@ inline void gravity_block_vectors(const Chain& ch, const double (*cs)[kBlock], c
           hz[v] = Jj.h_const[2] + R[6] * ux + R[7] * uy + R[8] * uz;
         }
       }
-      store_vec(tau[j] + v * kVecLanes, hy[v] * gx[j][v] - hx[v] * gy[j][v]);
+      store_lanes<V>(tau[j] + v * lanes, hy[v] * gx[j][v] - hx[v] * gy[j][v]);
     }
   }
 }
 
-// ---------------------------------------------------------------------------------------------
-// Gravity torque g(q) for one block.
-//   forward:  gravity vector in each joint frame, g_j = Rz(q_j)^T R_j^T g_{j-1}
-//   backward: subtree first moment h_j = m_j c_j + M_{j+1} p_{j+1} + R_{j+1} Rz(q_{j+1}) h_{j+1}
-//   torque:   g(q)_j = dV/dq_j = -e_z . (h_j x g_j)
 template <int L = kBlock>
 void gravity_block(const Chain& ch, const double (*cs)[L], const double (*sn)[L], double (*tau)[L]) {
-  if constexpr (L == kBlock) {
-    gravity_block_vectors(ch, cs, sn, tau);
-    return;
-  }
-  const int nq = ch.nq;
-  alignas(64) double gx[kMaxJoints][L], gy[kMaxJoints][L], gz[kMaxJoints][L];
-  for (int j = 0; j < nq; ++j) {
-    const Joint& Jj = ch.J[j];
-    const double* R = Jj.R;
-    if (j == 0) {  // v = R_0^T g is a constant
-      const double vx = ch.g0[0], vy = ch.g0[1], vz = ch.g0[2];
-      TW_SIMD for (int l = 0; l < L; ++l) {
-        gx[0][l] = cs[0][l] * vx + sn[0][l] * vy;  // Rz(q)^T v
-        gy[0][l] = -sn[0][l] * vx + cs[0][l] * vy;
-        gz[0][l] = vz;
-      }
-    } else if (Jj.permutation) {  // v = R^T p: v_b = sgn[a] p_a for the row a with col[a] = b
-      const double* prev[3] = {gx[j - 1], gy[j - 1], gz[j - 1]};
-      const double *px = prev[Jj.row_of[0]], *py = prev[Jj.row_of[1]], *pz = prev[Jj.row_of[2]];
-      const double sx = Jj.sgn[Jj.row_of[0]], sy = Jj.sgn[Jj.row_of[1]], sz = Jj.sgn[Jj.row_of[2]];
-      TW_SIMD for (int l = 0; l < L; ++l) {
-        const double vx = sx * px[l], vy = sy * py[l], vz = sz * pz[l];
-        gx[j][l] = cs[j][l] * vx + sn[j][l] * vy;  // Rz(q)^T v
-        gy[j][l] = -sn[j][l] * vx + cs[j][l] * vy;
-        gz[j][l] = vz;
-      }
-    } else {
-      TW_SIMD for (int l = 0; l < L; ++l) {
-        const double px = gx[j - 1][l], py = gy[j - 1][l], pz = gz[j - 1][l];
-        const double vx = R[0] * px + R[3] * py + R[6] * pz;  // v = R^T p
-        const double vy = R[1] * px + R[4] * py + R[7] * pz;
-        const double vz = R[2] * px + R[5] * py + R[8] * pz;
-        gx[j][l] = cs[j][l] * vx + sn[j][l] * vy;  // Rz(q)^T v
-        gy[j][l] = -sn[j][l] * vx + cs[j][l] * vy;
-        gz[j][l] = vz;
-      }
-    }
-  }
-  alignas(64) double hx[L], hy[L], hz[L];
-  for (int j = nq - 1; j >= 0; --j) {
-    const Joint& Jj = ch.J[j];
-    if (j == nq - 1) {
-      TW_SIMD for (int l = 0; l < L; ++l) {
-        hx[l] = Jj.h_const[0];
-        hy[l] = Jj.h_const[1];
-        hz[l] = Jj.h_const[2];
-      }
-    } else {
-      const Joint& Jc = ch.J[j + 1];
-      const double* R = Jc.R;
-      if (Jc.permutation) {  // h = h_const + R u: (R u)_a = sgn[a] u_col[a] (uniform selects)
-        const int c0 = Jc.col[0], c1 = Jc.col[1], c2 = Jc.col[2];
-        const double s0 = Jc.sgn[0], s1 = Jc.sgn[1], s2 = Jc.sgn[2];
-        TW_SIMD for (int l = 0; l < L; ++l) {
-          const double c = cs[j + 1][l], s = sn[j + 1][l];
-          const double ux = c * hx[l] - s * hy[l];  // u = Rz(q_child) h_child
-          const double uy = s * hx[l] + c * hy[l];
-          const double uz = hz[l];
-          const double v0 = c0 == 0 ? ux : (c0 == 1 ? uy : uz);
-          const double v1 = c1 == 0 ? ux : (c1 == 1 ? uy : uz);
-          const double v2 = c2 == 0 ? ux : (c2 == 1 ? uy : uz);
-          hx[l] = Jj.h_const[0] + s0 * v0;
-          hy[l] = Jj.h_const[1] + s1 * v1;
-          hz[l] = Jj.h_const[2] + s2 * v2;
-        }
-      } else {
-        TW_SIMD for (int l = 0; l < L; ++l) {
-          const double c = cs[j + 1][l], s = sn[j + 1][l];
-          const double ux = c * hx[l] - s * hy[l];  // u = Rz(q_child) h_child
-          const double uy = s * hx[l] + c * hy[l];
-          const double uz = hz[l];
-          hx[l] = Jj.h_const[0] + R[0] * ux + R[1] * uy + R[2] * uz;
-          hy[l] = Jj.h_const[1] + R[3] * ux + R[4] * uy + R[5] * uz;
-          hz[l] = Jj.h_const[2] + R[6] * ux + R[7] * uy + R[8] * uz;
-        }
-      }
-    }
-    TW_SIMD for (int l = 0; l < L; ++l) tau[j][l] = hy[l] * gx[j][l] - hx[l] * gy[j][l];
+  if constexpr (L % kVecLanes == 0) {
+    gravity_recursion<Vec, L>(ch, cs, sn, tau);
+  } else {
+    gravity_recursion<double, L>(ch, cs, sn, tau);
   }
 }
 
