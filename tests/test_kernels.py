@@ -121,14 +121,15 @@ def test_inputs_of_any_dtype_and_layout_are_converted_outputs_are_not(baxter, rn
         baxter.kernels.gravity(q[:4], np.empty(28))
 
 
-def test_long_chains_take_the_general_transposes(rng):
+@pytest.mark.parametrize("joints", [9, 12])
+def test_long_chains_take_the_general_transposes(joints, rng):
     """Chains of more than 8 joints take the table gathers (the 512-bit build transposes 8 x 8 in registers up to
-    8 joints): a random 12-joint chain, per-sample and batched builds, against Pinocchio; NaN found at joint 10."""
+    8 joints): random 9- and 12-joint chains, per-sample and batched builds, against Pinocchio; NaN found."""
     import pinocchio as pin
 
     model = pin.Model()
     parent, names = 0, []
-    for j in range(12):
+    for j in range(joints):
         placement = pin.SE3(pin.rpy.rpyToMatrix(*rng.uniform(-np.pi, np.pi, 3)), rng.uniform(-0.2, 0.2, 3))
         axis = (pin.JointModelRX(), pin.JointModelRY(), pin.JointModelRZ())[j % 3]
         parent = model.addJoint(parent, axis, placement, f"joint_{j}")
@@ -145,9 +146,75 @@ def test_long_chains_take_the_general_transposes(rng):
         np.testing.assert_allclose(robot.gravity(q), gravity, rtol=0, atol=TOL)
         torque = np.array([pin.rnea(model, data, a, b, c) for a, b, c in zip(q, qd, qdd)])
         np.testing.assert_allclose(robot.inverse_dynamics(q, qd, qdd), torque, rtol=0, atol=TOL)
-        q[13, 10] = np.nan
-        with pytest.raises(tw.InputError, match=r"q: non-finite value \(NaN or inf\) at index \(13, 10\)"):
+        q[13, joints - 2] = np.nan
+        with pytest.raises(tw.InputError, match=rf"q: non-finite value \(NaN or inf\) at index \(13, {joints - 2}\)"):
             robot.gravity(q)
+
+
+def _guarded(rows: int, nq: int):
+    """A (rows, nq) float64 array that ends exactly where an inaccessible page begins (reading or writing past it
+    faults), and what keeps the mapping alive."""
+    import ctypes
+    import mmap
+
+    page = mmap.PAGESIZE
+    size = rows * nq * 8
+    span = (size // page + 2) * page
+    mapping = mmap.mmap(-1, span)
+    buffer = np.frombuffer(mapping, dtype=np.uint8)
+    libc = ctypes.CDLL(None, use_errno=True)
+    guard = buffer.ctypes.data + span - page
+    assert libc.mprotect(ctypes.c_void_p(guard), ctypes.c_size_t(page), 0) == 0  # PROT_NONE
+    array = buffer[span - page - size:span - page].view(np.float64).reshape(rows, nq)
+    return array, (mapping, buffer, libc, guard, page)
+
+
+def _unguard(keep) -> None:
+    import ctypes
+
+    _, _, libc, guard, page = keep
+    libc.mprotect(ctypes.c_void_p(guard), ctypes.c_size_t(page), 3)  # PROT_READ | PROT_WRITE
+
+
+@pytest.mark.parametrize("rows", [64, 70])
+def test_the_transposes_stay_inside_the_arrays(baxter, rows, rng):
+    """The masked row loads and stores of the 512-bit build touch nothing past q and out: both end at an
+    inaccessible page (a read or write past them would crash), and sentinel rows around an out inside a larger
+    array are left as they were."""
+    q = baxter.random_configuration(rows, rng)
+    expected = baxter.gravity(q)
+    guarded_q, keep_q = _guarded(rows, 7)
+    guarded_out, keep_out = _guarded(rows, 7)
+    try:
+        guarded_q[:] = q
+        np.testing.assert_array_equal(kernels.gravity(baxter.kernels, guarded_q, out=guarded_out), expected)
+        np.testing.assert_array_equal(baxter.inverse_dynamics(guarded_q, q, q), baxter.inverse_dynamics(q, q, q))
+    finally:
+        _unguard(keep_q)
+        _unguard(keep_out)
+    framed = np.full((rows + 2, 7), 123.0)
+    kernels.gravity(baxter.kernels, q, out=framed[1:-1])
+    np.testing.assert_array_equal(framed[1:-1], expected)
+    assert np.all(framed[0] == 123.0) and np.all(framed[-1] == 123.0)
+
+
+def test_other_inputs_are_converted_to_their_values_and_misshapen_ones_named(baxter, rng):
+    """Integer arrays are converted by value (not reinterpreted); a list with a NaN in one argument is named;
+    an argument of the same size and another shape is named; an array of the wrong rank is refused."""
+    integers = np.arange(70 * 7).reshape(70, 7) % 5 - 2
+    np.testing.assert_array_equal(baxter.gravity(integers), baxter.gravity(integers.astype(float)))
+    np.testing.assert_array_equal(baxter.gravity(np.arange(7)), baxter.gravity(np.arange(7.0)))
+    q = baxter.random_configuration(70, rng)
+    bad = q.copy()
+    bad[69, 3] = np.nan
+    with pytest.raises(tw.InputError, match=r"qd: non-finite value \(NaN or inf\) at index \(69, 3\)"):
+        baxter.inverse_dynamics(q, bad.tolist(), q)
+    with pytest.raises(tw.InputError, match=r"qd: expected shape \(N, 7\), got \(7, 70\)"):  # the same size
+        baxter.inverse_dynamics(q, np.ascontiguousarray(q.T), q)
+    with pytest.raises(TypeError):  # (nq,) expected
+        baxter.kernels.momentum_terms(np.zeros((1, 7)), np.zeros(7), np.empty(7), np.empty(7))
+    with pytest.raises(TypeError):
+        baxter.kernels.momentum_terms(np.zeros(7), np.zeros(7), np.empty((1, 7)), np.empty(7))
 
 
 def test_out_argument_is_filled(baxter, rng):

@@ -560,3 +560,29 @@ def test_a_timer_installed_while_the_loop_runs_is_kept(robot):
     finally:
         worker.join()
         mujoco.set_mjcb_time(None)
+
+
+def test_a_loop_that_steps_refuses_other_threads_calls_on_it(robot):
+    """The compiled loop steps without the GIL on the arrays it was configured with and on the simulator's MjData:
+    another thread's run, configure or sensors call on the same loop meanwhile raises instead of racing it, and
+    the loop takes calls again once it is done."""
+    import threading
+    import time
+
+    sim = ArmSimulator(robot, SimConfig(seed=3))
+    sim.run_steps(1)  # configured
+    setpoints, torque_command, table = sim._servo_inputs
+    worker = threading.Thread(target=sim.run_steps, args=(200_000,))  # about a second of stepping
+    worker.start()
+    try:
+        time.sleep(0.05)
+        with pytest.raises(RuntimeError, match=r"run\(\): this servo loop is running on another thread"):
+            sim.run_steps(10)
+        with pytest.raises(RuntimeError, match=r"configure\(\): this servo loop is running"):
+            sim._servo.configure(setpoints, torque_command, sim._integral, *table)
+        with pytest.raises(RuntimeError, match=r"sensors\(\): this servo loop is running"):
+            sim._servo.sensors(0.0, np.zeros(robot.nq), np.zeros(robot.nq), 0.0, 0.0, False, np.zeros(robot.nq),
+                               np.zeros(robot.nq), np.zeros(robot.nq))
+    finally:
+        worker.join()
+    sim.run_steps(10)

@@ -1,8 +1,8 @@
 // Array arguments of the compiled modules: C-contiguous CPU arrays taken through the buffer protocol.
 //
 // nanobind's nb::ndarray imports a NumPy array through its __dlpack__ method (a Python call with keyword
-// arguments that builds a capsule): about 0.3 us an argument, measured, which is 8 % of a gravity call at
-// n = 1000 and 4 % of a dynamics_pf_step with its 21 arrays. PyObject_GetBuffer is a C call (~0.05 us).
+// arguments that builds a capsule): about 0.08 us more per argument than PyObject_GetBuffer, measured, and
+// dynamics_pf_step takes 19 arrays.
 // Array<const T, Ndim> is an input, Array<T, Ndim> an output (its buffer must be writable); Ndim = -1 takes any
 // number of dimensions. An input that is not a C-contiguous array of T is converted as nb::ndarray would
 // (numpy.ascontiguousarray; the copy lives for the call); an output is never converted (its values would be
@@ -29,12 +29,11 @@ class Array {
   Array() = default;
   Array(const Array&) = delete;
   Array& operator=(const Array&) = delete;
-  Array(Array&& other) noexcept : view_(other.view_) { other.view_.obj = nullptr; }
+  Array(Array&& other) noexcept { take(other); }
   Array& operator=(Array&& other) noexcept {
     if (this != &other) {
       release();
-      view_ = other.view_;
-      other.view_.obj = nullptr;
+      take(other);
     }
     return *this;
   }
@@ -51,16 +50,20 @@ class Array {
       return false;
     }
     if (view_.itemsize != static_cast<Py_ssize_t>(sizeof(Scalar)) || !format_matches(view_.format) ||
-        (Ndim >= 0 && view_.ndim != Ndim)) {
+        (Ndim >= 0 && view_.ndim != Ndim) || view_.ndim > kMaxDims) {
       release();
       return false;
     }
+    // the shape kept here: an exporter may point view.shape into the view itself (PyBuffer_FillInfo), which a
+    // move would leave behind
+    ndim_ = view_.ndim;
+    for (int axis = 0; axis < ndim_; ++axis) shape_[axis] = static_cast<size_t>(view_.shape[axis]);
     return true;
   }
 
   T* data() const { return static_cast<T*>(view_.buf); }
-  size_t ndim() const { return static_cast<size_t>(view_.ndim); }
-  size_t shape(size_t axis) const { return static_cast<size_t>(view_.shape[axis]); }
+  size_t ndim() const { return static_cast<size_t>(ndim_); }
+  size_t shape(size_t axis) const { return shape_[axis]; }
   size_t size() const { return static_cast<size_t>(view_.len) / sizeof(Scalar); }
   // row-major element access: a(i), a(i, j), a(i, j, k)
   template <typename... Index>
@@ -84,9 +87,20 @@ class Array {
   void release() noexcept {
     if (view_.obj != nullptr) PyBuffer_Release(&view_);
     view_.obj = nullptr;
+    ndim_ = 0;
+  }
+  void take(Array& other) noexcept {
+    view_ = other.view_;
+    ndim_ = other.ndim_;
+    for (int axis = 0; axis < ndim_; ++axis) shape_[axis] = other.shape_[axis];
+    other.view_.obj = nullptr;
+    other.ndim_ = 0;
   }
 
+  static constexpr int kMaxDims = 4;
   Py_buffer view_{};
+  int ndim_ = 0;
+  size_t shape_[kMaxDims] = {};
 };
 
 }  // namespace torquewatch

@@ -122,8 +122,8 @@ class ChainKernels {
     has_link_offsets_ = true;
   }
 
-  // Configurations as rows of nq values: an (nq,) or (N, nq) array (the Python side checks shapes and names
-  // the field; this guards the memory)
+  // Configurations as rows of nq values: q an (nq,) or (N, nq) array and out of its shape, else ValueError
+  // (torquewatch.kernels then names the field)
   int rows(const InRows& q, const OutRows& out) const {
     bool same = (q.ndim() == 1 || q.ndim() == 2) && q.shape(q.ndim() - 1) == static_cast<size_t>(ch_.nq) &&
                 out.ndim() == q.ndim();

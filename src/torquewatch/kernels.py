@@ -38,9 +38,9 @@ def _joint_array(value: object, field: str, nq: int) -> np.ndarray:
     return as_joint_array(value, field, nq, check_finite=False)
 
 
-def _raise_non_finite(**arrays: np.ndarray) -> None:
-    for field, arr in arrays.items():
-        as_joint_array(arr, field, arr.shape[-1])  # raises InputError naming field and index
+def _raise_non_finite(nq: int, **arrays: object) -> None:
+    for field, value in arrays.items():  # arrays or anything the binding converted (lists)
+        as_joint_array(value, field, nq)  # raises InputError naming field and index
     raise InputError("non-finite input")  # unreachable: the kernel saw a NaN or inf
 
 
@@ -74,7 +74,7 @@ def gravity(chain: ChainKernels, q: np.ndarray, *, out: np.ndarray | None = None
         result = _out(out, q.shape)
         finite = chain.gravity(q, result)
     if not finite:
-        _raise_non_finite(q=q)
+        _raise_non_finite(chain.nq, q=q)
     return result
 
 
@@ -111,7 +111,7 @@ def inverse_dynamics(chain: ChainKernels, q: np.ndarray, qd: np.ndarray, qdd: np
         result = _out(out, q.shape)
         finite = chain.inverse_dynamics(q, qd, qdd, result)
     if not finite:
-        _raise_non_finite(q=q, qd=qd, qdd=qdd)
+        _raise_non_finite(chain.nq, q=q, qd=qd, qdd=qdd)
     return result
 
 

@@ -13,6 +13,7 @@
 #include <mujoco/mujoco.h>
 
 #include <mutex>
+#include <string>
 
 #include "../_chain.hpp"
 
@@ -105,6 +106,7 @@ class ServoLoop {
   void configure(In2 setpoints, In1 torque_command, Out1 integral, In1i body, In2 point_local, In2 push_force,
                  In2 anchor, In1 until, In1i is_hold, In1 stiffness, In1 damping, In1 max_force, In1 slack,
                  Out2 last_force, Out2 last_point, Out1u8 touching) {
+    refuse_while_running("configure");
     const size_t nq = static_cast<size_t>(nq_), k = body.shape(0);
     if (setpoints.shape(0) < 1 || setpoints.shape(1) != nq) throw std::invalid_argument("setpoints: expected (M >= 1, nq)");
     if (torque_command.shape(0) != nq || integral.shape(0) != nq)
@@ -133,6 +135,7 @@ class ServoLoop {
   // readings are written to, q_out (rad), qd_out (rad/s), tau_out (N·m), (nq,) each.
   void sensors(double resolution, In1 offset, Out1 drift, double drift_decay, double drift_gain, bool has_drift,
                Out1 q_out, Out1 qd_out, Out1 tau_out) {
+    refuse_while_running("sensors");
     const size_t nq = static_cast<size_t>(nq_);
     for (size_t n : {offset.shape(0), drift.shape(0), q_out.shape(0), qd_out.shape(0), tau_out.shape(0)})
       if (n != nq) throw std::invalid_argument("sensors: expected nq values in every array");
@@ -158,6 +161,12 @@ class ServoLoop {
     const double* tcmd = torque_command_.data();
     double* qpos = d_->qpos;
     double* ctrl = d_->ctrl;
+    refuse_while_running("run");
+    running_ = true;  // set and cleared with the GIL held (the guard outlives the release below)
+    const struct Clear {
+      bool& flag;
+      ~Clear() { flag = false; }
+    } clear{running_};
     nb::gil_scoped_release release;
     const TimerSuspended no_timer;
     double qb[kMaxJoints][1] = {}, cs[kMaxJoints][1], sn[kMaxJoints][1], tb[kMaxJoints][1];  // one configuration
@@ -303,8 +312,15 @@ class ServoLoop {
     Out1 q_out, qd_out, tau_out;
   };
 
+  // run() steps without the GIL, on these arrays and this MjData: another thread's configure(), sensors() or run()
+  // on the same loop meanwhile is refused, not raced
+  void refuse_while_running(const char* call) const {
+    if (running_) throw std::runtime_error(std::string(call) + "(): this servo loop is running on another thread");
+  }
+
   const mjModel* m_;
   mjData* d_;
+  bool running_ = false;
   Chain ch_;
   int nq_ = 0;
   bool integral_on_;
