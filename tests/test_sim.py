@@ -573,9 +573,11 @@ def test_a_loop_that_steps_refuses_other_threads_calls_on_it(robot):
     sim.run_steps(1)  # configured
     setpoints, torque_command, table = sim._servo_inputs
     worker = threading.Thread(target=sim.run_steps, args=(200_000,))  # about a second of stepping
+    started = float(sim.data.time)
     worker.start()
     try:
-        time.sleep(0.05)
+        while float(sim.data.time) == started:  # until the loop steps (mj_step advances the time)
+            time.sleep(0.001)
         with pytest.raises(RuntimeError, match=r"run\(\): this servo loop is running on another thread"):
             sim.run_steps(10)
         with pytest.raises(RuntimeError, match=r"configure\(\): this servo loop is running"):
