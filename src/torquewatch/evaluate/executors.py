@@ -153,6 +153,12 @@ class _ProcessRunner(Runner):
         self._pool.shutdown(wait=False, cancel_futures=True)
         for process in workers:
             process.terminate()
+        # the pool's manager thread joins the ended workers and closes its wake-up pipe: waited for here, so that it
+        # cannot close the pipe while the interpreter's exit hook writes to it (a race in CPython 3.11's
+        # concurrent.futures, which then prints "OSError: [Errno 9] Bad file descriptor" at exit)
+        manager = getattr(self._pool, "_executor_manager_thread", None)
+        if manager is not None:
+            manager.join(timeout=5.0)
 
     def map(self, function, arguments, on_done=None):
         futures = [self._pool.submit(_tracked_task, self._markers.name, i, function, *args)
