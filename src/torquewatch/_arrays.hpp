@@ -5,7 +5,7 @@
 // dynamics_pf_step takes 19 arrays.
 // Array<const T, Ndim> is an input, Array<T, Ndim> an output (its buffer must be writable); Ndim = -1 takes any
 // number of dimensions. An input that is not a C-contiguous array of T is converted as nb::ndarray would
-// (numpy.ascontiguousarray; the copy lives for the call); an output is never converted (its values would be
+// (numpy.ascontiguousarray; the copy lives as long as the Array); an output is never converted (its values would be
 // lost): the call is refused with nanobind's TypeError, which lists the expected types.
 #pragma once
 
@@ -118,12 +118,10 @@ struct type_caster<torquewatch::Array<T, Ndim>> {
       const_name<ArrayType::kWritable>(", writable=True, order='C']", ", order='C']");
   NB_TYPE_CASTER(ArrayType, kSignature)
 
-  bool from_python(handle src, uint8_t flags, cleanup_list* cleanup) noexcept {
+  bool from_python(handle src, uint8_t flags, cleanup_list*) noexcept {
     if (value.acquire(src.ptr())) return true;
-    if (ArrayType::kWritable || !(flags & static_cast<uint8_t>(cast_flags::convert)) ||
-        cleanup == nullptr)
-      return false;
-    // an input of another type, layout or dtype: a C-contiguous copy, kept alive by the call's cleanup list
+    if (ArrayType::kWritable || !(flags & static_cast<uint8_t>(cast_flags::convert))) return false;
+    // an input of another type, layout or dtype: a C-contiguous copy, kept alive by the buffer's own reference
     PyObject* numpy = PyImport_ImportModule("numpy");
     if (numpy == nullptr) {
       PyErr_Clear();
@@ -138,8 +136,9 @@ struct type_caster<torquewatch::Array<T, Ndim>> {
       PyErr_Clear();
       return false;
     }
-    cleanup->append(converted);  // the list owns the reference
-    return value.acquire(converted);
+    const bool taken = value.acquire(converted);  // the view holds a reference to the copy until released
+    Py_DECREF(converted);
+    return taken;
   }
 
   static handle from_cpp(const ArrayType&, rv_policy, cleanup_list*) noexcept = delete;

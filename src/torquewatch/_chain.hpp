@@ -269,6 +269,11 @@ template <typename V>
 inline V splat(double x) {
   return V{} + x;
 }
+// component `axis` (0, 1, 2; uniform across lanes, so a select rather than an indexed array in memory) of (x, y, z)
+template <typename V>
+inline V component(int axis, const V& x, const V& y, const V& z) {
+  return axis == 0 ? x : (axis == 1 ? y : z);
+}
 
 // ---------------------------------------------------------------------------------------------
 // Gravity torque g(q) for one block of L lanes (kBlock, or 1 for the servo), over values V of several lanes
@@ -295,10 +300,10 @@ void gravity_recursion(const Chain& ch, const double (*cs)[L], const double (*sn
         vy = splat<V>(ch.g0[1]);
         vz = splat<V>(ch.g0[2]);
       } else if (Jj.permutation) {  // v = R^T p: v_b = sgn[a] p_a for the row a with col[a] = b
-        const int a0 = Jj.row_of[0], a1 = Jj.row_of[1], a2 = Jj.row_of[2];  // uniform selects, not an indexed array
-        vx = Jj.sgn[a0] * (a0 == 0 ? px[v] : (a0 == 1 ? py[v] : pz[v]));
-        vy = Jj.sgn[a1] * (a1 == 0 ? px[v] : (a1 == 1 ? py[v] : pz[v]));
-        vz = Jj.sgn[a2] * (a2 == 0 ? px[v] : (a2 == 1 ? py[v] : pz[v]));
+        const int a0 = Jj.row_of[0], a1 = Jj.row_of[1], a2 = Jj.row_of[2];
+        vx = Jj.sgn[a0] * component(a0, px[v], py[v], pz[v]);
+        vy = Jj.sgn[a1] * component(a1, px[v], py[v], pz[v]);
+        vz = Jj.sgn[a2] * component(a2, px[v], py[v], pz[v]);
       } else {
         vx = R[0] * px[v] + R[3] * py[v] + R[6] * pz[v];  // v = R^T p
         vy = R[1] * px[v] + R[4] * py[v] + R[7] * pz[v];
@@ -325,10 +330,9 @@ void gravity_recursion(const Chain& ch, const double (*cs)[L], const double (*sn
         const V uy = s * hx[v] + c * hy[v];
         const V uz = hz[v];
         if (Jc.permutation) {  // h = h_const + R u: (R u)_a = sgn[a] u_col[a]
-          const int c0 = Jc.col[0], c1 = Jc.col[1], c2 = Jc.col[2];
-          hx[v] = Jj.h_const[0] + Jc.sgn[0] * (c0 == 0 ? ux : (c0 == 1 ? uy : uz));
-          hy[v] = Jj.h_const[1] + Jc.sgn[1] * (c1 == 0 ? ux : (c1 == 1 ? uy : uz));
-          hz[v] = Jj.h_const[2] + Jc.sgn[2] * (c2 == 0 ? ux : (c2 == 1 ? uy : uz));
+          hx[v] = Jj.h_const[0] + Jc.sgn[0] * component(Jc.col[0], ux, uy, uz);
+          hy[v] = Jj.h_const[1] + Jc.sgn[1] * component(Jc.col[1], ux, uy, uz);
+          hz[v] = Jj.h_const[2] + Jc.sgn[2] * component(Jc.col[2], ux, uy, uz);
         } else {
           hx[v] = Jj.h_const[0] + R[0] * ux + R[1] * uy + R[2] * uz;
           hy[v] = Jj.h_const[1] + R[3] * ux + R[4] * uy + R[5] * uz;

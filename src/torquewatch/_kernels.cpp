@@ -124,11 +124,18 @@ class ChainKernels {
 
   // Configurations as rows of nq values: q an (nq,) or (N, nq) array and out of its shape, else ValueError
   // (torquewatch.kernels then names the field)
+  template <typename A, typename B>
+  static bool same_shape(const A& a, const B& b) {
+    if (a.ndim() != b.ndim()) return false;
+    for (size_t axis = 0; axis < a.ndim(); ++axis)
+      if (a.shape(axis) != b.shape(axis)) return false;
+    return true;
+  }
+
   int rows(const InRows& q, const OutRows& out) const {
-    bool same = (q.ndim() == 1 || q.ndim() == 2) && q.shape(q.ndim() - 1) == static_cast<size_t>(ch_.nq) &&
-                out.ndim() == q.ndim();
-    for (size_t axis = 0; same && axis < q.ndim(); ++axis) same = out.shape(axis) == q.shape(axis);
-    if (!same) throw std::invalid_argument("q, out: expected (nq,) or (N, nq), the same shape");
+    if (!(q.ndim() == 1 || q.ndim() == 2) || q.shape(q.ndim() - 1) != static_cast<size_t>(ch_.nq) ||
+        !same_shape(q, out))
+      throw std::invalid_argument("q, out: expected (nq,) or (N, nq), the same shape");
     return static_cast<int>(q.size() / ch_.nq);
   }
 
@@ -141,10 +148,7 @@ class ChainKernels {
 
   bool inverse_dynamics(InRows q, InRows qd, InRows qdd, OutRows out) const {
     const int n = rows(q, out);
-    bool same = qd.ndim() == q.ndim() && qdd.ndim() == q.ndim();
-    for (size_t axis = 0; same && axis < q.ndim(); ++axis)
-      same = qd.shape(axis) == q.shape(axis) && qdd.shape(axis) == q.shape(axis);
-    if (!same) throw std::invalid_argument("qd, qdd: expected the shape of q");
+    if (!same_shape(qd, q) || !same_shape(qdd, q)) throw std::invalid_argument("qd, qdd: expected the shape of q");
     nb::gil_scoped_release release;
     return n >= kWideRows ? inverse_dynamics_rows_wide(ch_, q.data(), qd.data(), qdd.data(), n, out.data())
                           : inverse_dynamics_rows(ch_, q.data(), qd.data(), qdd.data(), n, out.data());
