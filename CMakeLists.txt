@@ -1,10 +1,6 @@
 cmake_minimum_required(VERSION 3.18...3.31)
 project(torquewatch_kernels LANGUAGES CXX)
 
-# Built for the host CPU by default (SIMD over particles); set -DTORQUEWATCH_NATIVE=OFF
-# (e.g. `pip install . -Ccmake.define.TORQUEWATCH_NATIVE=OFF`) for a portable build.
-option(TORQUEWATCH_NATIVE "Compile the kernels for the host CPU (-march=native)" ON)
-
 if(NOT CMAKE_BUILD_TYPE)
   set(CMAKE_BUILD_TYPE Release)
 endif()
@@ -15,22 +11,46 @@ execute_process(
   OUTPUT_STRIP_TRAILING_WHITESPACE OUTPUT_VARIABLE nanobind_ROOT)
 find_package(nanobind CONFIG REQUIRED)
 
-nanobind_add_module(_kernels NB_STATIC src/torquewatch/_kernels.cpp src/torquewatch/_kernels_wide.cpp)
-target_compile_features(_kernels PRIVATE cxx_std_17)
-# fast-math lets GCC vectorize sin/cos (glibc libmvec); inputs are validated in Python first.
-target_compile_options(_kernels PRIVATE -O3 -ffast-math -fopenmp-simd -fno-trapping-math -mprefer-vector-width=256)
-# the batched kernels (many configurations or particles per call) use 512-bit vectors where the CPU has them; the
-# per-sample ones 256-bit: AVX-512 arithmetic lowers the core's clock, and the Python code around a per-sample call
-# would run slower too (measured: the contact particle filter's update 8 % faster at 256 bits, gravity at n = 1000
-# 20 % faster at 512)
-set_source_files_properties(src/torquewatch/_kernels_wide.cpp PROPERTIES COMPILE_OPTIONS "-mprefer-vector-width=512")
-if(TORQUEWATCH_NATIVE)
-  target_compile_options(_kernels PRIVATE -march=native)
-else()
-  # the inline helpers that pass 256/512-bit vectors (Vec in _chain.hpp) are never called across the ABI
-  target_compile_options(_kernels PRIVATE -Wno-psabi)
+# The dynamics kernels are built once per instruction set, each as its own extension module
+# (torquewatch._kernels_<isa>, its own nanobind domain) and each shaped for its register file: kBlock configurations
+# per block (two vectors per loop) and the vector width of its hand-vectorized code. torquewatch/_kernels.py picks
+# the widest one the CPU supports at import (cpuid), or the one TORQUEWATCH_ISA names. No -march=native: the wheel
+# runs on any CPU of its architecture.
+#   isa        flags                               block  vector bytes (per-sample unit / batched unit)
+#   avx512     x86-64-v4 (AVX-512 F/BW/CD/DQ/VL)     16     32 / 64
+#   avx2       x86-64-v3 (AVX2, FMA, BMI2)            8     32 / 32
+#   baseline   the architecture's default (SSE2 on x86-64, NEON on aarch64)   8     16 / 16
+# In the avx512 module the per-sample unit (_kernels.cpp) prefers 256-bit vectors and the batched one
+# (_kernels_wide.cpp, calls of 64 rows or more) 512-bit: AVX-512 arithmetic lowers the core's clock for a while,
+# and the Python code around a per-sample call would run slower too (measured: the contact particle filter's update
+# 8 % faster at 256 bits, gravity at n = 1000 20 % faster at 512).
+# fast-math lets GCC vectorize the kernels' loops; inputs are validated first (NaN/inf on the exponent bits).
+set(TORQUEWATCH_COMMON_OPTIONS -O3 -ffast-math -fopenmp-simd -fno-trapping-math -Wno-psabi)
+function(torquewatch_kernels isa arch_flags block narrow_bytes wide_bytes narrow_width wide_width)
+  set(module _kernels_${isa})
+  set(definitions TW_MODULE=${module} TW_ISA_NAME="${isa}" TW_BLOCK=${block})
+  # the batched unit, compiled with its own vector width (an object library: per-target flags for one source)
+  add_library(${module}_wide OBJECT src/torquewatch/_kernels_wide.cpp)
+  set_target_properties(${module}_wide PROPERTIES POSITION_INDEPENDENT_CODE ON CXX_VISIBILITY_PRESET hidden)
+  target_compile_features(${module}_wide PRIVATE cxx_std_17)
+  target_include_directories(${module}_wide PRIVATE "${nanobind_ROOT}/../include" ${Python_INCLUDE_DIRS})
+  target_compile_definitions(${module}_wide PRIVATE ${definitions} TW_VECTOR_BYTES=${wide_bytes})
+  target_compile_options(${module}_wide PRIVATE ${TORQUEWATCH_COMMON_OPTIONS} ${arch_flags} ${wide_width})
+  nanobind_add_module(${module} NB_STATIC NB_DOMAIN ${module} src/torquewatch/_kernels.cpp)
+  target_sources(${module} PRIVATE $<TARGET_OBJECTS:${module}_wide>)
+  target_compile_features(${module} PRIVATE cxx_std_17)
+  target_compile_definitions(${module} PRIVATE ${definitions} TW_VECTOR_BYTES=${narrow_bytes})
+  target_compile_options(${module} PRIVATE ${TORQUEWATCH_COMMON_OPTIONS} ${arch_flags} ${narrow_width})
+  install(TARGETS ${module} LIBRARY DESTINATION torquewatch)
+endfunction()
+
+if(CMAKE_SYSTEM_PROCESSOR MATCHES "^(x86_64|AMD64|amd64)$")
+  torquewatch_kernels(avx512 "-march=x86-64-v4" 16 32 64 "-mprefer-vector-width=256" "-mprefer-vector-width=512")
+  torquewatch_kernels(avx2 "-march=x86-64-v3" 8 32 32 "-mprefer-vector-width=256" "-mprefer-vector-width=256")
+  torquewatch_kernels(baseline "-march=x86-64" 8 16 16 "" "")
+else()  # aarch64 and others: the portable kernels only (NEON's 128-bit vectors on aarch64; untested)
+  torquewatch_kernels(baseline "" 8 16 16 "" "")
 endif()
-install(TARGETS _kernels LIBRARY DESTINATION torquewatch)
 
 # The simulated arm's servo loop (torquewatch.sim._servo) calls MuJoCo's C API: the headers and library of the
 # `mujoco` wheel pinned in [build-system] (the same version as the runtime's), found without importing it.

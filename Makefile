@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.torquewatch-installed
 
-.PHONY: demo test test-slow bench clean ros-path
+.PHONY: demo test test-slow bench bench-isas clean ros-path
 
 demo: $(STAMP)
 	$(BIN)/torquewatch demo --out demo-output
@@ -20,12 +20,17 @@ test-slow: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/torquewatch bench
 
+# the README's speed tables: three bench runs per instruction set this CPU supports, medians
+bench-isas: $(STAMP)
+	$(BIN)/python scripts/bench-isas.py 3
+
 # Debian's ROS 1 Python packages (rospy, message classes), when installed (scripts/install-system-deps.sh
 # --ros), are made importable in the venv after its own packages
 ros-path: $(STAMP)
 	@$(BIN)/python scripts/ros-path.py
 
 $(STAMP): pyproject.toml CMakeLists.txt src/torquewatch/_kernels.cpp src/torquewatch/_kernels_wide.cpp src/torquewatch/_chain.hpp \
+          src/torquewatch/_arrays.hpp \
           src/torquewatch/sim/_servo.cpp scripts/install-system-deps.sh
 	bash scripts/install-system-deps.sh $(PYTHON)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)

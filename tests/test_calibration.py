@@ -400,3 +400,78 @@ def test_real_right_arm_dynamics_pf_calibrated_on_one_day_is_quiet_on_the_others
     for name, log in right_trials_by_name.items():
         if _day(name) != "20170914":
             assert not any(d.collision for d in detector.run(log)), name
+
+
+def _reference_twin(detector):
+    """A detector of the same configuration that runs the Python per-sample update (the compiled one's reference)."""
+    import json
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as handle:
+        handle.write(json.dumps(detector.config()))
+    twin = tw.load_detector(handle.name, detector.nominal_robot)
+    Path(handle.name).unlink()
+    twin.reference_update = True
+    twin.reset()
+    return twin
+
+
+def _faulty_stream(log, *, drop_qd: bool):
+    """The log's samples with a NaN torque at 2 s, a NaN commanded angle at 2.5 s, a 0.5 s gap at 6 s (a restart)
+    and, with ``drop_qd``, no measured velocity (the detectors differentiate q)."""
+    samples = []
+    for sample in log.samples():
+        if 6.0 <= sample.t < 6.5:
+            continue
+        qd = None if drop_qd else sample.qd
+        tau = sample.tau.copy()
+        q_cmd = None if sample.q_cmd is None else sample.q_cmd.copy()
+        if abs(sample.t - 2.0) < 1e-9:
+            tau[3] = np.nan
+        if abs(sample.t - 2.5) < 1e-9:
+            q_cmd = np.full_like(sample.q, np.inf)
+        samples.append(tw.Sample(t=sample.t, q=sample.q, qd=qd, tau=tau, q_cmd=q_cmd))
+    return samples
+
+
+@pytest.mark.xdist_group("calibration_sim")  # one worker computes the shared calibration
+@pytest.mark.parametrize("kind", ["momentum_observer", "residual"])
+@pytest.mark.parametrize("drop_qd", [False, True])
+def test_the_compiled_updates_follow_the_python_ones_sample_for_sample(robot, calibrated, push_run, kind, drop_qd):
+    """The calibrated detectors (identified model, s1 spring, offsets, friction) on MuJoCo pushes, with sensor
+    faults and a gap: the compiled per-sample update gives the Python update's every decision (to 1e-9 N·m), and
+    the faults are reported by both without changing the state."""
+    compiled = calibrated[kind]
+    reference = _reference_twin(compiled)
+    assert compiled._compiled_step is not None and reference._compiled_step is None
+    samples = _faulty_stream(push_run, drop_qd=drop_qd)
+    compiled.reset()
+    faults = collisions = contacts = 0
+    for sample in samples:
+        a, b = compiled.update(sample), reference.update(sample)
+        assert (a.collision, a.level, a.evaluated, a.fault, a.link) == (b.collision, b.level, b.evaluated, b.fault,
+                                                                         b.link), sample.t
+        faults += a.fault is not None
+        collisions += a.collision
+        contacts += a.level == "contact"
+        if a.evaluated:
+            assert abs(a.score - b.score) <= 1e-9 * max(1.0, abs(b.score)), sample.t
+            np.testing.assert_allclose(a.external_torque, b.external_torque, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(a.predicted_tau, b.predicted_tau, rtol=0, atol=1e-9)
+            if a.force is not None:
+                np.testing.assert_allclose(a.force, b.force, rtol=0, atol=1e-6)
+        if kind == "momentum_observer" and compiled.residual is not None:
+            np.testing.assert_allclose(compiled.residual, reference.residual, rtol=0, atol=1e-9)
+    assert faults == 3  # the NaN torque, the inf command, the gap
+    assert collisions > 50 and contacts > 0  # the pushes were caught, both levels reached
+
+
+def test_the_compiled_update_is_used_by_default_and_the_reference_on_request(robot):
+    for kind in ("momentum_observer", "residual"):
+        detector = tw.make_detector(kind, robot)
+        assert detector._compiled_step is not None
+        detector.reference_update = True
+        detector.reset()
+        assert detector._compiled_step is None
+    for kind in ("seed_pf", "dynamics_pf"):
+        assert tw.make_detector(kind, robot)._compiled_step is None

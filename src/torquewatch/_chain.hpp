@@ -19,20 +19,28 @@ namespace nb = nanobind;
 
 #define TW_SIMD _Pragma("omp simd")
 
+// configurations per block (CMakeLists.txt sets it per instruction set: two vectors per loop)
+#ifndef TW_BLOCK
+#define TW_BLOCK 16
+#endif
 // bytes per vector of the hand-vectorized code (Vec below): 64 in the 512-bit unit (_kernels_wide.cpp defines it)
 #ifndef TW_VECTOR_BYTES
 #define TW_VECTOR_BYTES 32
 #endif
-#if TW_VECTOR_BYTES == 64 && defined(__AVX512F__)
+#if defined(__AVX2__) || defined(__AVX512F__)
 #include <immintrin.h>
+#endif
+#if TW_VECTOR_BYTES == 64 && defined(__AVX512F__)
 #define TW_TRANSPOSE_8X8 1  // gather/scatter of full blocks by 8 x 8 transposes in registers
+#elif TW_VECTOR_BYTES == 32 && defined(__AVX2__) && TW_BLOCK % 4 == 0
+#define TW_TRANSPOSE_4X4 1  // the same by 4 x 4 transposes of 256-bit registers
 #endif
 
 // The types (named: the per-sample and the wide translation units of _kernels share them); the functions below
 // are in an anonymous namespace, compiled by each unit with its own flags.
 namespace torquewatch {
 
-constexpr int kBlock = 16;  // configurations per block: two or four vectors per loop, independent chains in flight
+constexpr int kBlock = TW_BLOCK;  // configurations per block: two or four vectors per loop, independent chains in flight
 constexpr int kMaxJoints = 16;
 constexpr int kWideRows = 64;  // batched calls of this many rows or more run the 512-bit build (_kernels_wide.cpp)
 
@@ -128,6 +136,26 @@ inline void transpose8x8(const __m512d (&r)[8], __m512d (&c)[8]) {
 }
 #endif
 
+#if defined(__AVX2__)
+// lanes 0..3 of a row segment starting at joint `first`: all ones where first + i < nq (maskload / maskstore)
+inline __m256i row_segment_mask(int nq, int first) {
+  const __m256i index = _mm256_setr_epi64x(0, 1, 2, 3);
+  return _mm256_cmpgt_epi64(_mm256_set1_epi64x(nq - first), index);
+}
+#endif
+#if TW_TRANSPOSE_4X4
+// rows r[k] (4 values each) -> columns c[i] = (r[0][i], ..., r[3][i]): unpacks of row pairs, then 128-bit
+// halves; its own inverse
+inline void transpose4x4(const __m256d (&r)[4], __m256d (&c)[4]) {
+  const __m256d t0 = _mm256_unpacklo_pd(r[0], r[1]), t1 = _mm256_unpackhi_pd(r[0], r[1]);
+  const __m256d t2 = _mm256_unpacklo_pd(r[2], r[3]), t3 = _mm256_unpackhi_pd(r[2], r[3]);
+  c[0] = _mm256_permute2f128_pd(t0, t2, 0x20);
+  c[1] = _mm256_permute2f128_pd(t1, t3, 0x20);
+  c[2] = _mm256_permute2f128_pd(t0, t2, 0x31);
+  c[3] = _mm256_permute2f128_pd(t1, t3, 0x31);
+}
+#endif
+
 inline bool gather(const Chain& ch, const double* src, int n_rows, int row0, double (*dst)[kBlock]) {
   const int nq = ch.nq;
   const int valid = std::min(kBlock, n_rows - row0);
@@ -148,6 +176,26 @@ inline bool gather(const Chain& ch, const double* src, int n_rows, int row0, dou
       for (int j = 0; j < nq; ++j) _mm512_store_pd(dst[j] + g, c[j]);
     }
     return non_finite_lanes == 0;
+  }
+#endif
+#if TW_TRANSPOSE_4X4
+  if (valid == kBlock && nq <= 8) {  // rows by masked loads (zeros past nq), 4 rows x 4 joints at a time
+    const __m256i exponent = _mm256_set1_epi64x(0x7FF0000000000000ll);
+    __m256i non_finite_bits = _mm256_setzero_si256();
+    for (int first = 0; first < nq; first += 4) {
+      const __m256i mask = row_segment_mask(nq, first);
+      for (int g = 0; g < kBlock; g += 4) {
+        __m256d r[4], c[4];
+        for (int k = 0; k < 4; ++k) {
+          r[k] = _mm256_maskload_pd(src + static_cast<int64_t>(row0 + g + k) * nq + first, mask);
+          const __m256i bits = _mm256_and_si256(_mm256_castpd_si256(r[k]), exponent);
+          non_finite_bits = _mm256_or_si256(non_finite_bits, _mm256_cmpeq_epi64(bits, exponent));
+        }
+        transpose4x4(r, c);
+        for (int j = first; j < std::min(nq, first + 4); ++j) _mm256_storeu_pd(dst[j] + g, c[j - first]);
+      }
+    }
+    return _mm256_testz_si256(non_finite_bits, non_finite_bits) != 0;
   }
 #endif
   if (valid == kBlock) {
@@ -183,6 +231,20 @@ inline void scatter(const Chain& ch, const double (*src)[kBlock], int n_rows, in
     return;
   }
 #endif
+#if TW_TRANSPOSE_4X4
+  if (valid == kBlock && nq <= 8) {  // the gather's transpose back, rows by masked stores
+    for (int first = 0; first < nq; first += 4) {
+      const __m256i mask = row_segment_mask(nq, first);
+      for (int g = 0; g < kBlock; g += 4) {
+        __m256d c[4], r[4];
+        for (int i = 0; i < 4; ++i) c[i] = first + i < nq ? _mm256_loadu_pd(src[first + i] + g) : _mm256_setzero_pd();
+        transpose4x4(c, r);
+        for (int k = 0; k < 4; ++k) _mm256_maskstore_pd(dst + static_cast<int64_t>(row0 + g + k) * nq + first, mask, r[k]);
+      }
+    }
+    return;
+  }
+#endif
   if (valid == kBlock) {
     double* base = dst + static_cast<int64_t>(row0) * nq;
     const double* lanes = src[0];
@@ -195,11 +257,25 @@ inline void scatter(const Chain& ch, const double (*src)[kBlock], int n_rows, in
 
 // Branchless sin and cos (vectorizable; libm's scalar sincos is not): Cody-Waite reduction by pi/2
 // and fdlibm's minimax kernels on [-pi/4, pi/4]. Error ~1 ulp for |x| < 1e5 rad.
+// x + 1.5 2^52 for an integer |x| < 2^51 is exact and holds x + 2^51 in its mantissa's bits
+constexpr double kIntegerShift = 0x1.8p52;
+// an integer 0 <= v < 2^52 as a double, exactly, without a 64-bit integer conversion (AVX-512DQ's alone): v's bits
+// as the mantissa of 2^52 + v, less 2^52
+inline double small_uint_to_double(uint64_t v) {
+  return __builtin_bit_cast(double, v | 0x4330000000000000ull) - 0x1.0p52;
+}
+
 inline void sincos_lane(double x, double& s_out, double& c_out) {
   constexpr double kTwoOverPi = 0.636619772367581343076;
   constexpr double kPio2Hi = 1.57079632673412561417e+00;  // first 33 bits of pi/2
   constexpr double kPio2Lo = 6.07710050650619224932e-11;  // pi/2 - kPio2Hi
-  const double n = std::nearbyint(x * kTwoOverPi);
+#if defined(__SSE4_1__) || !(defined(__x86_64__) || defined(__i386__))
+  const double n = std::nearbyint(x * kTwoOverPi);  // a vector round (roundpd, frintn)
+#else  // SSE2 has no vector round: x 2/pi + 1.5 2^52 rounds to an integer in the mantissa (to nearest, as above),
+       // read back through the integer bits (a subtraction of the shift itself fast-math would fold away)
+  const uint64_t rounded = __builtin_bit_cast(uint64_t, x * kTwoOverPi + kIntegerShift) & 0x000FFFFFFFFFFFFFull;
+  const double n = small_uint_to_double(rounded) - 0x1.0p51;
+#endif
   const double r = (x - n * kPio2Hi) - n * kPio2Lo;
   const double z = r * r;
   const double sr = r + r * z * (-1.66666666666666324348e-01 + z * (8.33333333332248946124e-03 +
@@ -208,14 +284,24 @@ inline void sincos_lane(double x, double& s_out, double& c_out) {
   const double cr = 1.0 - 0.5 * z + z * z * (4.16666666666666019037e-02 + z * (-1.38888888888741095749e-03 +
                     z * (2.48015872894767294178e-05 + z * (-2.75573143513906633035e-07 +
                     z * (2.08757232129817482790e-09 + z * -1.13596475577881948265e-11)))));
-  // quadrant n mod 4: odd swaps sin and cos; bit 1 flips sin's sign, bit 1 of n + 1 (= bit 1 xor bit 0) cos's
-  const uint64_t quadrant = static_cast<uint64_t>(static_cast<int64_t>(n));
+  // quadrant n mod 4: odd swaps sin and cos; bit 1 flips sin's sign, bit 1 of n + 1 (= bit 1 xor bit 0) cos's.
+  // n's low bits from the mantissa of n + 1.5 2^52 (exact for |n| < 2^51; its mantissa holds n + 2^51, which is
+  // n mod 4 in its low bits): a double-to-int64 conversion has no vector instruction before AVX-512
+  const uint64_t quadrant = __builtin_bit_cast(uint64_t, n + kIntegerShift);
   const uint64_t odd = quadrant << 63;
   const bool swap = odd != 0;
   const uint64_t sin_sign = (quadrant >> 1) << 63;
   const uint64_t cos_sign = sin_sign ^ odd;
-  const double s = swap ? cr : sr;
+#if defined(__SSE4_1__) || !(defined(__x86_64__) || defined(__i386__))
+  const double s = swap ? cr : sr;  // a 64-bit compare and blends
   const double c = swap ? sr : cr;
+#else  // SSE2 has no 64-bit compare: the select by an all-ones mask from the low bit
+  const uint64_t swap_mask = 0 - (quadrant & 1u), sr_bits = __builtin_bit_cast(uint64_t, sr);
+  const uint64_t exchanged = (sr_bits ^ __builtin_bit_cast(uint64_t, cr)) & swap_mask;
+  const double s = __builtin_bit_cast(double, sr_bits ^ exchanged);
+  const double c = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, cr) ^ exchanged);
+  (void)swap;
+#endif
   s_out = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, s) ^ sin_sign);
   c_out = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, c) ^ cos_sign);
 }
@@ -224,7 +310,7 @@ inline void sincos_lane(double x, double& s_out, double& c_out) {
 // then fdlibm's log kernel (error < 1 ulp).
 inline double log_lane(double x) {
   const uint64_t bits = __builtin_bit_cast(uint64_t, x);
-  double k = static_cast<double>(static_cast<int64_t>(bits >> 52) - 1023);
+  double k = small_uint_to_double(bits >> 52) - 1023.0;  // x > 0: the biased exponent
   double m = __builtin_bit_cast(double, (bits & 0x000FFFFFFFFFFFFFull) | 0x3FF0000000000000ull);
   const bool big = m > 1.41421356237309504880;
   m = big ? 0.5 * m : m;
@@ -242,9 +328,11 @@ inline double log_lane(double x) {
 // L lanes: kBlock for the batched kernels, 1 for the servo's single configuration
 template <int L = kBlock>
 inline void sincos_block(int nq, const double (*q)[L], double (*cs)[L], double (*sn)[L]) {
-  for (int j = 0; j < nq; ++j) {
-    TW_SIMD for (int l = 0; l < L; ++l) sincos_lane(q[j][l], sn[j][l], cs[j][l]);
-  }
+  // the block's nq L values as one loop (the rows are contiguous): independent polynomials of consecutive joints
+  // in flight together
+  const double* qv = q[0];
+  double *cv = cs[0], *sv = sn[0];
+  TW_SIMD for (int i = 0; i < nq * L; ++i) sincos_lane(qv[i], sv[i], cv[i]);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -454,11 +542,11 @@ void rnea_block(const Chain& ch, const T (*cs)[L], const T (*sn)[L], const T (*q
   const double base_x = with_gravity ? -ch.g[0] : 0.0, base_y = with_gravity ? -ch.g[1] : 0.0,
                base_z = with_gravity ? -ch.g[2] : 0.0;
   TW_SIMD for (int l = 0; l < L; ++l) {
-    wx[l] = wy[l] = wz[l] = 0.0;
-    alx[l] = aly[l] = alz[l] = 0.0;
-    ax[l] = base_x;
-    ay[l] = base_y;
-    az[l] = base_z;
+    wx[l] = wy[l] = wz[l] = splat<T>(0.0);
+    alx[l] = aly[l] = alz[l] = splat<T>(0.0);
+    ax[l] = splat<T>(base_x);
+    ay[l] = splat<T>(base_y);
+    az[l] = splat<T>(base_z);
   }
   for (int j = 0; j < nq; ++j) {
     const Joint& Jj = ch.J[j];
@@ -562,8 +650,8 @@ constexpr double kTwoPi = 6.283185307179586476925286766559;
 // Two uniforms in (0, 1) with 32-bit resolution from one hash (enough for particle noise).
 inline void uniform_pair(uint64_t key, uint64_t index, double& u1, double& u2) {
   const uint64_t bits = mix64(key + index * 0x9E3779B97F4A7C15ull);
-  u1 = (static_cast<double>(bits >> 32) + 0.5) * 0x1.0p-32;
-  u2 = (static_cast<double>(bits & 0xFFFFFFFFull) + 0.5) * 0x1.0p-32;
+  u1 = (small_uint_to_double(bits >> 32) + 0.5) * 0x1.0p-32;
+  u2 = (small_uint_to_double(bits & 0xFFFFFFFFull) + 0.5) * 0x1.0p-32;
 }
 
 void truncated_normal(uint64_t key, int64_t count, double* out) {

@@ -50,6 +50,94 @@ class ChainKernels {
     }
   }
 
+  // ---- the joint-torque detectors' per-sample updates (torquewatch.detect.momentum_observer / residual) -----
+  // Each is one sample of the detector's estimate of the external joint torque, then the shared tail of
+  // JointTorqueDetector._step: the slowly drifting bias (when `adapting`), and the two levels' scores. The state
+  // (rows of `state`) is updated in place; external_out = tau_ext estimate less the bias, predicted_out = the
+  // model's torque less the bias (N·m). Returns (score, over_contact): max_j |external_j| / threshold_j of the
+  // collision level, and whether some |external_j| exceeds the contact level's threshold; (NaN, False) with
+  // nothing changed when q, qd, tau or q_cmd holds NaN or inf
+  // (the caller names the field). `terms` (nq, 7): damping, Coulomb friction, sensor offset and the parallel
+  // spring's four coefficients (Robot.sensor_torque_terms); `thresholds` (2, nq): collision, contact level.
+  // settings: the detector's gains (below). The Python updates are these functions' reference (the tests).
+
+  // Momentum observer. state rows: 0 p_{k-1} = M q̇, 1 beta_{k-1}, 2 r, 3 the filtered q̇, 4 q_{k-1}, 5 bias.
+  // settings: gain K_O (1/s), velocity_filter (s, 0: none), bias_time (s, 0: none), bias_limit (N·m).
+  nb::tuple momentum_observer_step(In1 q, In1 qd, bool has_qd, In1 tau, In1 q_cmd, double dt, In2 terms,
+                                   In2 thresholds, In1 settings, bool adapting, Out2 state, Out1 external_out,
+                                   Out1 predicted_out) const {
+    const int nq = check_step_shapes(q, qd, tau, q_cmd, terms, thresholds, settings, 4, state, 6, external_out,
+                                     predicted_out);
+    if (!finite_sample(nq, q, qd, tau, q_cmd)) return not_finite();
+    double* st = state.data();
+    double *p_prev = st, *beta_prev = st + nq, *r = st + 2 * nq, *qd_f = st + 3 * nq, *q_prev = st + 4 * nq;
+    const double gain = settings(0), velocity_filter = settings(1);
+    double velocity[kMaxJoints];
+    for (int j = 0; j < nq; ++j) velocity[j] = has_qd ? qd(j) : (q(j) - q_prev[j]) / dt;
+    if (velocity_filter > 0.0) {  // first-order low-pass of the measured velocity
+      const double a = 1.0 - std::exp(-dt / velocity_filter);
+      for (int j = 0; j < nq; ++j) velocity[j] = qd_f[j] = qd_f[j] + a * (velocity[j] - qd_f[j]);
+    }
+    double momentum[kMaxJoints], beta[kMaxJoints];
+    momentum_and_beta(q, velocity, tau, terms, momentum, beta);
+    const double a = 1.0 - std::exp(-gain * dt);
+    double* external = external_out.data();
+    double* predicted = predicted_out.data();
+    for (int j = 0; j < nq; ++j) {
+      const double drive = (momentum[j] - p_prev[j]) / dt - 0.5 * (beta[j] + beta_prev[j]);
+      r[j] = r[j] + a * (drive - r[j]);
+      p_prev[j] = momentum[j];
+      beta_prev[j] = beta[j];
+      q_prev[j] = q(j);
+      external[j] = r[j];
+      predicted[j] = tau(j) + r[j];  // tau = p' - C^T qd + g + friction - tau_ext, so the model expects tau + r
+    }
+    return joint_scores(nq, dt, settings(2), settings(3), adapting, st + 5 * nq, thresholds, external, predicted);
+  }
+
+  // The observer's restart terms at one state, as the step uses them: p = M q̇ and
+  // beta = tau + C^T q̇ - g - damping q̇ - friction tanh(q̇ / 0.01) - offset + spring(q) (nq,) each
+  void momentum_observer_terms(In1 q, In1 velocity, In1 tau, In2 terms, Out1 momentum_out, Out1 beta_out) const {
+    const size_t n = static_cast<size_t>(ch_.nq);
+    if (q.shape(0) != n || velocity.shape(0) != n || tau.shape(0) != n || terms.shape(0) != n ||
+        terms.shape(1) != 7 || momentum_out.shape(0) != n || beta_out.shape(0) != n)
+      throw std::invalid_argument("q, velocity, tau, terms, momentum_out, beta_out: expected (nq,) and terms (nq, 7)");
+    momentum_and_beta(q, velocity.data(), tau, terms, momentum_out.data(), beta_out.data());
+  }
+
+  // Torque residual. state rows: 0 the filtered q̇, 1 the filtered q̈, 2 q_{k-1}, 3 the filtered tau, 4 bias.
+  // settings: cutoff_hz (the low-passes' gain 1 - exp(-2 pi cutoff dt)), bias_time (s), bias_limit (N·m).
+  nb::tuple residual_step(In1 q, In1 qd, bool has_qd, In1 tau, In1 q_cmd, double dt, In2 terms, In2 thresholds,
+                          In1 settings, bool adapting, Out2 state, Out1 external_out, Out1 predicted_out) const {
+    const int nq = check_step_shapes(q, qd, tau, q_cmd, terms, thresholds, settings, 3, state, 5, external_out,
+                                     predicted_out);
+    if (!finite_sample(nq, q, qd, tau, q_cmd)) return not_finite();
+    double* st = state.data();
+    double *qd_f = st, *qdd_f = st + nq, *q_prev = st + 2 * nq, *tau_f = st + 3 * nq;
+    const double a = 1.0 - std::exp(-2.0 * kPi * settings(0) * dt);
+    double c[kMaxJoints][1], s[kMaxJoints][1], v[kMaxJoints][1], acc[kMaxJoints][1], rnea[kMaxJoints][1];
+    for (int j = 0; j < nq; ++j) {
+      const double raw = has_qd ? qd(j) : (q(j) - q_prev[j]) / dt;
+      const double qd_prev = qd_f[j];
+      qd_f[j] = qd_prev + a * (raw - qd_prev);
+      qdd_f[j] = qdd_f[j] + a * ((qd_f[j] - qd_prev) / dt - qdd_f[j]);
+      q_prev[j] = q(j);
+      tau_f[j] = tau_f[j] + a * (tau(j) - tau_f[j]);
+      c[j][0] = std::cos(q(j));
+      s[j][0] = std::sin(q(j));
+      v[j][0] = qd_f[j];
+      acc[j][0] = qdd_f[j];
+    }
+    rnea_block<double, 1>(ch_, c, s, v, acc, true, rnea);
+    double* external = external_out.data();
+    double* predicted = predicted_out.data();
+    for (int j = 0; j < nq; ++j) {
+      predicted[j] = rnea[j][0] + extra_joint_torque(terms, j, q(j), qd_f[j]);
+      external[j] = predicted[j] - tau_f[j];
+    }
+    return joint_scores(nq, dt, settings(1), settings(2), adapting, st + 4 * nq, thresholds, external, predicted);
+  }
+
   // Every link's placement (world-aligned) and frame Jacobian at one configuration q (nq,): link k is fixed to
   // joint k's frame at (offset_rotation[k], offset_translation[k]) (set at construction). rotation_out
   // (nq, 3, 3), origin_out (nq, 3) m, jacobian_out (nq, 6, nq): [linear; angular] rows, columns of the joints
@@ -176,6 +264,94 @@ class ChainKernels {
   }
 
  private:
+  static constexpr double kPi = 3.14159265358979323846;
+  static constexpr double kCoulombSmoothing = 0.01;  // rad/s: sign(q̇) ~ tanh(q̇ / 0.01) (model.COULOMB_SMOOTHING)
+
+  int check_step_shapes(const In1& q, const In1& qd, const In1& tau, const In1& q_cmd, const In2& terms,
+                        const In2& thresholds, const In1& settings, size_t n_settings, const Out2& state,
+                        size_t state_rows, const Out1& external_out, const Out1& predicted_out) const {
+    const size_t n = static_cast<size_t>(ch_.nq);
+    if (q.shape(0) != n || qd.shape(0) != n || tau.shape(0) != n || q_cmd.shape(0) != n)
+      throw std::invalid_argument("q, qd, tau, q_cmd: expected nq values");
+    if (terms.shape(0) != n || terms.shape(1) != 7 || thresholds.shape(0) != 2 || thresholds.shape(1) != n ||
+        settings.shape(0) != n_settings)
+      throw std::invalid_argument("terms, thresholds, settings: expected (nq, 7), (2, nq) and the detector's settings");
+    if (state.shape(0) != state_rows || state.shape(1) != n || external_out.shape(0) != n ||
+        predicted_out.shape(0) != n)
+      throw std::invalid_argument("state, external_out, predicted_out: expected the detector's (rows, nq), (nq,), (nq,)");
+    return ch_.nq;
+  }
+
+  static bool finite_sample(int nq, const In1& q, const In1& qd, const In1& tau, const In1& q_cmd) {
+    uint64_t any = 0;
+    for (int j = 0; j < nq; ++j)
+      any |= static_cast<uint64_t>(non_finite(q(j))) | static_cast<uint64_t>(non_finite(qd(j))) |
+             static_cast<uint64_t>(non_finite(tau(j))) | static_cast<uint64_t>(non_finite(q_cmd(j)));
+    return any == 0;
+  }
+
+  static nb::tuple not_finite() {
+    const double nan = std::numeric_limits<double>::quiet_NaN();
+    return nb::make_tuple(nan, false);
+  }
+
+  // what the sensors read beyond the rigid-body dynamics on joint j (Robot.extra_joint_torque): friction, offset,
+  // less the parallel spring
+  static double extra_joint_torque(const In2& terms, int j, double angle, double velocity) {
+    const double spring = terms(j, 3) * std::sin(angle) + terms(j, 4) * std::cos(angle) +
+                          terms(j, 5) * std::sin(2 * angle) + terms(j, 6) * std::cos(2 * angle);
+    return terms(j, 0) * velocity + terms(j, 1) * std::tanh(velocity / kCoulombSmoothing) + terms(j, 2) - spring;
+  }
+
+  // p = M(q) v and beta = tau + C^T v - g - extra (Robot.momentum_terms, with tau added)
+  void momentum_and_beta(const In1& q, const double* velocity, const In1& tau, const In2& terms, double* momentum,
+                         double* beta) const {
+    const int nq = ch_.nq;
+    double c[kMaxJoints][1], s[kMaxJoints][1], v[kMaxJoints][1], zero[kMaxJoints][1] = {{0.0}};
+    Dual cd[kMaxJoints][1], sd[kMaxJoints][1], vd[kMaxJoints][1], zd[kMaxJoints][1], pd[kMaxJoints][1];
+    for (int j = 0; j < nq; ++j) {
+      c[j][0] = std::cos(q(j));
+      s[j][0] = std::sin(q(j));
+      v[j][0] = velocity[j];
+      cd[j][0] = Dual(c[j][0], -s[j][0] * v[j][0]);
+      sd[j][0] = Dual(s[j][0], c[j][0] * v[j][0]);
+      vd[j][0] = Dual(v[j][0]);
+    }
+    rnea_block<Dual, 1>(ch_, cd, sd, zd, vd, false, pd);
+    double coriolis[kMaxJoints][1], gravity[kMaxJoints][1];
+    rnea_block<double, 1>(ch_, c, s, v, zero, false, coriolis);
+    rnea_block<double, 1>(ch_, c, s, zero, zero, true, gravity);
+    for (int j = 0; j < nq; ++j) {
+      momentum[j] = pd[j][0].a;
+      beta[j] = tau(j) + (((pd[j][0].b - coriolis[j][0]) - gravity[j][0]) -
+                          extra_joint_torque(terms, j, q(j), velocity[j]));
+    }
+  }
+
+  // JointTorqueDetector._step's tail: the bias (followed while adapting, clipped to +-bias_limit, subtracted from
+  // both estimates), then the collision and contact scores
+  static nb::tuple joint_scores(int nq, double dt, double bias_time, double bias_limit, bool adapting, double* bias,
+                                const In2& thresholds, double* external, double* predicted) {
+    if (bias_time > 0.0) {
+      if (adapting) {
+        const double a = 1.0 - std::exp(-dt / bias_time);
+        for (int j = 0; j < nq; ++j)
+          bias[j] = std::max(std::min(bias[j] + a * (external[j] - bias[j]), bias_limit), -bias_limit);
+      }
+      for (int j = 0; j < nq; ++j) {
+        external[j] -= bias[j];
+        predicted[j] -= bias[j];
+      }
+    }
+    double score = 0.0;
+    bool over_contact = false;
+    for (int j = 0; j < nq; ++j) {
+      score = std::max(score, std::fabs(external[j]) / thresholds(0, j));
+      over_contact = over_contact || std::fabs(external[j]) > thresholds(1, j);
+    }
+    return nb::make_tuple(score, over_contact);
+  }
+
   Chain ch_;
   bool has_link_offsets_ = false;
   double link_offset_R_[kMaxJoints][9] = {};
@@ -606,10 +782,36 @@ void systematic_indices_of(In1 cdf, double u0, Out1i index) {
   systematic_indices(cdf.data(), n, u0, index.data());
 }
 
+// The instruction sets this CPU (and its OS, for the vector registers' state) supports, widest first; the
+// baseline module's answer decides which module torquewatch._kernels imports (cpuid through libgcc's
+// __builtin_cpu_supports, which checks XCR0 for the AVX and AVX-512 states)
+nb::list cpu_isas() {
+  nb::list isas;
+#if defined(__x86_64__) || defined(_M_X64)
+  __builtin_cpu_init();
+  if (__builtin_cpu_supports("x86-64-v4")) isas.append("avx512");
+  if (__builtin_cpu_supports("x86-64-v3")) isas.append("avx2");
+#endif
+  isas.append("baseline");
+  return isas;
+}
+
 }  // namespace
 
-NB_MODULE(_kernels, m) {
-  m.doc() = "Compiled batched dynamics kernels (use torquewatch.kernels, which validates inputs).";
+#ifndef TW_MODULE
+#define TW_MODULE _kernels_baseline
+#endif
+#ifndef TW_ISA_NAME
+#define TW_ISA_NAME "baseline"
+#endif
+#define TW_EXPAND_MODULE(name, m) NB_MODULE(name, m)
+
+TW_EXPAND_MODULE(TW_MODULE, m) {
+  m.doc() = "Compiled batched dynamics kernels for one instruction set (use torquewatch.kernels, which validates "
+            "inputs; torquewatch._kernels picks the module for this CPU).";
+  m.attr("ISA") = TW_ISA_NAME;
+  m.attr("VECTOR_BYTES") = TW_VECTOR_BYTES;
+  m.def("cpu_isas", &cpu_isas);
   nb::class_<ChainKernels>(m, "ChainKernels")
       .def(nb::init<In3, In2, In1, In2, In3, In1, In1>(), nb::arg("placement_rotation"),
            nb::arg("placement_translation"), nb::arg("mass"), nb::arg("com"), nb::arg("inertia_origin"),
@@ -623,6 +825,16 @@ NB_MODULE(_kernels, m) {
            nb::arg("origin_out"), nb::arg("jacobian_out"))
       .def("inverse_dynamics", &ChainKernels::inverse_dynamics, nb::arg("q"), nb::arg("qd"), nb::arg("qdd"),
            nb::arg("out"))
+      .def("momentum_observer_step", &ChainKernels::momentum_observer_step, nb::arg("q"), nb::arg("qd"),
+           nb::arg("has_qd"), nb::arg("tau"), nb::arg("q_cmd"), nb::arg("dt"), nb::arg("terms"),
+           nb::arg("thresholds"), nb::arg("settings"), nb::arg("adapting"), nb::arg("state"),
+           nb::arg("external_out"), nb::arg("predicted_out"))
+      .def("momentum_observer_terms", &ChainKernels::momentum_observer_terms, nb::arg("q"), nb::arg("velocity"),
+           nb::arg("tau"), nb::arg("terms"), nb::arg("momentum_out"), nb::arg("beta_out"))
+      .def("residual_step", &ChainKernels::residual_step, nb::arg("q"), nb::arg("qd"), nb::arg("has_qd"),
+           nb::arg("tau"), nb::arg("q_cmd"), nb::arg("dt"), nb::arg("terms"), nb::arg("thresholds"),
+           nb::arg("settings"), nb::arg("adapting"), nb::arg("state"), nb::arg("external_out"),
+           nb::arg("predicted_out"))
       .def("seed_pf_step", &ChainKernels::seed_pf_step, nb::arg("q_ref"), nb::arg("tau"), nb::arg("sigma_q"),
            nb::arg("sigma_tau"), nb::arg("seed"), nb::arg("step"), nb::arg("particles_out"),
            nb::arg("loglik_out"), nb::arg("prior_out"), nb::arg("mean_out"), nb::arg("predicted_out"));

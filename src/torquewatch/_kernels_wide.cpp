@@ -1,11 +1,8 @@
-// The batched kernels compiled for 512-bit vectors (CMakeLists.txt): calls over many configurations or
-// particles at once, where the vector width pays. The per-sample kernels (_kernels.cpp) use 256-bit vectors:
-// AVX-512 arithmetic lowers the core's clock for a while, and the Python code around a per-sample call (the
-// detectors' updates) then runs slower too.
-#define TW_VECTOR_BYTES 64  // 512-bit vectors in this unit
+// The batched kernels (calls over many configurations or particles at once, 64 rows or more), compiled with the
+// module's widest vectors (CMakeLists.txt sets TW_VECTOR_BYTES: 512-bit in the AVX-512 module, where the width
+// pays). The per-sample kernels (_kernels.cpp) use 256-bit vectors there: AVX-512 arithmetic lowers the core's
+// clock for a while, and the Python code around a per-sample call (the detectors' updates) then runs slower too.
 #include "_chain.hpp"
-
-#include <immintrin.h>
 
 namespace torquewatch {
 
@@ -133,6 +130,17 @@ double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, dou
     for (int k = 0; k < n; ++k)
       _mm512_mask_storeu_pd(post + static_cast<int64_t>(k) * nq, row_mask,
                             _mm512_maskz_loadu_pd(row_mask, prior + static_cast<int64_t>(index[k]) * nq));
+    return log_eta;
+  }
+#elif defined(__AVX2__)
+  if (nq <= 8) {  // a row in two masked 256-bit loads and stores (the second empty for nq <= 4)
+    const __m256i low = row_segment_mask(nq, 0), high = row_segment_mask(nq, 4);
+    for (int k = 0; k < n; ++k) {
+      const double* from = prior + static_cast<int64_t>(index[k]) * nq;
+      double* to = post + static_cast<int64_t>(k) * nq;
+      _mm256_maskstore_pd(to, low, _mm256_maskload_pd(from, low));
+      if (nq > 4) _mm256_maskstore_pd(to + 4, high, _mm256_maskload_pd(from + 4, high));
+    }
     return log_eta;
   }
 #endif

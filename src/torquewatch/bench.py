@@ -16,7 +16,7 @@ import numpy as np
 from .model import Robot
 
 __all__ = ["BenchResult", "run_benchmarks", "benchmark_sizes", "cpu_description", "register_benchmark",
-           "detector_stream"]
+           "detector_stream", "physics_fractions", "kernels_isa"]
 
 SIZES = (100, 1000, 10000)
 
@@ -31,9 +31,25 @@ class BenchResult:
 
     def as_dict(self) -> dict:
         row = asdict(self)
-        if self.kernel == "simulate":  # n physics steps of 1 ms: simulated time over wall time
+        if self.kernel in ("simulate", "mujoco_step"):  # n physics steps of 1 ms: simulated time over wall time
             row["real_time_factor"] = self.n * 1e3 / self.us
         return row
+
+
+def physics_fractions(results: Iterable[BenchResult]) -> dict[int, float]:
+    """Per size n, ``simulate``'s speed as a fraction of MuJoCo's own ``mj_step`` on the same model (1: the servo,
+    sensors and contacts cost nothing beside the physics). Both rows are ratios against the same Python reference
+    timed alongside each, so the fraction is their speed-ups' ratio: the machine's drift between the two cancels."""
+    rows = {(r.kernel, r.n): r for r in results}
+    return {n: rows["simulate", n].speedup_vs_pinocchio_loop / rows["mujoco_step", n].speedup_vs_pinocchio_loop
+            for kernel, n in rows if kernel == "simulate" and ("mujoco_step", n) in rows}
+
+
+def kernels_isa() -> str:
+    """The instruction set whose compiled kernels run (``torquewatch._kernels``: avx512, avx2 or baseline)."""
+    from . import _kernels
+
+    return _kernels.ISA
 
 
 # A benchmark builds, for (robot, n, rng), a pair of zero-argument callables (ours, reference)

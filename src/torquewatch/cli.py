@@ -68,11 +68,16 @@ def info(
     """Show a robot model: joints, limits, link masses and gravity torques at reference poses."""
     from .model import load_robot
 
+    from . import _kernels
+
     model = load_robot(robot, base=base, tip=tip)
     poses = model.named_poses
     gravity = {name: model.gravity(q) for name, q in poses.items()}
+    kernels_line = (f"compiled kernels: {_kernels.ISA} (this CPU supports {', '.join(_kernels.supported_isas())}; "
+                    f"TORQUEWATCH_ISA chooses)")
     if as_json:
         _print_json({
+            "isa": _kernels.ISA, "supported_isas": list(_kernels.supported_isas()),
             "robot": model.name, "nq": model.nq, "joint_names": list(model.joint_names),
             "link_names": list(model.link_names), "position_lower": model.position_lower.tolist(),
             "position_upper": model.position_upper.tolist(), "velocity_limit": model.velocity_limit.tolist(),
@@ -98,6 +103,7 @@ def info(
     for j in range(model.nq):
         gtable.add_row(model.joint_names[j], *(f"{gravity[name][j]:+.3f}" for name in poses))
     out_console.print(gtable)
+    out_console.print(kernels_line)
 
 
 @app.command()
@@ -123,12 +129,19 @@ def bench(
             progress.update(task, advance=1, description=f"{name} n={n}")
 
         results = bench_module.run_benchmarks(model, kernels=names, quick=quick, progress=step)
-    payload = {"results": [r.as_dict() for r in results], "cpu": bench_module.cpu_description(),
+    fractions = bench_module.physics_fractions(results)
+    rows = []
+    for result in results:
+        row = result.as_dict()
+        if result.kernel == "simulate" and result.n in fractions:
+            row["fraction_of_mujoco_step"] = fractions[result.n]
+        rows.append(row)
+    payload = {"results": rows, "cpu": bench_module.cpu_description(), "isa": bench_module.kernels_isa(),
                "first_call_s": bench_module.first_call_seconds(robot)}
     if as_json:
         _print_json(payload)
         return
-    table = Table(title=f"torquewatch bench ({payload['cpu']}; {model.name})")
+    table = Table(title=f"torquewatch bench ({payload['cpu']}; {payload['isa']} kernels; {model.name})")
     columns = ["kernel", "n", "ours (µs)", "Pinocchio loop (µs)", "speed-up"]
     real_time = any("real_time_factor" in row for row in payload["results"])  # simulate: n steps of 1 ms
     if real_time:
@@ -142,6 +155,8 @@ def bench(
             cells.append(f"{row['real_time_factor']:.0f}×" if "real_time_factor" in row else "")
         table.add_row(*cells)
     out_console.print(table)
+    for n, fraction in sorted(fractions.items()):
+        out_console.print(f"simulate at n={n}: {fraction:.2f} of mujoco_step's speed (MuJoCo's own mj_step)")
     out_console.print(f"first call in a new process (import, load, gravity): {payload['first_call_s']:.2f} s")
 
 

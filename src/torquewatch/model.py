@@ -535,6 +535,16 @@ class Robot:
         (:meth:`spring_torque`). Arrays (nq,) or (N, nq) in rad, rad/s."""
         return self.joint_friction(qd) + self.torque_offset - self.spring_torque(q)
 
+    def sensor_torque_terms(self) -> np.ndarray:
+        """The per-joint constants of :meth:`extra_joint_torque` as the compiled per-sample detector updates take
+        them: (nq, 7) columns damping (N·m·s/rad), Coulomb friction (N·m), sensor offset (N·m) and the parallel
+        spring's four coefficients of :func:`spring_basis` (N·m, zero on joints without a spring)."""
+        terms = np.zeros((self.nq, 3 + SPRING_BASIS_SIZE))
+        terms[:, 0], terms[:, 1], terms[:, 2] = self.damping, self.friction, self.torque_offset
+        for joint, coefficients in self._spring_terms:
+            terms[joint, 3:] = coefficients
+        return terms
+
     def expected_torque(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
         """The joint torque the sensors should read without contact (N·m): RNEA + :meth:`extra_joint_torque`."""
         return self.inverse_dynamics(q, qd, qdd) + self.extra_joint_torque(q, qd)

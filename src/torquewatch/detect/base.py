@@ -284,6 +284,11 @@ class Detector(ABC):
         """Forget all state (filters, particles, time); parameters and calibration stay."""
         self._t_prev: float | None = None
         self._started = False
+        self._max_gap = float(self._params["max_gap"])
+
+    #: A detector's compiled per-sample update, ``(sample, dt) -> Decision``, or None (the Python ``_step``); it
+    #: returns None, changing nothing, when the sample holds a NaN or inf (the Python path then names the fault).
+    _compiled_step = None
 
     def update(self, sample: Sample) -> Decision:
         """Decide for this sample only.
@@ -297,9 +302,17 @@ class Detector(ABC):
             raise InputError(f"sample: expected a torquewatch.Sample, got {type(sample).__name__}")
         s = sample.checked(self._robot.nq)
         self._check_fields(s)
+        t_prev = self._t_prev
+        compiled = self._compiled_step
+        if compiled is not None and t_prev is not None:  # the compiled per-sample update (the common case)
+            dt = s.t - t_prev
+            if 0.0 < dt <= self._max_gap:  # False for a NaN time stamp
+                decision = compiled(s, dt)
+                if decision is not None:  # None: a NaN or inf value, the state untouched (named below)
+                    self._t_prev = s.t
+                    return decision
         fault = s.fault()
         restart = False
-        t_prev = self._t_prev
         dt = math.nan if t_prev is None else s.t - t_prev
         if fault is None and t_prev is not None:
             if dt <= 0.0:

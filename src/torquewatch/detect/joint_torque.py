@@ -43,7 +43,14 @@ JOINT_PARAMETERS = {
 
 
 class JointTorqueDetector(Detector):
-    """Base of detectors whose estimate is τ̂_ext (nq,) N·m; subclasses implement ``_estimate``."""
+    """Base of detectors whose estimate is τ̂_ext (nq,) N·m; subclasses implement ``_estimate`` (the Python
+    update) and may provide a compiled one (``_kernel_step``, ``_settings``, ``_pack_state``)."""
+
+    #: Run the per-sample update in Python (the compiled update's reference, which the tests hold it to) instead of
+    #: the compiled kernel. Set it before the first sample (or call ``reset()`` after).
+    reference_update = False
+    #: rows of the compiled update's state array (None: no compiled update)
+    _state_rows: int | None = None
 
     def _default_thresholds(self) -> dict:
         joint = [self._params["threshold_nm"]] * self.nominal_robot.nq
@@ -62,6 +69,7 @@ class JointTorqueDetector(Detector):
         super()._set_thresholds(thresholds)
         self._joint_thresholds = joint
         self._contact_thresholds = np.minimum(contact, joint)
+        self._threshold_rows = np.ascontiguousarray(np.stack([self._joint_thresholds, self._contact_thresholds]))
 
     @property
     def joint_thresholds(self) -> np.ndarray:
@@ -84,6 +92,8 @@ class JointTorqueDetector(Detector):
 
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])
+        self._torque_terms = self.robot.sensor_torque_terms()
+        self._kernel, self._settings_array = self._compiled_kernel() or (None, None)
 
     _collision_free = False
 
@@ -92,13 +102,52 @@ class JointTorqueDetector(Detector):
         self._bias = np.zeros(self.nominal_robot.nq)
         self._over_count = 0
         self._contact_count = 0
+        self._debounce = int(self._params["debounce"])
         self._tracker.reset()
+        compiled = self._kernel is not None and not self.reference_update
+        self._compiled_step = self._compiled_update if compiled else None
+        # the compiled update's state (rows as its kernel documents them; the last one the bias)
+        self._state = np.zeros((self._state_rows or 1, self.nominal_robot.nq))
+
+    def _compiled_kernel(self) -> tuple | None:
+        """(a method of ``robot.kernels``, its settings array) of the compiled update, or None: the Python one
+        only (override; its state has ``_state_rows`` rows)."""
+        return None
+
+    def _pack_state(self) -> None:
+        """Copy the Python state of a (re)start into the compiled update's state rows, all but the bias's
+        (override)."""
+        raise NotImplementedError
+
+    def _compiled_update(self, sample: Sample, dt: float) -> Decision | None:
+        nq = self.nominal_robot.nq
+        qd = sample.qd
+        external, predicted = np.empty(nq), np.empty(nq)
+        score, over_contact = self._kernel(
+            sample.q, sample.q if qd is None else qd, qd is not None, sample.tau,
+            sample.q if sample.q_cmd is None else sample.q_cmd, dt, self._torque_terms, self._threshold_rows,
+            self._settings_array, self._collision_free or self._over_count < self._debounce, self._state, external,
+            predicted)
+        if score != score:  # NaN: a non-finite value in the sample, nothing changed
+            return None
+        return self._decide(sample, dt, external, predicted, score, over_contact)
 
     @abstractmethod
     def _estimate(self, sample: Sample, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """(τ̂_ext (nq,), predicted τ (nq,)) in N·m for this sample."""
 
+    def _restart(self, sample: Sample) -> None:
+        self._restart_estimate(sample)
+        self._over_count = 0
+        if self._compiled_step is not None:
+            self._pack_state()
+
+    @abstractmethod
+    def _restart_estimate(self, sample: Sample) -> None:
+        """Initialize the estimate's (Python) state from a (first, or first after a gap) sample."""
+
     def _step(self, sample: Sample, dt: float) -> Decision:
+        """The Python update (the compiled one's reference)."""
         external, predicted = self._estimate(sample, dt)
         if self._params["bias_time"] > 0.0:
             if self._adapting():
@@ -110,10 +159,15 @@ class JointTorqueDetector(Detector):
             predicted = predicted - self._bias  # both detectors: τ̂_ext = predicted − measured
         ratio = np.abs(external) / self._joint_thresholds
         score = float(ratio.max())
-        debounce = self._params["debounce"]
+        over_contact = bool((np.abs(external) > self._contact_thresholds).any())
+        return self._decide(sample, dt, external, predicted, score, over_contact)
+
+    def _decide(self, sample: Sample, dt: float, external: np.ndarray, predicted: np.ndarray, score: float,
+                over_contact: bool) -> Decision:
+        """Both levels' debounce, isolation during a collision, the decision."""
+        debounce = self._debounce
         self._over_count = self._over_count + 1 if score > 1.0 else 0
         collision = self._over_count >= debounce
-        over_contact = bool((np.abs(external) > self._contact_thresholds).any())
         self._contact_count = self._contact_count + 1 if over_contact else 0
         contact = self._contact_count >= debounce
         link = force = point = None
@@ -123,9 +177,10 @@ class JointTorqueDetector(Detector):
             link, force, point = estimate.link, estimate.force, estimate.point
         else:
             self._tracker.reset()
-        return Decision(t=sample.t, collision=collision, score=score, threshold=1.0, evaluated=True, link=link,
-                        force=force, external_torque=external, predicted_tau=predicted, contact_point=point,
-                        level=level_of(collision, contact))
+        # Decision's fields in order (t, collision, score, threshold, evaluated, link, force, fault, external_torque,
+        # predicted_tau, contact_point, level), without NamedTuple's keyword handling: 0.7 µs less per sample
+        return tuple.__new__(Decision, (sample.t, collision, score, 1.0, True, link, force, None, external, predicted,
+                                        point, level_of(collision, contact)))
 
     @abstractmethod
     def _correlation_time(self) -> float:

@@ -99,12 +99,28 @@ class MomentumObserver(JointTorqueDetector):
     @property
     def residual(self) -> np.ndarray | None:
         """The observer's residual r (nq,) N·m (≈ τ_ext), or None before the first sample."""
-        r = self._observer.residual
-        return None if r is None else r.copy()
+        if self._t_prev is None:
+            return None
+        r = self._state[2] if self._compiled_step is not None else self._observer.residual
+        return r.copy()
 
-    def _restart(self, sample: Sample) -> None:
+    def _restart_estimate(self, sample: Sample) -> None:
         self._observer.restart(self.robot, sample)
-        self._over_count = 0
+
+    # the compiled update (ChainKernels.momentum_observer_step): state rows p, beta, r, the filtered q̇, q, bias
+    _state_rows = 6
+
+    def _compiled_kernel(self) -> tuple:
+        p = self._params
+        return self.robot.kernels.momentum_observer_step, np.array(
+            [p["gain"], p["velocity_filter"], p["bias_time"], p["bias_limit"]], dtype=float)
+
+    def _pack_state(self) -> None:
+        observer, state = self._observer, self._state
+        state[0], state[1], state[2] = observer._momentum, observer._beta, observer.residual
+        if observer._qd_filtered is not None:
+            state[3] = observer._qd_filtered
+        state[4] = observer._q_prev
 
     def _estimate(self, sample: Sample, dt: float) -> tuple[np.ndarray, np.ndarray]:
         residual = self._observer.step(self.robot, sample, dt).copy()

@@ -33,10 +33,21 @@ class TorqueResidual(JointTorqueDetector):
         self._derivatives = DerivativeFilter(self._params["cutoff_hz"])
         self._tau_filtered: np.ndarray | None = None
 
-    def _restart(self, sample: Sample) -> None:
+    def _restart_estimate(self, sample: Sample) -> None:
         self._derivatives.restart(sample.q, sample.qd)
         self._tau_filtered = sample.tau.copy()
-        self._over_count = 0
+
+    # the compiled update (ChainKernels.residual_step): state rows the filtered q̇ and q̈, q, the filtered τ, bias
+    _state_rows = 5
+
+    def _compiled_kernel(self) -> tuple:
+        p = self._params
+        return self.robot.kernels.residual_step, np.array([p["cutoff_hz"], p["bias_time"], p["bias_limit"]],
+                                                          dtype=float)
+
+    def _pack_state(self) -> None:
+        derivatives, state = self._derivatives, self._state
+        state[0], state[1], state[2], state[3] = derivatives.qd, derivatives.qdd, derivatives._q_prev, self._tau_filtered
 
     def _estimate(self, sample: Sample, dt: float) -> tuple[np.ndarray, np.ndarray]:
         self._derivatives.step(sample.q, sample.qd, dt)

@@ -280,16 +280,35 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
 def _register_benchmark() -> None:
     from ..bench import register_benchmark
 
+    def moving_simulator(robot: Robot, rng: np.random.Generator):
+        start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+        target = random_targets(robot, rng, 1, start=start)[0]
+        config = SimConfig(seed=int(rng.integers(1 << 30)))
+        return ArmSimulator(robot, config, start=start), start, target
+
+    @register_benchmark("mujoco_step")
+    def _bench_mujoco_step(robot: Robot, n: int, rng: np.random.Generator):
+        """MuJoCo's own ``mj_step``, n steps in one call on the simulator's mjModel/mjData during a move (the servo's
+        actuators, the joints' friction loss): the physics' limit for ``simulate``; reference as for simulate."""
+        import mujoco
+
+        sim, start, target = moving_simulator(robot, rng)
+        sim.command(target)
+        sim.advance()
+        state = np.empty(mujoco.mj_stateSize(sim.model, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(sim.model, sim.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+
+        def ours() -> None:  # every call from the same state (a move in progress), n steps in one call
+            mujoco.mj_setState(sim.model, sim.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+            mujoco.mj_step(sim.model, sim.data, nstep=n)
+
+        return ours, _aba_reference(robot, sim, start, target, n)
+
     @register_benchmark("simulate")
     def _bench_simulate(robot: Robot, n: int, rng: np.random.Generator):
         """n physics steps (1 kHz, Baxter-like servo, a move in progress, samples at 100 Hz); reference: the
         same servo loop integrated with Pinocchio's ABA (semi-implicit Euler) in Python."""
-        import pinocchio as pin
-
-        start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
-        target = random_targets(robot, rng, 1, start=start)[0]
-        config = SimConfig(seed=int(rng.integers(1 << 30)))
-        sim = ArmSimulator(robot, config, start=start)
+        sim, start, target = moving_simulator(robot, rng)
         targets = [target, start]
 
         def ours() -> None:  # the simulator is built once; every call commands the next move
@@ -298,9 +317,15 @@ def _register_benchmark() -> None:
             for _ in range(n // sim._steps_per_sample):
                 sim.advance()
 
+        return ours, _aba_reference(robot, sim, start, target, n)
+
+    def _aba_reference(robot: Robot, sim: ArmSimulator, start: np.ndarray, target: np.ndarray, n: int):
+        import pinocchio as pin
+
+        config = sim.config
         model = robot.pin_model
         data = model.createData()
-        gains = ArmSimulator(robot, config, start=start).gains
+        gains = sim.gains
         dt = 1.0 / config.physics_hz
 
         def reference() -> None:
@@ -312,7 +337,7 @@ def _register_benchmark() -> None:
                 v = v + dt * a
                 q = q + dt * v
 
-        return ours, reference
+        return reference
 
 
 _register_benchmark()
