@@ -43,7 +43,7 @@ def test_the_compiled_projection_matches_the_surface_beyond_both_ends(name):
     raw = surface.start[link] + t[:, None] * surface.axis[link] + rng.normal(scale=0.05, size=(n, 3))
     frames = surface.frames(robot.named_poses["mid_range"])
     out = [np.empty(n, np.int32), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty(n),
-           np.empty(n, np.int32)]
+           np.empty(n, np.int32), np.empty(n, np.int32), np.empty((n, 3)), np.empty(12)]
     _kernels.dynamics_pf_step(frames.rotation, frames.origin, frames.jacobian, surface.start, surface.axis,
                               surface.radius, surface.u, surface.v, surface.end_cap, link, raw, np.ones(nq),
                               np.ones(nq), 0.6, 1e-6, 80.0, 0.0, 0.0, 1, 1, *out)
@@ -126,6 +126,33 @@ def test_particle_update_matches_the_pinocchio_reference(robot):
     # reborn particles lie on their capsules; all particles are on the surface
     projected, _ = locator.surface.project(new_link, new_point)
     np.testing.assert_allclose(projected, new_point, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["baxter_left", "panda"])
+def test_the_compiled_estimate_equals_the_numpy_one(name):
+    """The estimate the update's kernel computes (link, weighted mean force, heaviest point, probability, misfit)
+    equals numpy's from the same proposals, on broad posteriors and on concentrated ones."""
+    robot = tw.load_robot(name)
+    rng = np.random.default_rng(8)
+    locator = ContactLocator(robot, n_particles=300, seed=3)
+    links = set()
+    for trial in range(12):
+        q = robot.random_configuration(1, rng)[0]
+        link = int(rng.integers(0, robot.nq))
+        jacobian = robot.link_frames(q)[2][link]
+        torque = jacobian[:3].T @ rng.normal(scale=15.0, size=3) + rng.normal(scale=0.05, size=robot.nq)
+        locator.reset()
+        for _ in range(1 + trial % 4):
+            estimate = locator.update(q, torque, np.full(robot.nq, 0.3))
+        expected = locator.reference_estimate()
+        assert (estimate.link_index, estimate.link) == (expected.link_index, expected.link)
+        np.testing.assert_allclose(estimate.force, expected.force, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(estimate.point_local, expected.point_local, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(estimate.point, expected.point, rtol=0, atol=1e-12)
+        assert estimate.link_probability == pytest.approx(expected.link_probability, rel=1e-12)
+        assert estimate.misfit == pytest.approx(expected.misfit, rel=1e-12)
+        links.add(estimate.link_index)
+    assert len(links) >= 3  # estimates on several links were compared
 
 
 def test_locator_names_the_link_of_a_static_contact_seen_while_moving(robot):

@@ -113,15 +113,20 @@ def test_every_instruction_set_gives_the_baselines_contact_filter(isa):
     outputs = []
     for module in (_kernels.load_isa("baseline"), _kernels.load_isa(isa)):
         out = [np.empty(n, np.int32), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty(n),
-               np.empty(n, np.int32)]
+               np.empty(n, np.int32), np.empty(n, np.int32), np.empty((n, 3)), np.empty(12)]
         log_mean = module.dynamics_pf_step(frames.rotation, frames.origin, frames.jacobian, surface.start,
                                            surface.axis, surface.radius, surface.u, surface.v, surface.end_cap,
                                            link, point, y, np.full(robot.nq, 2.0), 0.6, 1e-6, 80.0, 0.01, 0.1,
                                            4, 5, *out)
         outputs.append((log_mean, *out))
-    (log0, link0, point0, normal0, force0, ll0, index0), (log1, link1, point1, normal1, force1, ll1, index1) = outputs
+    (log0, link0, point0, normal0, force0, ll0, index0, next_link0, next_point0, estimate0), \
+        (log1, link1, point1, normal1, force1, ll1, index1, next_link1, next_point1, estimate1) = outputs
     np.testing.assert_array_equal(link1, link0)
     np.testing.assert_array_equal(index1, index0)
+    np.testing.assert_array_equal(next_link1, next_link0)
+    assert_relatively_close(next_point1, next_point0, f"{isa} resampled points")
+    assert estimate1[0] == estimate0[0]  # the estimate's link; its force, point and misfit on it
+    assert_relatively_close(estimate1[1:], estimate0[1:], f"{isa} estimate", rtol=1e-8)
     assert_relatively_close(point1, point0, f"{isa} points")
     assert_relatively_close(normal1, normal0, f"{isa} normals")
     assert_relatively_close(ll1, ll0, f"{isa} log-likelihoods", rtol=1e-8)

@@ -397,6 +397,13 @@ inline void rotate(const double* R, const double* x, double* out) {
   for (int a = 0; a < 3; ++a) out[a] = R[3 * a] * x[0] + R[3 * a + 1] * x[1] + R[3 * a + 2] * x[2];
 }
 
+// hypotheses per block of the contact fit (lanes of its closed-form solves): 16 in every module (CMakeLists.txt may
+// set TW_FIT_BLOCK); measured on AVX2, the contact filter's update 5 % faster than with blocks of 8
+#ifndef TW_FIT_BLOCK
+#define TW_FIT_BLOCK 16
+#endif
+constexpr int kFitBlock = TW_FIT_BLOCK;
+
 struct FitSettings {
   double mu, ridge, max_force;
 };
@@ -404,11 +411,11 @@ struct FitSettings {
 // Keep a support set's solution a (zero off the set) when it is feasible (a >= 0) and its cost y'y - a'h beats the
 // best so far; `values` holds a on the set's indices I... (compile time: the selects unroll).
 template <int... I>
-inline void keep_if_better(const double (&cost)[kBlock], const double (&values)[sizeof...(I)][kBlock],
-                           double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
+inline void keep_if_better(const double (&cost)[kFitBlock], const double (&values)[sizeof...(I)][kFitBlock],
+                           double (&best_cost)[kFitBlock], double (&best)[4][kFitBlock]) {
   constexpr int index[] = {I...};
   constexpr int k = sizeof...(I);
-  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+  TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
     bool feasible = true;
     for (int i = 0; i < k; ++i) feasible = feasible && values[i][l] >= 0.0;
     const bool better = feasible && cost[l] < best_cost[l];
@@ -424,10 +431,10 @@ inline void keep_if_better(const double (&cost)[kBlock], const double (&values)[
 // The unconstrained optimum of 0.5 a'G_SS a - h_S'a on the support set S = {I...} (G_SS positive definite: the
 // ridge), in closed form for 1-3 variables (Cramer's rule on the symmetric G) and by LDL' for 4.
 template <int A>
-inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kBlock], const double (&yy)[kBlock],
-                        double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
-  alignas(64) double a[1][kBlock], cost[kBlock];
-  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+inline void try_support(const double (&G)[4][4][kFitBlock], const double (&h)[4][kFitBlock], const double (&yy)[kFitBlock],
+                        double (&best_cost)[kFitBlock], double (&best)[4][kFitBlock]) {
+  alignas(64) double a[1][kFitBlock], cost[kFitBlock];
+  TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
     a[0][l] = h[A][l] / G[A][A][l];
     cost[l] = yy[l] - a[0][l] * h[A][l];
   }
@@ -435,10 +442,10 @@ inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kB
 }
 
 template <int A, int B>
-inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kBlock], const double (&yy)[kBlock],
-                        double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
-  alignas(64) double a[2][kBlock], cost[kBlock];
-  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+inline void try_support(const double (&G)[4][4][kFitBlock], const double (&h)[4][kFitBlock], const double (&yy)[kFitBlock],
+                        double (&best_cost)[kFitBlock], double (&best)[4][kFitBlock]) {
+  alignas(64) double a[2][kFitBlock], cost[kFitBlock];
+  TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
     const double g00 = G[A][A][l], g01 = G[A][B][l], g11 = G[B][B][l], h0 = h[A][l], h1 = h[B][l];
     const double inv_det = 1.0 / (g00 * g11 - g01 * g01);
     a[0][l] = (g11 * h0 - g01 * h1) * inv_det;
@@ -449,10 +456,10 @@ inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kB
 }
 
 template <int A, int B, int C>
-inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kBlock], const double (&yy)[kBlock],
-                        double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
-  alignas(64) double a[3][kBlock], cost[kBlock];
-  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+inline void try_support(const double (&G)[4][4][kFitBlock], const double (&h)[4][kFitBlock], const double (&yy)[kFitBlock],
+                        double (&best_cost)[kFitBlock], double (&best)[4][kFitBlock]) {
+  alignas(64) double a[3][kFitBlock], cost[kFitBlock];
+  TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
     const double g00 = G[A][A][l], g01 = G[A][B][l], g02 = G[A][C][l];
     const double g11 = G[B][B][l], g12 = G[B][C][l], g22 = G[C][C][l];
     const double h0 = h[A][l], h1 = h[B][l], h2 = h[C][l];
@@ -469,10 +476,10 @@ inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kB
 }
 
 template <int A, int B, int C, int D>
-inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kBlock], const double (&yy)[kBlock],
-                        double (&best_cost)[kBlock], double (&best)[4][kBlock]) {
-  alignas(64) double a[4][kBlock], cost[kBlock];
-  TW_SIMD for (int l = 0; l < kBlock; ++l) {
+inline void try_support(const double (&G)[4][4][kFitBlock], const double (&h)[4][kFitBlock], const double (&yy)[kFitBlock],
+                        double (&best_cost)[kFitBlock], double (&best)[4][kFitBlock]) {
+  alignas(64) double a[4][kFitBlock], cost[kFitBlock];
+  TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
     // LDL' without square roots, unrolled
     const double d0 = G[A][A][l], i0 = 1.0 / d0;
     const double l10 = G[B][A][l] * i0, l20 = G[C][A][l] * i0, l30 = G[D][A][l] * i0;
@@ -495,7 +502,7 @@ inline void try_support(const double (&G)[4][4][kBlock], const double (&h)[4][kB
 }
 
 // Fit `count` hypotheses (links, points and outward normals in the link frames) to y with weights w:
-// forces (count, 3) and costs (count,). Blocks of kBlock hypotheses are processed lane-parallel; the optimum
+// forces (count, 3) and costs (count,). Blocks of kFitBlock hypotheses are processed lane-parallel; the optimum
 // of the 4-variable non-negative problem is the cheapest non-negative solution over all 15 support sets
 // (and a = 0): the constrained optimum is one of them, and each of them is a feasible point.
 void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const double* y, const double* w,
@@ -508,10 +515,10 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
     yy0 += yw[j] * yw[j];
   }
   const double edge_norm = 1.0 / std::sqrt(1.0 + fs.mu * fs.mu);
-  for (int64_t row = 0; row < count; row += kBlock) {
-    const int valid = static_cast<int>(std::min<int64_t>(kBlock, count - row));
-    alignas(64) double D[4][3][kBlock], B[3][kMaxJoints][kBlock], nv[3][kBlock];
-    for (int l = 0; l < kBlock; ++l) {  // per lane: its link's rotation and Jacobian (a gather by link)
+  for (int64_t row = 0; row < count; row += kFitBlock) {
+    const int valid = static_cast<int>(std::min<int64_t>(kFitBlock, count - row));
+    alignas(64) double D[4][3][kFitBlock], B[3][kMaxJoints][kFitBlock], nv[3][kFitBlock];
+    for (int l = 0; l < kFitBlock; ++l) {  // per lane: its link's rotation and Jacobian (a gather by link)
       const int64_t i = row + std::min(l, valid - 1);
       const int k = links[i];
       const double* R = lf.R + 9 * k;
@@ -529,7 +536,7 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
     }
     // friction pyramid edges around the world normal n: -n + mu (+-t1 or +-t2), unit length, with the tangents
     // t1 = n x helper / |n x helper| (helper e_x, or e_y when n is near e_x) and t2 = n x t1 (lane-parallel)
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
       const double nx = nv[0][l], ny = nv[1][l], nz = nv[2][l];
       const bool near_x = std::fabs(nx) > 0.9;
       const double hx = near_x ? 0.0 : 1.0, hy = near_x ? 1.0 : 0.0;  // helper's z is 0
@@ -551,8 +558,8 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
       D[3][2][l] = edge_norm * (-nz - fs.mu * t2z);
     }
     // force-space normal equations G3 = B B^T (3 x 3), h3 = B yw: sums over joints, lane-parallel
-    alignas(64) double G3[3][3][kBlock], h3[3][kBlock];
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    alignas(64) double G3[3][3][kFitBlock], h3[3][kFitBlock];
+    TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
       for (int c = 0; c < 3; ++c) {
         h3[c][l] = 0.0;
         for (int d = 0; d < 3; ++d) G3[c][d][l] = 0.0;
@@ -560,7 +567,7 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
     }
     for (int j = 0; j < nq; ++j) {
       const double ywj = yw[j];
-      TW_SIMD for (int l = 0; l < kBlock; ++l) {
+      TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
         const double b0 = B[0][j][l], b1 = B[1][j][l], b2 = B[2][j][l];
         G3[0][0][l] += b0 * b0;
         G3[0][1][l] += b0 * b1;
@@ -573,16 +580,16 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
         h3[2][l] += b2 * ywj;
       }
     }
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
       G3[1][0][l] = G3[0][1][l];
       G3[2][0][l] = G3[0][2][l];
       G3[2][1][l] = G3[1][2][l];
     }
     // edge space: G = D^T G3 D + ridge I (4 x 4), h = D^T h3
-    alignas(64) double G[4][4][kBlock], h[4][kBlock], yy[kBlock], best_cost[kBlock], best[4][kBlock];
+    alignas(64) double G[4][4][kFitBlock], h[4][kFitBlock], yy[kFitBlock], best_cost[kFitBlock], best[4][kFitBlock];
     for (int m = 0; m < 4; ++m) {
       for (int n = m; n < 4; ++n) {
-        TW_SIMD for (int l = 0; l < kBlock; ++l) {
+        TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
           double sum = 0.0;
           for (int c = 0; c < 3; ++c)
             for (int d = 0; d < 3; ++d) sum += D[m][c][l] * G3[c][d][l] * D[n][d][l];
@@ -590,9 +597,9 @@ void fit_contacts_block(const LinkFrames& lf, const FitSettings& fs, const doubl
           G[n][m][l] = G[m][n][l];
         }
       }
-      TW_SIMD for (int l = 0; l < kBlock; ++l) h[m][l] = D[m][0][l] * h3[0][l] + D[m][1][l] * h3[1][l] + D[m][2][l] * h3[2][l];
+      TW_SIMD for (int l = 0; l < kFitBlock; ++l) h[m][l] = D[m][0][l] * h3[0][l] + D[m][1][l] * h3[1][l] + D[m][2][l] * h3[2][l];
     }
-    TW_SIMD for (int l = 0; l < kBlock; ++l) {
+    TW_SIMD for (int l = 0; l < kFitBlock; ++l) {
       yy[l] = yy0;
       best_cost[l] = yy0;  // a = 0
       for (int m = 0; m < 4; ++m) best[m][l] = 0.0;
@@ -716,18 +723,63 @@ void contact_fit(In3 rotation, In2 origin, In3 jacobian, In1i link, In2 point, I
   fit_contacts_block(lf, fs, yp, wp, lk, p, nr, n, f, c);
 }
 
+// The contact filter's estimate from the weighted proposals (dynamics_pf_step's estimate_out, described there):
+// weights exp(loglik - max), summed per link in particle order
+inline void contact_estimate(const LinkFrames& lf, const int32_t* link, const double* point, const double* force,
+                             const double* ll, double max_ll, int64_t n, double* out) {
+  const int nq = lf.nq;
+  std::vector<double> weight(static_cast<size_t>(n));
+  TW_SIMD for (int64_t i = 0; i < n; ++i) weight[i] = std::exp(ll[i] - max_ll);
+  double by_link[kMaxJoints] = {0.0};
+  for (int64_t i = 0; i < n; ++i) by_link[link[i]] += weight[i];
+  int k = 0;
+  double total = 0.0;
+  for (int j = 0; j < nq; ++j) {
+    total += by_link[j];
+    if (by_link[j] > by_link[k]) k = j;
+  }
+  double sum_w = 0.0, sum_f[3] = {0.0, 0.0, 0.0}, heaviest = -1.0;
+  int64_t best = -1;
+  for (int64_t i = 0; i < n; ++i) {
+    if (link[i] != k) continue;
+    const double w = weight[i];
+    sum_w += w;
+    for (int a = 0; a < 3; ++a) sum_f[a] += w * force[3 * i + a];
+    if (w > heaviest) {
+      heaviest = w;
+      best = i;
+    }
+  }
+  const double* local = point + 3 * best;
+  const double* R = lf.R + 9 * k;
+  const double* o = lf.o + 3 * k;
+  out[0] = k;
+  for (int a = 0; a < 3; ++a) {
+    out[1 + a] = sum_f[a] / sum_w;
+    out[4 + a] = local[a];
+    out[7 + a] = o[a] + R[3 * a] * local[0] + R[3 * a + 1] * local[1] + R[3 * a + 2] * local[2];
+  }
+  out[10] = by_link[k] / total;
+  out[11] = std::sqrt(std::max(-2.0 * ll[best], 0.0) / nq);
+}
+
 // One update of the contact particle filter's location posterior (DESIGN section 4), in one pass:
 //   proposal: with probability birth_fraction (or when the particle has no link yet, -1) a fresh point
 //     uniform on a uniformly chosen link; otherwise the point moved by N(0, diffusion^2 I)
 //     (truncated at +-3) and projected back onto its capsule;
 //   fit: force and cost of every proposed hypothesis (contact_fit above); log-likelihood -cost / 2;
-//   systematic resampling by the likelihoods: index_out (N,) into the proposal.
+//   systematic resampling by the likelihoods: index_out (N,) into the proposal, and the resampled particles
+//     link_next (N,), point_next (N, 3) (the next update's link_in, point_in: other arrays than those);
+//   the estimate (ContactLocator.estimate) into estimate_out (12,): [k, force (3) N world, point (3) m link frame,
+//     point (3) m world, probability, misfit] with k the link of the largest summed weight (the first of equal
+//     ones), force the weighted mean of its hypotheses' forces, the point that of its heaviest hypothesis (the
+//     first of equal ones), probability its share of the weight, misfit sqrt(max(-2 loglik, 0) / nq) there.
 // Returns log of the mean likelihood of the proposals, log((1/N) sum exp(-cost / 2)).
 double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, In2 cap_axis, In1 cap_radius,
                         In2 cap_u, In2 cap_v, In1 cap_end, In1i link_in, In2 point_in, In1 y, In1 weight, double mu, double ridge,
                         double max_force, double diffusion, double birth_fraction, uint64_t seed,
                         uint64_t step, Out1i link_out, Out2 point_out, Out2 normal_out, Out2 force_out,
-                        Out1 loglik_out, Out1i index_out) {
+                        Out1 loglik_out, Out1i index_out, Out1i link_next, Out2 point_next, Out1 estimate_out) {
   const int nq = static_cast<int>(y.shape(0));
   const LinkFrames lf{rotation.data(), origin.data(), jacobian.data(), nq};
   const Capsules cap{cap_start.data(), cap_axis.data(), cap_radius.data(), cap_u.data(), cap_v.data(),
@@ -739,6 +791,14 @@ double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, I
   int32_t* lk = link_out.data();
   double *p = point_out.data(), *nr = normal_out.data(), *f = force_out.data(), *ll = loglik_out.data();
   int32_t* index = index_out.data();
+  const size_t rows = static_cast<size_t>(n);
+  if (link_out.shape(0) != rows || point_out.shape(0) != rows || normal_out.shape(0) != rows ||
+      force_out.shape(0) != rows || loglik_out.shape(0) != rows || index_out.shape(0) != rows ||
+      link_next.shape(0) != rows || point_next.shape(0) != rows || point_in.shape(0) != rows ||
+      estimate_out.shape(0) != 12 || n < 1)
+    throw std::invalid_argument("link_in, point_in and the outputs: expected N >= 1 particles each, estimate_out (12,)");
+  if (link_next.data() == lk_in || point_next.data() == p_in)
+    throw std::invalid_argument("link_next, point_next: must be other arrays than link_in, point_in");
   nb::gil_scoped_release release;
   const uint64_t key = step_key(seed, step);
   std::vector<double> noise(static_cast<size_t>(3 * n));
@@ -771,6 +831,14 @@ double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, I
   std::vector<double> cdf(static_cast<size_t>(n));
   const double total = cumulative_weights(ll, running_max, n, cdf.data());
   systematic_indices(cdf.data(), n, uniform_open(key ^ kResampleStream, 0), index);
+  int32_t* lk_next = link_next.data();
+  double* p_next = point_next.data();
+  for (int64_t k = 0; k < n; ++k) {
+    const int64_t from = index[k];
+    lk_next[k] = lk[from];
+    for (int a = 0; a < 3; ++a) p_next[3 * k + a] = p[3 * from + a];
+  }
+  contact_estimate(lf, lk, p, f, ll, running_max, n, estimate_out.data());
   return running_max + std::log(total) - std::log(static_cast<double>(n));
 }
 
@@ -851,7 +919,8 @@ TW_EXPAND_MODULE(TW_MODULE, m) {
         nb::arg("cap_end"), nb::arg("link_in"), nb::arg("point_in"), nb::arg("y"), nb::arg("weight"), nb::arg("mu"), nb::arg("ridge"),
         nb::arg("max_force"), nb::arg("diffusion"), nb::arg("birth_fraction"),
         nb::arg("seed"), nb::arg("step"), nb::arg("link_out"), nb::arg("point_out"), nb::arg("normal_out"),
-        nb::arg("force_out"), nb::arg("loglik_out"), nb::arg("index_out"));
+        nb::arg("force_out"), nb::arg("loglik_out"), nb::arg("index_out"), nb::arg("link_next"),
+        nb::arg("point_next"), nb::arg("estimate_out"));
   m.attr("BLOCK") = kBlock;
   nb::set_leak_warnings(false);  // objects alive at interpreter exit (module globals) are not leaks
   m.attr("MAX_JOINTS") = kMaxJoints;

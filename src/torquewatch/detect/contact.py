@@ -221,12 +221,16 @@ class ContactLocator:
         self._proposal_point, self._proposal_normal, self._force = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
         self._loglik = np.empty(n)
         self._index = np.empty(n, np.int32)
+        self._estimate = np.empty(12)  # the kernel's estimate of the last update (dynamics_pf_step's estimate_out)
+        # the resampled particles, in two buffers: the kernel reads one and writes the other
+        self._buffers = [(np.empty(n, np.int32), np.empty((n, 3))) for _ in range(2)]
         self.reset()
 
     def reset(self) -> None:
         """Forget the hypotheses: the next update draws all of them afresh (uniform over the surfaces)."""
-        self._link = np.full(self.n_particles, -1, np.int32)
-        self._point = np.zeros((self.n_particles, 3))
+        self._link, self._point = self._buffers[0]
+        self._link.fill(-1)
+        self._point.fill(0.0)
         self._step = 0
         self.log_mean_likelihood = float("nan")
 
@@ -245,29 +249,38 @@ class ContactLocator:
         (cheaper); :meth:`estimate` gives it later, until the next update."""
         external_torque, noise = _torque_and_noise(external_torque, noise, self.robot.nq)
         frames = self.surface.frames(q)
+        self._q = np.array(q, dtype=float)  # for reference_estimate
         s = self.surface
         births = self.birth_fraction if birth_fraction is None else float(birth_fraction)
         # every hypothesis drawn afresh: always the same draw (a fixed sample of the prior), so that the
         # evidence is a deterministic function of the data and not also of Monte Carlo noise
         stream = 0 if births >= 1.0 else self._step + 1
+        link_next, point_next = self._buffers[1] if self._link is self._buffers[0][0] else self._buffers[0]
         self.log_mean_likelihood = _kernels.dynamics_pf_step(
             frames.rotation, frames.origin, frames.jacobian, s.start, s.axis, s.radius, s.u, s.v, s.end_cap,
             self._link, self._point, external_torque, 1.0 / noise, self.settings.friction, self.settings.ridge,
             self.settings.max_force_n, self.diffusion_m, births, self.seed, stream,
             self._proposal_link, self._proposal_point, self._proposal_normal, self._force, self._loglik,
-            self._index)
+            self._index, link_next, point_next, self._estimate)
         self._step += 1
-        self._frames = frames
-        self._link = np.take(self._proposal_link, self._index)  # take: faster than fancy indexing, the same values
-        self._point = np.take(self._proposal_point, self._index, axis=0)
+        self._link, self._point = link_next, point_next  # the proposal resampled by index (the kernel's gather)
         return self.estimate() if estimate else None
 
     def estimate(self) -> ContactEstimate:
         """The estimate of the last update: the most probable link (summed weights of the proposed hypotheses);
-        on it, the weighted mean force and the best point."""
+        on it, the weighted mean force and the best point (computed by the update's kernel;
+        ``reference_estimate`` is its numpy twin)."""
         if self._step == 0:
             raise InputError("locator: no update yet")
-        frames = self._frames
+        e = self._estimate
+        k = int(e[0])
+        return ContactEstimate(k, self.robot.link_names[k], e[1:4].copy(), e[7:10].copy(), e[4:7].copy(),
+                               float(e[10]), float(e[11]))
+
+    def reference_estimate(self) -> ContactEstimate:
+        """:meth:`estimate` in numpy, from the last update's proposals (the tests' reference for the kernel's)."""
+        if self._step == 0:
+            raise InputError("locator: no update yet")
         weights = np.exp(self._loglik - self._loglik.max())
         by_link = np.bincount(self._proposal_link, weights=weights, minlength=self.robot.nq)
         k = int(np.argmax(by_link))
@@ -276,6 +289,7 @@ class ContactLocator:
         force = w @ self._force[on_link] / w.sum()
         best = int(np.flatnonzero(on_link)[np.argmax(w)])
         local = self._proposal_point[best].copy()
+        frames = self.surface.frames(self._q)
         point = frames.origin[k] + frames.rotation[k] @ local
         misfit = float(np.sqrt(max(-2.0 * self._loglik[best], 0.0) / self.robot.nq))
         return ContactEstimate(k, self.robot.link_names[k], force, point, local, float(by_link[k] / by_link.sum()),
