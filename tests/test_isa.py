@@ -185,3 +185,46 @@ def test_info_and_bench_say_which_instruction_set_runs():
     assert {("mujoco_step", 1000), ("simulate", 1000)} <= set(rows)
     fraction = rows["simulate", 1000]["fraction_of_mujoco_step"]
     assert 0.05 < fraction < 1.5  # the servo loop around mj_step costs something, never a multiple of it
+
+
+@pytest.mark.parametrize("rows", [8, 16, 64, 77, 1000])
+def test_gravity_and_dynamics_may_write_over_their_input(rows):
+    """``out`` may be ``q`` itself (numpy's in-place style): a block is read whole before its rows are written,
+    and no store of a row reaches into the next block (the 4-wide stores past a row's end stay in its block)."""
+    robot = tw.load_robot("baxter_left")
+    rng = np.random.default_rng(rows)
+    q = robot.random_configuration(rows, rng)
+    qd, qdd = rng.normal(size=q.shape), rng.normal(size=q.shape)
+    # gravity tilted off joint 0's axis (a mount on a slope): every angle matters, s0's too
+    constants = (*robot.kernel_constants[:6], np.array([2.0, -1.0, -9.5]))
+    for isa in _kernels.supported_isas():
+        chain = _kernels.load_isa(isa).ChainKernels(*constants)
+        expected_gravity, expected_dynamics = np.empty_like(q), np.empty_like(q)
+        assert chain.gravity(q, expected_gravity) and chain.inverse_dynamics(q, qd, qdd, expected_dynamics)
+        in_place = q.copy()
+        assert chain.gravity(in_place, in_place)
+        assert_relatively_close(in_place, expected_gravity, f"{isa} gravity in place, {rows} rows")
+        in_place = q.copy()
+        assert chain.inverse_dynamics(in_place, qd, qdd, in_place)
+        assert_relatively_close(in_place, expected_dynamics, f"{isa} inverse dynamics in place, {rows} rows")
+
+
+def test_gravity_off_the_first_axis_matches_pinocchio():
+    """With gravity tilted off joint 0's axis the kernels need joint 0's angle (the level-base shortcut, which
+    skips its sin and cos, must not apply): every module against Pinocchio with the same gravity."""
+    import pinocchio as pin
+
+    robot = tw.load_robot("baxter_left")
+    tilted = np.array([2.0, -1.0, -9.5])
+    model = robot.pin_model.copy()
+    model.gravity.linear = tilted
+    data = model.createData()
+    q = robot.random_configuration(100, np.random.default_rng(3))
+    expected = np.array([pin.computeGeneralizedGravity(model, data, row) for row in q])
+    assert np.abs(expected[:, 0]).max() > 1.0  # joint 0 carries a gravity torque now
+    for isa in _kernels.supported_isas():
+        chain = _kernels.load_isa(isa).ChainKernels(*robot.kernel_constants[:6], tilted)
+        for rows in (1, 100):  # the per-sample and the batched unit
+            out = np.empty((rows, robot.nq))
+            assert chain.gravity(q[:rows], out)
+            np.testing.assert_allclose(out, expected[:rows], rtol=0, atol=1e-9, err_msg=isa)

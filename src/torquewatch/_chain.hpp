@@ -72,6 +72,9 @@ struct Chain {
   Joint J[kMaxJoints];
   double g[3];           // gravity in the base frame (m/s^2)
   double g0[3];          // R_0^T g: gravity in joint 0's frame before its rotation
+  // joint 0 turns about gravity (g0 has no x, y: every arm on a level base): its rotation leaves g_0 = g0, and
+  // nothing needs its angle's sin and cos
+  bool first_axis_along_gravity;
   double subtree_mass[kMaxJoints + 1];
   // a full block's transposes as index tables (the loops then compile to vector gathers with contiguous stores):
   // lane layout [j][l] (offset j kBlock + l) <- row layout (offset l nq + j), and back
@@ -232,16 +235,26 @@ inline void scatter(const Chain& ch, const double (*src)[kBlock], int n_rows, in
   }
 #endif
 #if TW_TRANSPOSE_4X4
-  if (valid == kBlock && nq <= 8) {  // the gather's transpose back, rows by masked stores
-    for (int first = 0; first < nq; first += 4) {
-      const __m256i mask = row_segment_mask(nq, first);
+  if (valid == kBlock && nq <= 8) {  // the gather's transpose back
+    // rows in order, each as whole 4-wide stores whose lanes past the row's end fall on the block's next rows
+    // (written after it); only where they would fall past the block's end (into rows not read yet when out is q)
+    // a masked store (slow on AMD's cores: tens of micro-ops)
+    __m256d r[2][kBlock];
+    for (int first = 0, half = 0; first < nq; first += 4, ++half)
       for (int g = 0; g < kBlock; g += 4) {
-        __m256d c[4], r[4];
+        __m256d c[4];
         for (int i = 0; i < 4; ++i) c[i] = first + i < nq ? _mm256_loadu_pd(src[first + i] + g) : _mm256_setzero_pd();
-        transpose4x4(c, r);
-        for (int k = 0; k < 4; ++k) _mm256_maskstore_pd(dst + static_cast<int64_t>(row0 + g + k) * nq + first, mask, r[k]);
+        transpose4x4(c, reinterpret_cast<__m256d(&)[4]>(r[half][g]));
       }
-    }
+    const int64_t end = static_cast<int64_t>(row0 + kBlock) * nq;
+    for (int k = 0; k < kBlock; ++k)
+      for (int first = 0, half = 0; first < nq; first += 4, ++half) {
+        const int64_t at = static_cast<int64_t>(row0 + k) * nq + first;
+        if (at + 4 <= end)
+          _mm256_storeu_pd(dst + at, r[half][k]);
+        else
+          _mm256_maskstore_pd(dst + at, row_segment_mask(nq, first), r[half][k]);
+      }
     return;
   }
 #endif
@@ -381,7 +394,6 @@ void gravity_recursion(const Chain& ch, const double (*cs)[L], const double (*sn
     const Joint& Jj = ch.J[j];
     const double* R = Jj.R;
     for (int v = 0; v < nv; ++v) {
-      const V c = load_lanes<V>(cs[j] + v * lanes), s = load_lanes<V>(sn[j] + v * lanes);
       V vx, vy, vz;
       if (j == 0) {  // v = R_0^T g is a constant
         vx = splat<V>(ch.g0[0]);
@@ -397,8 +409,14 @@ void gravity_recursion(const Chain& ch, const double (*cs)[L], const double (*sn
         vy = R[1] * px[v] + R[4] * py[v] + R[7] * pz[v];
         vz = R[2] * px[v] + R[5] * py[v] + R[8] * pz[v];
       }
-      gx[j][v] = px[v] = c * vx + s * vy;  // Rz(q)^T v
-      gy[j][v] = py[v] = -s * vx + c * vy;
+      if (j == 0 && ch.first_axis_along_gravity) {  // Rz(q)^T (0, 0, z) = (0, 0, z): cs[0], sn[0] unused
+        gx[j][v] = px[v] = splat<V>(0.0);
+        gy[j][v] = py[v] = splat<V>(0.0);
+      } else {
+        const V c = load_lanes<V>(cs[j] + v * lanes), s = load_lanes<V>(sn[j] + v * lanes);
+        gx[j][v] = px[v] = c * vx + s * vy;  // Rz(q)^T v
+        gy[j][v] = py[v] = -s * vx + c * vy;
+      }
       pz[v] = vz;
     }
   }
@@ -504,6 +522,7 @@ Chain make_chain(const In3& R, const In2& p, const In1& mass, const In2& com, co
   // joint 0's gravity before its own rotation, R_0^T g: the same for every configuration
   for (int a = 0; a < 3; ++a)
     ch.g0[a] = ch.J[0].R[a] * ch.g[0] + ch.J[0].R[3 + a] * ch.g[1] + ch.J[0].R[6 + a] * ch.g[2];
+  ch.first_axis_along_gravity = ch.g0[0] == 0.0 && ch.g0[1] == 0.0;
   return ch;
 }
 
@@ -750,7 +769,8 @@ inline bool gravity_rows(const Chain& ch, const double* q, int n, double* out) {
   alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock], tb[kMaxJoints][kBlock];
   for (int row = 0; row < n; row += kBlock) {
     if (!gather(ch, q, n, row, qb)) return false;
-    sincos_block(ch.nq, qb, cs, sn);
+    const int first = ch.first_axis_along_gravity ? 1 : 0;  // joint 0's sin and cos unused then
+    sincos_block(ch.nq - first, qb + first, cs + first, sn + first);
     gravity_block(ch, cs, sn, tb);
     scatter(ch, tb, n, row, out);
   }

@@ -67,8 +67,9 @@ double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, dou
           qb[j][l] = qr[j] + db[j][l];
         }
     }
+    const int first = ch.first_axis_along_gravity ? 1 : 0;  // joint 0's sin and cos unused then (gravity_recursion)
     if (small_offsets) {
-      for (int j = 0; j < nq; ++j) {
+      for (int j = first; j < nq; ++j) {
         TW_SIMD for (int l = 0; l < kBlock; ++l) {
           const double d = db[j][l], z = d * d;
           const double sd = d * (1.0 - z * (1.0 / 6 - z * (1.0 / 120 - z * (1.0 / 5040))));
@@ -78,7 +79,7 @@ double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, dou
         }
       }
     } else {
-      sincos_block(nq, qb, cs, sn);
+      sincos_block(nq - first, qb + first, cs + first, sn + first);
     }
     gravity_block(ch, cs, sn, tb);
     TW_SIMD for (int l = 0; l < kBlock; ++l) llb[l] = 0.0;
@@ -133,13 +134,21 @@ double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, dou
     return log_eta;
   }
 #elif defined(__AVX2__)
-  if (nq <= 8) {  // a row in two masked 256-bit loads and stores (the second empty for nq <= 4)
+  if (nq <= 8) {  // a row in two masked 256-bit loads and whole stores, rows in order: a store's lanes past the
+                  // row fall on the next rows, written after it; the last row's by masked stores (slow on AMD)
     const __m256i low = row_segment_mask(nq, 0), high = row_segment_mask(nq, 4);
     for (int k = 0; k < n; ++k) {
       const double* from = prior + static_cast<int64_t>(index[k]) * nq;
       double* to = post + static_cast<int64_t>(k) * nq;
-      _mm256_maskstore_pd(to, low, _mm256_maskload_pd(from, low));
-      if (nq > 4) _mm256_maskstore_pd(to + 4, high, _mm256_maskload_pd(from + 4, high));
+      const __m256d a = _mm256_maskload_pd(from, low);
+      const __m256d b = nq > 4 ? _mm256_maskload_pd(from + 4, high) : _mm256_setzero_pd();
+      if (static_cast<int64_t>(k) * nq + (nq > 4 ? 8 : 4) <= static_cast<int64_t>(n) * nq) {
+        _mm256_storeu_pd(to, a);
+        if (nq > 4) _mm256_storeu_pd(to + 4, b);
+      } else {
+        _mm256_maskstore_pd(to, low, a);
+        if (nq > 4) _mm256_maskstore_pd(to + 4, high, b);
+      }
     }
     return log_eta;
   }
