@@ -13,7 +13,7 @@ find_package(nanobind CONFIG REQUIRED)
 
 # The dynamics kernels are built once per instruction set, each as its own extension module
 # (torquewatch._kernels_<isa>, its own nanobind domain) and each shaped for its register file: kBlock configurations
-# per block (two vectors per loop) and the vector width of its hand-vectorized code. torquewatch/_kernels.py picks
+# per block (two vectors per loop in the batched unit) and the vector width of its hand-vectorized code. torquewatch/_kernels.py picks
 # the widest one the CPU supports at import (cpuid), or the one TORQUEWATCH_ISA names. No -march=native: the wheel
 # runs on any CPU of its architecture.
 #   isa        flags                               block  vector bytes (per-sample unit / batched unit)

@@ -4,6 +4,7 @@ own model did not generate (MuJoCo pushes during fast moves on an arm with model
 friction and sensor offsets) and on independent synthetic streams with 3 % model error.
 """
 
+import math
 import numpy as np
 import pytest
 
@@ -153,6 +154,55 @@ def test_the_compiled_estimate_equals_the_numpy_one(name):
         assert estimate.misfit == pytest.approx(expected.misfit, rel=1e-12)
         links.add(estimate.link_index)
     assert len(links) >= 3  # estimates on several links were compared
+
+
+def test_the_compiled_estimate_breaks_ties_as_numpy_does():
+    """No external torque: every hypothesis fits at the cost of no contact, all weights tie, and the estimate
+    is numpy's argmax's, the first link of the largest count and the first particle on it."""
+    robot = tw.load_robot("baxter_left")
+    locator = ContactLocator(robot, n_particles=200, seed=1)
+    q = robot.named_poses["neutral"]
+    estimate = locator.update(q, np.zeros(robot.nq), np.full(robot.nq, 0.5))
+    assert np.all(locator._loglik == locator._loglik[0])  # a tie everywhere
+    expected = locator.reference_estimate()
+    assert estimate.link_index == expected.link_index
+    np.testing.assert_array_equal(estimate.point_local, expected.point_local)
+    assert estimate.link_probability == pytest.approx(expected.link_probability, rel=1e-12)
+    # two links with as many hypotheses each (no births): their summed weights tie, the first link wins
+    locator._link[:] = np.repeat(np.array([3, 1], np.int32), 100)
+    locator._point[:] = locator.surface.start[locator._link] + 0.5 * locator.surface.axis[locator._link]
+    estimate = locator.update(q, np.zeros(robot.nq), np.full(robot.nq, 0.5), birth_fraction=0.0)
+    assert estimate.link_index == locator.reference_estimate().link_index == 1
+    assert estimate.link_probability == pytest.approx(0.5)
+
+
+def test_the_compiled_step_refuses_misshapen_or_aliased_outputs(robot):
+    from torquewatch import _kernels
+
+    surface = ContactSurface(robot)
+    frames = surface.frames(robot.named_poses["neutral"])
+    n, nq = 32, robot.nq
+    link, point = np.full(n, -1, np.int32), np.zeros((n, 3))
+
+    def step(**replace):
+        out = dict(link_out=np.empty(n, np.int32), point_out=np.empty((n, 3)), normal_out=np.empty((n, 3)),
+                   force_out=np.empty((n, 3)), loglik_out=np.empty(n), index_out=np.empty(n, np.int32),
+                   link_next=np.empty(n, np.int32), point_next=np.empty((n, 3)), estimate_out=np.empty(12))
+        out.update(replace)
+        if replace.get("link_next") == "link_out":
+            out["link_next"] = out["link_out"]
+        if replace.get("point_next") == "point_out":
+            out["point_next"] = out["point_out"]
+        return _kernels.dynamics_pf_step(frames.rotation, frames.origin, frames.jacobian, surface.start,
+                                         surface.axis, surface.radius, surface.u, surface.v, surface.end_cap, link,
+                                         point, np.ones(nq), np.ones(nq), 0.6, 1e-6, 80.0, 0.01, 0.1, 1, 1,
+                                         **out)
+
+    assert math.isfinite(step())
+    for bad in (dict(point_next=np.empty((n, 2))), dict(force_out=np.empty((n, 4))), dict(estimate_out=np.empty(3)),
+                dict(link_next="link_out"), dict(point_next="point_out")):
+        with pytest.raises(ValueError):
+            step(**bad)
 
 
 def test_locator_names_the_link_of_a_static_contact_seen_while_moving(robot):

@@ -42,7 +42,7 @@ namespace torquewatch {
 
 constexpr int kBlock = TW_BLOCK;  // configurations per block: two or four vectors per loop, independent chains in flight
 constexpr int kMaxJoints = 16;
-constexpr int kWideRows = 64;  // batched calls of this many rows or more run the 512-bit build (_kernels_wide.cpp)
+constexpr int kWideRows = 64;  // batched calls of this many rows or more run the batched unit (_kernels_wide.cpp)
 
 struct Joint {
   double R[9];        // placement rotation, row-major: parent' <- child' (before the joint's own Rz(q))

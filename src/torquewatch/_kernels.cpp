@@ -397,8 +397,8 @@ inline void rotate(const double* R, const double* x, double* out) {
   for (int a = 0; a < 3; ++a) out[a] = R[3 * a] * x[0] + R[3 * a + 1] * x[1] + R[3 * a + 2] * x[2];
 }
 
-// hypotheses per block of the contact fit (lanes of its closed-form solves): 16 in every module (CMakeLists.txt may
-// set TW_FIT_BLOCK); measured on AVX2, the contact filter's update 5 % faster than with blocks of 8
+// hypotheses per block of the contact fit (lanes of its closed-form solves): 16 in every module (a -DTW_FIT_BLOCK
+// overrides it); measured on AVX2, the contact filter's update 5 % faster than with blocks of 8
 #ifndef TW_FIT_BLOCK
 #define TW_FIT_BLOCK 16
 #endif
@@ -742,6 +742,7 @@ inline void contact_estimate(const LinkFrames& lf, const int32_t* link, const do
   int64_t best = -1;
   for (int64_t i = 0; i < n; ++i) {
     if (link[i] != k) continue;
+    if (best < 0) best = i;  // the first on link k, should every weight be NaN (then so is the estimate)
     const double w = weight[i];
     sum_w += w;
     for (int a = 0; a < 3; ++a) sum_f[a] += w * force[3 * i + a];
@@ -750,6 +751,7 @@ inline void contact_estimate(const LinkFrames& lf, const int32_t* link, const do
       best = i;
     }
   }
+  if (best < 0) best = 0;  // no particle on link k: every weight NaN (k = 0); the estimate is NaN
   const double* local = point + 3 * best;
   const double* R = lf.R + 9 * k;
   const double* o = lf.o + 3 * k;
@@ -792,13 +794,16 @@ double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, I
   double *p = point_out.data(), *nr = normal_out.data(), *f = force_out.data(), *ll = loglik_out.data();
   int32_t* index = index_out.data();
   const size_t rows = static_cast<size_t>(n);
-  if (link_out.shape(0) != rows || point_out.shape(0) != rows || normal_out.shape(0) != rows ||
-      force_out.shape(0) != rows || loglik_out.shape(0) != rows || index_out.shape(0) != rows ||
-      link_next.shape(0) != rows || point_next.shape(0) != rows || point_in.shape(0) != rows ||
-      estimate_out.shape(0) != 12 || n < 1)
+  for (const Array<double, 2>* a : {&point_out, &normal_out, &force_out, &point_next})
+    if (a->shape(0) != rows || a->shape(1) != 3)
+      throw std::invalid_argument("point_out, normal_out, force_out, point_next: expected (N, 3)");
+  if (link_out.shape(0) != rows || loglik_out.shape(0) != rows || index_out.shape(0) != rows ||
+      link_next.shape(0) != rows || point_in.shape(0) != rows || point_in.shape(1) != 3 || estimate_out.shape(0) != 12 ||
+      n < 1 || static_cast<int>(weight.shape(0)) != nq || rotation.shape(0) != static_cast<size_t>(nq))
     throw std::invalid_argument("link_in, point_in and the outputs: expected N >= 1 particles each, estimate_out (12,)");
-  if (link_next.data() == lk_in || point_next.data() == p_in)
-    throw std::invalid_argument("link_next, point_next: must be other arrays than link_in, point_in");
+  // the gather reads the proposal (link_out, point_out) and the estimate reads it after: other arrays
+  if (link_next.data() == link_out.data() || point_next.data() == point_out.data())
+    throw std::invalid_argument("link_next, point_next: must be other arrays than link_out, point_out");
   nb::gil_scoped_release release;
   const uint64_t key = step_key(seed, step);
   std::vector<double> noise(static_cast<size_t>(3 * n));
