@@ -228,3 +228,23 @@ def test_gravity_off_the_first_axis_matches_pinocchio():
             out = np.empty((rows, robot.nq))
             assert chain.gravity(q[:rows], out)
             np.testing.assert_allclose(out, expected[:rows], rtol=0, atol=1e-9, err_msg=isa)
+
+
+def test_the_uniform_draws_follow_their_definition_to_the_bit():
+    """The contact filter's uniforms (birth stream) and the resampling offset, in every module: the 53 high bits
+    of SplitMix64 of (key + i φ), plus 0.5, times 2^-53, exactly (the vector code builds the double in two parts)."""
+    from test_kernels import _splitmix64
+
+    seed, step, count = 9, 6, 4 * 1000 + 3
+    key = _splitmix64(np.uint64(seed) ^ _splitmix64(np.uint64(step + 0x51ED27)))
+    with np.errstate(over="ignore"):
+        birth = key ^ np.uint64(0x5EEDB1A7C0FFEE11)
+        bits = _splitmix64(birth + np.arange(count, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(11)
+        offset_bits = _splitmix64(key ^ np.uint64(0x0123456789ABCDEF)) >> np.uint64(11)
+    expected = (bits.astype(np.float64) + 0.5) * 2.0 ** -53
+    for isa in _kernels.supported_isas():
+        module = _kernels.load_isa(isa)
+        out = np.empty(count)
+        module.draw_birth_uniforms(seed, step, out)
+        np.testing.assert_array_equal(out, expected, err_msg=isa)
+        assert module.resampling_offset(seed, step) == (float(offset_bits) + 0.5) * 2.0 ** -53

@@ -657,7 +657,10 @@ inline uint64_t mix64(uint64_t z) {
   return z ^ (z >> 31);
 }
 inline double uniform_open(uint64_t key, uint64_t index) {  // in (0, 1)
-  return (static_cast<double>(mix64(key + index * 0x9E3779B97F4A7C15ull) >> 11) + 0.5) * 0x1.0p-53;
+  // the 53 random bits as a double in two exact parts (vectorizable without AVX-512DQ's conversion): their sum,
+  // and the sum with 0.5, round once as double(bits) + 0.5 does, however they are associated
+  const uint64_t bits = mix64(key + index * 0x9E3779B97F4A7C15ull) >> 11;
+  return (small_uint_to_double(bits >> 26) * 0x1.0p26 + small_uint_to_double(bits & 0x3FFFFFFull) + 0.5) * 0x1.0p-53;
 }
 inline uint64_t step_key(uint64_t seed, uint64_t step) { return mix64(seed ^ mix64(step + 0x51ED27ull)); }
 constexpr uint64_t kRedrawStream = 0xA5A5A5A5DEADBEEFull;

@@ -813,9 +813,10 @@ double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, I
   // the proposed points before their projection (in place of the noise they used), then every projection in one
   // lane-parallel pass (the capsules gathered by link)
   double* raw = noise.data();
+  std::vector<double> u_birth(static_cast<size_t>(n));  // each particle's first uniform (reborn?), in a vector loop
+  TW_SIMD for (int64_t i = 0; i < n; ++i) u_birth[i] = uniform_open(birth_key, static_cast<uint64_t>(4 * i));
   for (int64_t i = 0; i < n; ++i) {
-    const double u_birth = uniform_open(birth_key, static_cast<uint64_t>(4 * i));
-    if (u_birth < birth_fraction || lk_in[i] < 0) {
+    if (u_birth[i] < birth_fraction || lk_in[i] < 0) {
       const double u_link = uniform_open(birth_key, static_cast<uint64_t>(4 * i + 1));
       const int k = std::min(nq - 1, static_cast<int>(u_link * nq));
       const double u1 = uniform_open(birth_key, static_cast<uint64_t>(4 * i + 2));
