@@ -533,3 +533,21 @@ def test_a_calibrated_configuration_saved_before_the_bias_and_velocity_filter_lo
     assert loaded.params["bias_time"] == 0.0 and loaded.params["velocity_filter"] == 0.0
     detector.save(path)
     assert tw.load_detector(path, robot).params["bias_time"] == 10.0
+
+
+def test_the_joint_detectors_decisions_name_their_fields_right(baxter):
+    """The joint-torque detectors build their Decision as a plain tuple in field order (the per-sample path):
+    each field holds what its name says."""
+    from torquewatch.detect.base import Decision
+
+    assert Decision._fields == ("t", "collision", "score", "threshold", "evaluated", "link", "force", "fault",
+                                "external_torque", "predicted_tau", "contact_point", "level")
+    detector = tw.make_detector("momentum_observer", baxter)
+    q = baxter.named_poses["neutral"]
+    tau = baxter.gravity(q)
+    detector.update(tw.Sample(t=0.0, q=q, qd=np.zeros(7), tau=tau))
+    decision = detector.update(tw.Sample(t=0.01, q=q, qd=np.zeros(7), tau=tau))
+    assert decision.t == 0.01 and decision.threshold == 1.0 and decision.evaluated and decision.fault is None
+    assert decision.collision is False and decision.level == "none" and decision.link is None
+    assert decision.external_torque.shape == decision.predicted_tau.shape == (7,)
+    np.testing.assert_allclose(decision.predicted_tau - decision.external_torque, tau, atol=1e-9)

@@ -29,25 +29,7 @@ class ChainKernels {
       if (a->shape(0) != static_cast<size_t>(nq)) throw std::invalid_argument("q, qd: expected nq values");
     if (momentum_out.shape(0) != static_cast<size_t>(nq) || coriolis_gravity_out.shape(0) != static_cast<size_t>(nq))
       throw std::invalid_argument("out: expected nq values");
-    // one configuration: blocks of one lane, [joint][0]
-    double c[kMaxJoints][1], s[kMaxJoints][1], v[kMaxJoints][1], zero[kMaxJoints][1] = {{0.0}};
-    Dual cd[kMaxJoints][1], sd[kMaxJoints][1], vd[kMaxJoints][1], zd[kMaxJoints][1], pd[kMaxJoints][1];
-    for (int j = 0; j < nq; ++j) {
-      c[j][0] = std::cos(q(j));
-      s[j][0] = std::sin(q(j));
-      v[j][0] = qd(j);
-      cd[j][0] = Dual(c[j][0], -s[j][0] * v[j][0]);  // d/dt cos q = -sin q qd
-      sd[j][0] = Dual(s[j][0], c[j][0] * v[j][0]);
-      vd[j][0] = Dual(v[j][0]);
-    }
-    rnea_block<Dual, 1>(ch_, cd, sd, zd, vd, false, pd);
-    double coriolis[kMaxJoints][1], gravity[kMaxJoints][1];
-    rnea_block<double, 1>(ch_, c, s, v, zero, false, coriolis);
-    rnea_block<double, 1>(ch_, c, s, zero, zero, true, gravity);
-    for (int j = 0; j < nq; ++j) {
-      momentum_out(j) = pd[j][0].a;
-      coriolis_gravity_out(j) = (pd[j][0].b - coriolis[j][0]) - gravity[j][0];
-    }
+    observer_terms(q.data(), qd.data(), momentum_out.data(), coriolis_gravity_out.data());
   }
 
   // ---- the joint-torque detectors' per-sample updates (torquewatch.detect.momentum_observer / residual) -----
@@ -93,16 +75,6 @@ class ChainKernels {
       predicted[j] = tau(j) + r[j];  // tau = p' - C^T qd + g + friction - tau_ext, so the model expects tau + r
     }
     return joint_scores(nq, dt, settings(2), settings(3), adapting, st + 5 * nq, thresholds, external, predicted);
-  }
-
-  // The observer's restart terms at one state, as the step uses them: p = M q̇ and
-  // beta = tau + C^T q̇ - g - damping q̇ - friction tanh(q̇ / 0.01) - offset + spring(q) (nq,) each
-  void momentum_observer_terms(In1 q, In1 velocity, In1 tau, In2 terms, Out1 momentum_out, Out1 beta_out) const {
-    const size_t n = static_cast<size_t>(ch_.nq);
-    if (q.shape(0) != n || velocity.shape(0) != n || tau.shape(0) != n || terms.shape(0) != n ||
-        terms.shape(1) != 7 || momentum_out.shape(0) != n || beta_out.shape(0) != n)
-      throw std::invalid_argument("q, velocity, tau, terms, momentum_out, beta_out: expected (nq,) and terms (nq, 7)");
-    momentum_and_beta(q, velocity.data(), tau, terms, momentum_out.data(), beta_out.data());
   }
 
   // Torque residual. state rows: 0 the filtered q̇, 1 the filtered q̈, 2 q_{k-1}, 3 the filtered tau, 4 bias.
@@ -303,17 +275,17 @@ class ChainKernels {
     return terms(j, 0) * velocity + terms(j, 1) * std::tanh(velocity / kCoulombSmoothing) + terms(j, 2) - spring;
   }
 
-  // p = M(q) v and beta = tau + C^T v - g - extra (Robot.momentum_terms, with tau added)
-  void momentum_and_beta(const In1& q, const double* velocity, const In1& tau, const In2& terms, double* momentum,
-                         double* beta) const {
+  // M(q) v and C(q, v)^T v - g(q) at one configuration (momentum_terms): one Newton-Euler pass in dual numbers and
+  // two plain ones, on blocks of one lane ([joint][0])
+  void observer_terms(const double* q, const double* velocity, double* momentum, double* coriolis_gravity) const {
     const int nq = ch_.nq;
     double c[kMaxJoints][1], s[kMaxJoints][1], v[kMaxJoints][1], zero[kMaxJoints][1] = {{0.0}};
     Dual cd[kMaxJoints][1], sd[kMaxJoints][1], vd[kMaxJoints][1], zd[kMaxJoints][1], pd[kMaxJoints][1];
     for (int j = 0; j < nq; ++j) {
-      c[j][0] = std::cos(q(j));
-      s[j][0] = std::sin(q(j));
+      c[j][0] = std::cos(q[j]);
+      s[j][0] = std::sin(q[j]);
       v[j][0] = velocity[j];
-      cd[j][0] = Dual(c[j][0], -s[j][0] * v[j][0]);
+      cd[j][0] = Dual(c[j][0], -s[j][0] * v[j][0]);  // d/dt cos q = -sin q qd
       sd[j][0] = Dual(s[j][0], c[j][0] * v[j][0]);
       vd[j][0] = Dual(v[j][0]);
     }
@@ -323,9 +295,15 @@ class ChainKernels {
     rnea_block<double, 1>(ch_, c, s, zero, zero, true, gravity);
     for (int j = 0; j < nq; ++j) {
       momentum[j] = pd[j][0].a;
-      beta[j] = tau(j) + (((pd[j][0].b - coriolis[j][0]) - gravity[j][0]) -
-                          extra_joint_torque(terms, j, q(j), velocity[j]));
+      coriolis_gravity[j] = (pd[j][0].b - coriolis[j][0]) - gravity[j][0];
     }
+  }
+
+  // p = M(q) v and beta = tau + C^T v - g - extra (Robot.momentum_terms, with tau added)
+  void momentum_and_beta(const In1& q, const double* velocity, const In1& tau, const In2& terms, double* momentum,
+                         double* beta) const {
+    observer_terms(q.data(), velocity, momentum, beta);
+    for (int j = 0; j < ch_.nq; ++j) beta[j] = tau(j) + (beta[j] - extra_joint_torque(terms, j, q(j), velocity[j]));
   }
 
   // JointTorqueDetector._step's tail: the bias (followed while adapting, clipped to +-bias_limit, subtracted from
@@ -903,8 +881,6 @@ TW_EXPAND_MODULE(TW_MODULE, m) {
            nb::arg("has_qd"), nb::arg("tau"), nb::arg("q_cmd"), nb::arg("dt"), nb::arg("terms"),
            nb::arg("thresholds"), nb::arg("settings"), nb::arg("adapting"), nb::arg("state"),
            nb::arg("external_out"), nb::arg("predicted_out"))
-      .def("momentum_observer_terms", &ChainKernels::momentum_observer_terms, nb::arg("q"), nb::arg("velocity"),
-           nb::arg("tau"), nb::arg("terms"), nb::arg("momentum_out"), nb::arg("beta_out"))
       .def("residual_step", &ChainKernels::residual_step, nb::arg("q"), nb::arg("qd"), nb::arg("has_qd"),
            nb::arg("tau"), nb::arg("q_cmd"), nb::arg("dt"), nb::arg("terms"), nb::arg("thresholds"),
            nb::arg("settings"), nb::arg("adapting"), nb::arg("state"), nb::arg("external_out"),

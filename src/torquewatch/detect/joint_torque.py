@@ -44,7 +44,7 @@ JOINT_PARAMETERS = {
 
 class JointTorqueDetector(Detector):
     """Base of detectors whose estimate is τ̂_ext (nq,) N·m; subclasses implement ``_estimate`` (the Python
-    update) and may provide a compiled one (``_kernel_step``, ``_settings``, ``_pack_state``)."""
+    update) and may provide a compiled one (``_compiled_kernel``, ``_state_rows``, ``_pack_state``)."""
 
     #: Run the per-sample update in Python (the compiled update's reference, which the tests hold it to) instead of
     #: the compiled kernel. Set it before the first sample (or call ``reset()`` after).
