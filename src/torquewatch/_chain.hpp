@@ -23,12 +23,18 @@ namespace nb = nanobind;
 #ifndef TW_BLOCK
 #define TW_BLOCK 16
 #endif
-// bytes per vector of the hand-vectorized code (Vec below): 64 in the 512-bit unit (_kernels_wide.cpp defines it)
+// bytes per vector of the hand-vectorized code (Vec below): CMakeLists.txt sets it per unit (64 in the AVX-512
+// module's batched unit)
 #ifndef TW_VECTOR_BYTES
 #define TW_VECTOR_BYTES 32
 #endif
 #if defined(__AVX2__) || defined(__AVX512F__)
 #include <immintrin.h>
+#endif
+// x86 before SSE4.1 (the baseline module) has no vector round and no 64-bit compare: sin/cos round and select
+// through integer bits there
+#if (defined(__x86_64__) || defined(__i386__)) && !defined(__SSE4_1__)
+#define TW_SSE2_ONLY 1
 #endif
 #if TW_VECTOR_BYTES == 64 && defined(__AVX512F__)
 #define TW_TRANSPOSE_8X8 1  // gather/scatter of full blocks by 8 x 8 transposes in registers
@@ -75,6 +81,7 @@ struct Chain {
   // joint 0 turns about gravity (g0 has no x, y: every arm on a level base): its rotation leaves g_0 = g0, and
   // nothing needs its angle's sin and cos
   bool first_axis_along_gravity;
+  int first_angle;  // the first joint whose sin and cos the gravity recursion reads: 1 then, else 0
   double subtree_mass[kMaxJoints + 1];
   // a full block's transposes as index tables (the loops then compile to vector gathers with contiguous stores):
   // lane layout [j][l] (offset j kBlock + l) <- row layout (offset l nq + j), and back
@@ -282,7 +289,7 @@ inline void sincos_lane(double x, double& s_out, double& c_out) {
   constexpr double kTwoOverPi = 0.636619772367581343076;
   constexpr double kPio2Hi = 1.57079632673412561417e+00;  // first 33 bits of pi/2
   constexpr double kPio2Lo = 6.07710050650619224932e-11;  // pi/2 - kPio2Hi
-#if defined(__SSE4_1__) || !(defined(__x86_64__) || defined(__i386__))
+#if !TW_SSE2_ONLY
   const double n = std::nearbyint(x * kTwoOverPi);  // a vector round (roundpd, frintn)
 #else  // SSE2 has no vector round: x 2/pi + 1.5 2^52 rounds to an integer in the mantissa (to nearest, as above),
        // read back through the integer bits (a subtraction of the shift itself fast-math would fold away)
@@ -302,18 +309,17 @@ inline void sincos_lane(double x, double& s_out, double& c_out) {
   // n mod 4 in its low bits): a double-to-int64 conversion has no vector instruction before AVX-512
   const uint64_t quadrant = __builtin_bit_cast(uint64_t, n + kIntegerShift);
   const uint64_t odd = quadrant << 63;
-  const bool swap = odd != 0;
   const uint64_t sin_sign = (quadrant >> 1) << 63;
   const uint64_t cos_sign = sin_sign ^ odd;
-#if defined(__SSE4_1__) || !(defined(__x86_64__) || defined(__i386__))
-  const double s = swap ? cr : sr;  // a 64-bit compare and blends
+#if !TW_SSE2_ONLY
+  const bool swap = odd != 0;  // a 64-bit compare and blends
+  const double s = swap ? cr : sr;
   const double c = swap ? sr : cr;
 #else  // SSE2 has no 64-bit compare: the select by an all-ones mask from the low bit
   const uint64_t swap_mask = 0 - (quadrant & 1u), sr_bits = __builtin_bit_cast(uint64_t, sr);
   const uint64_t exchanged = (sr_bits ^ __builtin_bit_cast(uint64_t, cr)) & swap_mask;
   const double s = __builtin_bit_cast(double, sr_bits ^ exchanged);
   const double c = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, cr) ^ exchanged);
-  (void)swap;
 #endif
   s_out = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, s) ^ sin_sign);
   c_out = __builtin_bit_cast(double, __builtin_bit_cast(uint64_t, c) ^ cos_sign);
@@ -523,6 +529,7 @@ Chain make_chain(const In3& R, const In2& p, const In1& mass, const In2& com, co
   for (int a = 0; a < 3; ++a)
     ch.g0[a] = ch.J[0].R[a] * ch.g[0] + ch.J[0].R[3 + a] * ch.g[1] + ch.J[0].R[6 + a] * ch.g[2];
   ch.first_axis_along_gravity = ch.g0[0] == 0.0 && ch.g0[1] == 0.0;
+  ch.first_angle = ch.first_axis_along_gravity ? 1 : 0;
   return ch;
 }
 
@@ -561,11 +568,11 @@ void rnea_block(const Chain& ch, const T (*cs)[L], const T (*sn)[L], const T (*q
   const double base_x = with_gravity ? -ch.g[0] : 0.0, base_y = with_gravity ? -ch.g[1] : 0.0,
                base_z = with_gravity ? -ch.g[2] : 0.0;
   TW_SIMD for (int l = 0; l < L; ++l) {
-    wx[l] = wy[l] = wz[l] = splat<T>(0.0);
-    alx[l] = aly[l] = alz[l] = splat<T>(0.0);
-    ax[l] = splat<T>(base_x);
-    ay[l] = splat<T>(base_y);
-    az[l] = splat<T>(base_z);
+    wx[l] = wy[l] = wz[l] = 0.0;
+    alx[l] = aly[l] = alz[l] = 0.0;
+    ax[l] = base_x;
+    ay[l] = base_y;
+    az[l] = base_z;
   }
   for (int j = 0; j < nq; ++j) {
     const Joint& Jj = ch.J[j];
@@ -724,8 +731,9 @@ void truncated_normal(uint64_t key, int64_t count, double* out) {
 // ---------------------------------------------------------------------------------------------
 // Systematic resampling, shared by the seed's filter and the contact filter.
 // The cumulative weights cdf_i = sum_{m <= i} exp(ll_m - max_ll), summed in order; returns their total.
-inline double cumulative_weights(const double* ll, double max_ll, int64_t n, double* cdf) {
+inline double cumulative_weights(const double* ll, double max_ll, int64_t n, double* cdf, double* weights = nullptr) {
   TW_SIMD for (int64_t i = 0; i < n; ++i) cdf[i] = std::exp(ll[i] - max_ll);  // vectorized, then summed
+  if (weights != nullptr) std::copy(cdf, cdf + n, weights);  // the weights themselves, when asked for
   double total = 0.0;
   for (int64_t i = 0; i < n; ++i) {
     total += cdf[i];
@@ -772,7 +780,7 @@ inline bool gravity_rows(const Chain& ch, const double* q, int n, double* out) {
   alignas(64) double qb[kMaxJoints][kBlock], cs[kMaxJoints][kBlock], sn[kMaxJoints][kBlock], tb[kMaxJoints][kBlock];
   for (int row = 0; row < n; row += kBlock) {
     if (!gather(ch, q, n, row, qb)) return false;
-    const int first = ch.first_axis_along_gravity ? 1 : 0;  // joint 0's sin and cos unused then
+    const int first = ch.first_angle;
     sincos_block(ch.nq - first, qb + first, cs + first, sn + first);
     gravity_block(ch, cs, sn, tb);
     scatter(ch, tb, n, row, out);

@@ -702,12 +702,10 @@ void contact_fit(In3 rotation, In2 origin, In3 jacobian, In1i link, In2 point, I
 }
 
 // The contact filter's estimate from the weighted proposals (dynamics_pf_step's estimate_out, described there):
-// weights exp(loglik - max), summed per link in particle order
+// weights exp(loglik - max) (cumulative_weights'), summed per link in particle order
 inline void contact_estimate(const LinkFrames& lf, const int32_t* link, const double* point, const double* force,
-                             const double* ll, double max_ll, int64_t n, double* out) {
+                             const double* ll, const double* weight, int64_t n, double* out) {
   const int nq = lf.nq;
-  std::vector<double> weight(static_cast<size_t>(n));
-  TW_SIMD for (int64_t i = 0; i < n; ++i) weight[i] = std::exp(ll[i] - max_ll);
   double by_link[kMaxJoints] = {0.0};
   for (int64_t i = 0; i < n; ++i) by_link[link[i]] += weight[i];
   int k = 0;
@@ -812,8 +810,8 @@ double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, I
     ll[i] *= -0.5;
     running_max = std::max(running_max, ll[i]);
   }
-  std::vector<double> cdf(static_cast<size_t>(n));
-  const double total = cumulative_weights(ll, running_max, n, cdf.data());
+  std::vector<double> cdf(static_cast<size_t>(n)), weights(static_cast<size_t>(n));
+  const double total = cumulative_weights(ll, running_max, n, cdf.data(), weights.data());
   systematic_indices(cdf.data(), n, uniform_open(key ^ kResampleStream, 0), index);
   int32_t* lk_next = link_next.data();
   double* p_next = point_next.data();
@@ -822,7 +820,7 @@ double dynamics_pf_step(In3 rotation, In2 origin, In3 jacobian, In2 cap_start, I
     lk_next[k] = lk[from];
     for (int a = 0; a < 3; ++a) p_next[3 * k + a] = p[3 * from + a];
   }
-  contact_estimate(lf, lk, p, f, ll, running_max, n, estimate_out.data());
+  contact_estimate(lf, lk, p, f, ll, weights.data(), n, estimate_out.data());
   return running_max + std::log(total) - std::log(static_cast<double>(n));
 }
 
@@ -862,7 +860,6 @@ TW_EXPAND_MODULE(TW_MODULE, m) {
   m.doc() = "Compiled batched dynamics kernels for one instruction set (use torquewatch.kernels, which validates "
             "inputs; torquewatch._kernels picks the module for this CPU).";
   m.attr("ISA") = TW_ISA_NAME;
-  m.attr("VECTOR_BYTES") = TW_VECTOR_BYTES;
   m.def("cpu_isas", &cpu_isas);
   nb::class_<ChainKernels>(m, "ChainKernels")
       .def(nb::init<In3, In2, In1, In2, In3, In1, In1>(), nb::arg("placement_rotation"),

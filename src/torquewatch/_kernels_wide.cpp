@@ -67,7 +67,7 @@ double seed_pf_rows(const Chain& ch, const double* q_ref, const double* tau, dou
           qb[j][l] = qr[j] + db[j][l];
         }
     }
-    const int first = ch.first_axis_along_gravity ? 1 : 0;  // joint 0's sin and cos unused then (gravity_recursion)
+    const int first = ch.first_angle;  // joint 0's sin and cos unused when it turns about gravity
     if (small_offsets) {
       for (int j = first; j < nq; ++j) {
         TW_SIMD for (int l = 0; l < kBlock; ++l) {

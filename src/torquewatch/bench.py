@@ -16,7 +16,7 @@ import numpy as np
 from .model import Robot
 
 __all__ = ["BenchResult", "run_benchmarks", "benchmark_sizes", "cpu_description", "register_benchmark",
-           "detector_stream", "physics_fractions", "kernels_isa"]
+           "detector_stream", "physics_fractions"]
 
 SIZES = (100, 1000, 10000)
 
@@ -43,13 +43,6 @@ def physics_fractions(results: Iterable[BenchResult]) -> dict[int, float]:
     rows = {(r.kernel, r.n): r for r in results}
     return {n: rows["simulate", n].speedup_vs_pinocchio_loop / rows["mujoco_step", n].speedup_vs_pinocchio_loop
             for kernel, n in rows if kernel == "simulate" and ("mujoco_step", n) in rows}
-
-
-def kernels_isa() -> str:
-    """The instruction set whose compiled kernels run (``torquewatch._kernels``: avx512, avx2 or baseline)."""
-    from . import _kernels
-
-    return _kernels.ISA
 
 
 # A benchmark builds, for (robot, n, rng), a pair of zero-argument callables (ours, reference)

@@ -66,9 +66,8 @@ def info(
     as_json: bool = typer.Option(False, "--json", help="Print the model as JSON on stdout."),
 ) -> None:
     """Show a robot model: joints, limits, link masses and gravity torques at reference poses."""
-    from .model import load_robot
-
     from . import _kernels
+    from .model import load_robot
 
     model = load_robot(robot, base=base, tip=tip)
     poses = model.named_poses
@@ -116,7 +115,7 @@ def bench(
     """Time the kernels at n = 100, 1000, 10000 against a Pinocchio loop timed in the same run."""
     from rich.progress import Progress
 
-    from . import bench as bench_module
+    from . import _kernels, bench as bench_module
     from .model import load_robot
 
     model = load_robot(robot)
@@ -136,7 +135,7 @@ def bench(
         if result.kernel == "simulate" and result.n in fractions:
             row["fraction_of_mujoco_step"] = fractions[result.n]
         rows.append(row)
-    payload = {"results": rows, "cpu": bench_module.cpu_description(), "isa": bench_module.kernels_isa(),
+    payload = {"results": rows, "cpu": bench_module.cpu_description(), "isa": _kernels.ISA,
                "first_call_s": bench_module.first_call_seconds(robot)}
     if as_json:
         _print_json(payload)

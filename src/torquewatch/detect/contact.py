@@ -249,7 +249,6 @@ class ContactLocator:
         (cheaper); :meth:`estimate` gives it later, until the next update."""
         external_torque, noise = _torque_and_noise(external_torque, noise, self.robot.nq)
         frames = self.surface.frames(q)
-        self._q = np.array(q, dtype=float)  # for reference_estimate
         s = self.surface
         births = self.birth_fraction if birth_fraction is None else float(birth_fraction)
         # every hypothesis drawn afresh: always the same draw (a fixed sample of the prior), so that the
@@ -263,6 +262,7 @@ class ContactLocator:
             self._proposal_link, self._proposal_point, self._proposal_normal, self._force, self._loglik,
             self._index, link_next, point_next, self._estimate)
         self._step += 1
+        self._frames = frames  # for reference_estimate
         self._link, self._point = link_next, point_next  # the proposal resampled by index (the kernel's gather)
         return self.estimate() if estimate else None
 
@@ -289,7 +289,7 @@ class ContactLocator:
         force = w @ self._force[on_link] / w.sum()
         best = int(np.flatnonzero(on_link)[np.argmax(w)])
         local = self._proposal_point[best].copy()
-        frames = self.surface.frames(self._q)
+        frames = self._frames
         point = frames.origin[k] + frames.rotation[k] @ local
         misfit = float(np.sqrt(max(-2.0 * self._loglik[best], 0.0) / self.robot.nq))
         return ContactEstimate(k, self.robot.link_names[k], force, point, local, float(by_link[k] / by_link.sum()),
