@@ -248,3 +248,12 @@ def test_the_uniform_draws_follow_their_definition_to_the_bit():
         module.draw_birth_uniforms(seed, step, out)
         np.testing.assert_array_equal(out, expected, err_msg=isa)
         assert module.resampling_offset(seed, step) == (float(offset_bits) + 0.5) * 2.0 ** -53
+
+
+def test_the_command_with_an_unusable_instruction_set_says_so_in_one_line():
+    env = dict(os.environ, TORQUEWATCH_ISA="sse9")
+    result = subprocess.run([sys.executable, "-m", "torquewatch", "info", "panda"], env=env, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines() == [
+        "error: TORQUEWATCH_ISA='sse9': unknown instruction set; expected one of avx512, avx2, baseline"]

@@ -63,7 +63,21 @@ def select_isa(requested: str | None = None) -> str:
     return supported_isas()[0]
 
 
-ISA: str = select_isa()
+def _command_line() -> bool:
+    """Whether this process is the ``torquewatch`` command (its script or ``python -m torquewatch``)."""
+    import sys
+
+    argv = getattr(sys, "orig_argv", sys.argv)
+    return os.path.basename(sys.argv[0]) == "torquewatch" or any(
+        flag == "-m" and name == "torquewatch" for flag, name in zip(argv, argv[1:]))
+
+
+try:
+    ISA: str = select_isa()
+except IsaError as _err:
+    if _command_line():  # the command ends in one line (the package is imported before its error handling)
+        raise SystemExit(f"error: {_err}") from None
+    raise
 _module = load_isa(ISA)
 for _name in dir(_module):
     if not _name.startswith("__"):
