@@ -136,9 +136,9 @@ def test_an_interrupted_simulation_keeps_its_samples(tmp_path, sig):
 def test_an_interrupted_evaluation_keeps_the_finished_scenarios(tmp_path):
     import json
 
-    # the quick suite with one detector: calibration, then twelve scenarios of 1–3 s each
+    # the quick suite with one detector: calibration, then fifteen scenarios of 1–3 s each
     code, _, err = _interrupt_after(["evaluate", "--suite", "quick", "--out", str(tmp_path / "ev"), "--jobs", "1",
-                                     "--detector", "residual"], 4.0, "SIGINT", after_line="running 12 scenarios")
+                                     "--detector", "residual"], 4.0, "SIGINT", after_line="running 15 scenarios")
     assert code == 130 and "interrupted" in err and "Traceback" not in err, err
     metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert metrics["interrupted"] and 0 < metrics["scenarios"] < metrics["scenarios_planned"]
@@ -150,7 +150,7 @@ def test_an_interrupted_evaluation_on_local_processes_stops_its_workers(tmp_path
     each): the workers are ended, not waited for."""
     code, _, err = _interrupt_after(["evaluate", "--suite", "full", "--hours", "0.2", "--jobs", "2", "--detector",
                                      "residual", "--out", str(tmp_path / "ev")], 2.0, "SIGINT",
-                                    after_line="running 52 scenarios")
+                                    after_line="running 72 scenarios")
     assert code == 130 and "nothing written" in err and "Traceback" not in err, err
     assert _interrupt_after.exit_s < 10.0
 

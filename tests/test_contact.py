@@ -295,18 +295,17 @@ def weak_push_runs(robot):
 @pytest.mark.xdist_group("contact_sim")  # one worker computes the shared calibration
 def test_dynamics_pf_accumulates_the_evidence_of_weak_pushes(robot, calibrated, weak_push_runs):
     """The particles persist, so the evidence of a contact that stays put adds up over the push (the prior's
-    spread over the surfaces is paid once): ``dynamics_pf`` finds ≥ 35 of these 40 weak pushes (measured: 38;
-    the per-joint observer 34 since its thresholds follow the tail of its own residual (11 with an exponential
-    tail); drawing the particles afresh at every update until a contact is in sight, 32), with 0 false alarms
-    in between."""
+    spread over the surfaces is paid once): ``dynamics_pf`` finds ≥ 35 of these 40 weak pushes (measured: 36;
+    drawing the particles afresh at every update until a contact is in sight, 32), with 0 false alarms in between.
+    The per-joint observer finds as many since its calibration chose a velocity low-pass with β in step (36; 34
+    without it, 11 with an exponential tail of its thresholds)."""
     found = {}
     for kind in LOCATING:
         metrics = [score_stream(log, calibrated[kind].run(log), robot=robot) for log in weak_push_runs]
         assert [len(m.outcomes) for m in metrics] == [20, 20]
         assert all(m.false_alarm_onsets == 0 for m in metrics), kind
         found[kind] = sum(o.detected for m in metrics for o in m.outcomes)
-    assert found["dynamics_pf"] >= 35
-    assert found["dynamics_pf"] > found["momentum_observer"]
+    assert found["dynamics_pf"] >= 35 and found["momentum_observer"] >= 35
 
 
 def test_the_tempering_factor_clips_and_matches_the_array_path():

@@ -541,7 +541,7 @@ def test_the_joint_detectors_decisions_name_their_fields_right(baxter):
     from torquewatch.detect.base import Decision
 
     assert Decision._fields == ("t", "collision", "score", "threshold", "evaluated", "link", "force", "fault",
-                                "external_torque", "predicted_tau", "contact_point", "level")
+                                "external_torque", "predicted_tau", "contact_point", "level", "cause", "payload")
     detector = tw.make_detector("momentum_observer", baxter)
     q = baxter.named_poses["neutral"]
     tau = baxter.gravity(q)
@@ -551,3 +551,7 @@ def test_the_joint_detectors_decisions_name_their_fields_right(baxter):
     assert decision.collision is False and decision.level == "none" and decision.link is None
     assert decision.external_torque.shape == decision.predicted_tau.shape == (7,)
     np.testing.assert_allclose(decision.predicted_tau - decision.external_torque, tau, atol=1e-9)
+    assert decision.cause is None and decision.payload is None
+    detector.set_payload(0.4)
+    decision = detector.update(tw.Sample(t=0.02, q=q, qd=np.zeros(7), tau=tau))
+    assert decision.payload is detector.payload and decision.payload.mass_kg == 0.4

@@ -13,8 +13,8 @@ from .detect import Decision, Detector, available_detectors, load_detector, make
 from .model import Robot, known_robots, load_robot
 from .monitor import Monitor
 from .reaction import Reaction
-from .samples import InputError, Sample, SampleLog
+from .samples import InputError, PayloadAnnouncement, Sample, SampleLog
 
-__all__ = ["Decision", "Detector", "InputError", "Monitor", "Reaction", "Robot", "Sample", "SampleLog",
+__all__ = ["Decision", "Detector", "InputError", "Monitor", "Reaction", "Robot", "PayloadAnnouncement", "Sample", "SampleLog",
            "available_detectors", "known_robots", "load_detector", "load_robot", "make_detector"]
 __version__ = "0.1.0"

@@ -30,6 +30,9 @@ __all__ = ["Robot", "load_robot", "known_robots", "perturbed_robot", "random_sur
 COULOMB_SMOOTHING = 0.01
 #: Capsule radius (m) of a link whose robot gives none.
 DEFAULT_LINK_RADIUS = 0.05
+#: The tool point (where a load in the hand sits by default) lies this far beyond the end of the last link's capsule,
+#: along its axis (m): a gripper's fingers.
+TOOL_OFFSET_M = 0.03
 
 
 def smooth_sign(qd: np.ndarray) -> np.ndarray:
@@ -313,6 +316,31 @@ class Robot:
         return [(self._segments[j, 0].copy(), self._segments[j, 1].copy(), float(self._link_radii[j]))
                 for j in range(self.nq)]
 
+    @property
+    def tool_point(self) -> np.ndarray:
+        """The hand's tool point (3,) m in the last link's frame: :data:`TOOL_OFFSET_M` beyond the end of its
+        capsule, along its axis (where a load in the hand sits by default, and the simulator's ``payload_kg``)."""
+        start, end = self._segments[-1]
+        axis = end - start
+        return end + TOOL_OFFSET_M * axis / max(float(np.linalg.norm(axis)), 1e-9)
+
+    def with_payload(self, mass_kg: float, com: np.ndarray | None = None, *, name: str | None = None) -> "Robot":
+        """A new Robot whose last link also carries a point mass ``mass_kg`` kg at ``com`` (3,) m, last link's frame
+        (default: :attr:`tool_point`); a negative mass takes one off (the result's link mass must stay positive)."""
+        mass = float(mass_kg)
+        if not math.isfinite(mass):
+            raise InputError(f"mass_kg: expected a finite mass (kg), got {mass_kg!r}")
+        where = self.tool_point if com is None else np.asarray(com, dtype=float)
+        if where.shape != (3,) or not np.all(np.isfinite(where)):
+            raise InputError(f"com: expected 3 finite coordinates (m, the last link's frame), got {com!r}")
+        if mass == 0.0:
+            return self
+        params = self.dynamic_parameters()
+        params[-1] += point_mass_parameters(mass, where)
+        if params[-1, 0] <= 0.0:
+            raise InputError(f"mass_kg: removing {-mass:g} kg leaves the last link without mass")
+        return self.with_dynamic_parameters(params, name=name or self.name)
+
     def _add_pose(self, name: str, q: np.ndarray) -> None:
         q = np.array(q, dtype=float)
         q.setflags(write=False)
@@ -589,6 +617,22 @@ class Robot:
         placement = self._data.oMf[frame]
         return np.array(placement.rotation), np.array(placement.translation)
 
+    def link_motion(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, link: str) -> tuple[np.ndarray, ...]:
+        """``link``'s world rotation (3, 3), angular velocity ω (3,) rad/s, angular acceleration α (3,) rad/s² and the
+        classical linear acceleration of its origin (3,) m/s², world frame, at (q, q̇, q̈) (nq,) each."""
+        q = as_joint_vector(q, "q", self.nq)
+        qd = as_joint_vector(qd, "qd", self.nq)
+        qdd = as_joint_vector(qdd, "qdd", self.nq)
+        frame = self._link_frame[self.link_names[self.link_index(link)]]
+        data = self._data
+        pin.forwardKinematics(self._model, data, q, qd, qdd)
+        pin.updateFramePlacements(self._model, data)
+        world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        velocity = pin.getFrameVelocity(self._model, data, frame, world)
+        acceleration = pin.getFrameClassicalAcceleration(self._model, data, frame, world)
+        return (np.array(data.oMf[frame].rotation), np.array(velocity.angular), np.array(acceleration.angular),
+                np.array(acceleration.linear))
+
     def joint_origins(self, q: np.ndarray) -> np.ndarray:
         """World positions of every joint origin, (nq, 3) m, at q (nq,) rad."""
         q = as_joint_vector(q, "q", self.nq)
@@ -627,9 +671,9 @@ class Robot:
 
 
 def perturbed_robot(robot: Robot, rng: np.random.Generator, *, model_error: float = 0.03,
-                    payload_kg: float = 0.0, payload_offset: float = 0.03) -> Robot:
+                    payload_kg: float = 0.0) -> Robot:
     """The 'real' robot: link masses scaled by 1 + U(±model_error), centres of mass shifted by up to
-    ``model_error`` × 0.1 m, and an optional point payload at the last link (its tip, + ``payload_offset`` m)."""
+    ``model_error`` × 0.1 m, and an optional point payload at the last link's tool point (``Robot.tool_point``)."""
     params = robot.dynamic_parameters().copy()
     nq = robot.nq
     for j in range(nq):
@@ -643,13 +687,15 @@ def perturbed_robot(robot: Robot, rng: np.random.Generator, *, model_error: floa
         new_o = inertia_c * (new_mass / mass) + new_mass * _lever_term(new_com)
         params[j, 0], params[j, 1:4], params[j, 4:] = new_mass, new_mass * new_com, _inertia_vector(new_o)
     if payload_kg > 0:
-        start, end, _ = robot.link_capsules()[-1]
-        axis = end - start
-        where = end + payload_offset * axis / max(np.linalg.norm(axis), 1e-9)
-        params[-1, 0] += payload_kg
-        params[-1, 1:4] += payload_kg * where
-        params[-1, 4:] += _inertia_vector(payload_kg * _lever_term(where))
+        params[-1] += point_mass_parameters(payload_kg, robot.tool_point)
     return robot.with_dynamic_parameters(params, name=f"{robot.name} (perturbed)")
+
+
+def point_mass_parameters(mass_kg: float, point: np.ndarray) -> np.ndarray:
+    """The dynamic parameters (10,) of a point mass ``mass_kg`` kg at ``point`` (3,) m of a link's frame, in the
+    order of :meth:`Robot.with_dynamic_parameters` (they add to a link's)."""
+    point = np.asarray(point, dtype=float)
+    return np.concatenate([[mass_kg], mass_kg * point, _inertia_vector(mass_kg * _lever_term(point))])
 
 
 def _lever_term(c: np.ndarray) -> np.ndarray:

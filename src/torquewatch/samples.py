@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["InputError", "UnreadableFileError", "Sample", "SampleLog", "as_joint_array", "as_joint_vector"]
+__all__ = ["InputError", "UnreadableFileError", "Sample", "SampleLog", "PayloadAnnouncement", "as_joint_array", "as_joint_vector"]
 
 
 _FLOAT64 = np.dtype(np.float64)  # numpy's native float64 descriptor (an array's dtype is usually this object)
@@ -151,6 +151,33 @@ class Sample:
 
 
 @dataclass(frozen=True)
+class PayloadAnnouncement:
+    """At time ``t`` (s) the hand carries ``mass_kg`` kg (0: nothing; NaN: a load of unknown mass, to estimate) at
+    ``com`` (3,) m in the last link's frame (None: the tool point): ``geometry_msgs/Inertia`` on
+    ``/torquewatch/payload``, ``Detector.set_payload``."""
+
+    t: float
+    mass_kg: float
+    com: tuple[float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(float(self.t)):
+            raise InputError(f"announcement t: expected a finite time (s), got {self.t!r}")
+        mass = float(self.mass_kg)
+        if not (math.isnan(mass) or (math.isfinite(mass) and mass >= 0.0)):
+            raise InputError(f"announcement mass_kg: expected >= 0 kg or NaN (unknown), got {self.mass_kg!r}")
+        if self.com is not None:
+            com = tuple(float(v) for v in self.com)
+            if len(com) != 3 or not all(math.isfinite(v) for v in com):
+                raise InputError(f"announcement com: expected 3 finite coordinates (m), got {self.com!r}")
+            object.__setattr__(self, "com", com)
+
+    @property
+    def unknown(self) -> bool:
+        return math.isnan(float(self.mass_kg))
+
+
+@dataclass(frozen=True)
 class SampleLog:
     """A stream of samples as named arrays (the ``.npz`` log format), with optional ground truth.
 
@@ -163,6 +190,9 @@ class SampleLog:
     force : (T, 3) N or None — contact force, world frame
     point : (T, 3) m or None — contact point, world frame
     joint_names : tuple[str, ...]
+    payload_kg : (T,) kg or None — ground truth: the mass of the load in the hand
+    announcements : what the user's program said about the load, in time order (``/torquewatch/payload``;
+        :class:`PayloadAnnouncement`)
     """
 
     t: np.ndarray
@@ -175,6 +205,8 @@ class SampleLog:
     force: np.ndarray | None = None
     point: np.ndarray | None = None
     joint_names: tuple[str, ...] = ()
+    payload_kg: np.ndarray | None = None
+    announcements: tuple["PayloadAnnouncement", ...] = ()
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t, dtype=float)
@@ -200,7 +232,7 @@ class SampleLog:
                 raise InputError(f"{name}: expected shape ({n}, {nq}), got {arr.shape}")
             object.__setattr__(self, name, arr)
         for name, shape, dtype in (("contact", (n,), bool), ("link", (n,), int), ("force", (n, 3), float),
-                                   ("point", (n, 3), float)):
+                                   ("point", (n, 3), float), ("payload_kg", (n,), float)):
             value = getattr(self, name)
             if value is not None:
                 arr = np.asarray(value, dtype=dtype)
@@ -208,6 +240,13 @@ class SampleLog:
                     raise InputError(f"{name}: expected shape {shape}, got {arr.shape}")
                 object.__setattr__(self, name, arr)
         object.__setattr__(self, "joint_names", tuple(self.joint_names))
+        announcements = tuple(self.announcements)
+        for a in announcements:
+            if not isinstance(a, PayloadAnnouncement):
+                raise InputError(f"announcements: expected PayloadAnnouncement, got {type(a).__name__}")
+        if any(b.t < a.t for a, b in zip(announcements, announcements[1:])):
+            raise InputError("announcements: expected in time order")
+        object.__setattr__(self, "announcements", announcements)
 
     @property
     def nq(self) -> int:
@@ -238,9 +277,15 @@ class SampleLog:
         """A new log with the rows ``index`` (slice, mask or indices)."""
         def take(arr):
             return None if arr is None else arr[index]
-        return SampleLog(t=self.t[index], q=self.q[index], tau=self.tau[index], qd=take(self.qd),
+        t = self.t[index]
+        if len(t) and self.announcements:  # those up to the last selected sample (earlier ones still hold)
+            kept = tuple(a for a in self.announcements if a.t <= t[-1])
+        else:
+            kept = ()
+        return SampleLog(t=t, q=self.q[index], tau=self.tau[index], qd=take(self.qd),
                          q_cmd=take(self.q_cmd), contact=take(self.contact), link=take(self.link),
-                         force=take(self.force), point=take(self.point), joint_names=self.joint_names)
+                         force=take(self.force), point=take(self.point), joint_names=self.joint_names,
+                         payload_kg=take(self.payload_kg), announcements=kept)
 
     @classmethod
     def from_samples(cls, samples, nq: int) -> "SampleLog":

@@ -75,6 +75,14 @@ def load_detector(path: str | Path, robot: Robot) -> Detector:
             if name in spec and name not in params:
                 params[name] = 0.0
     detector = make_detector(config["kind"], robot, **params)
+    if "params_given" in config:  # what its user chose, not what its calibration chose for it
+        detector._given = frozenset(config["params_given"])
     if config.get("calibration"):
         detector._apply_calibration(Calibration.from_dict(config["calibration"]))
+    if config.get("payload"):
+        from .payload import Payload
+
+        payload = Payload.from_dict(config["payload"])
+        detector.set_payload(payload.mass_kg, payload.com)
+        detector._payload = payload  # its source and uncertainty too
     return detector

@@ -17,7 +17,9 @@ from typing import Any, ClassVar, Iterable, Mapping, NamedTuple
 import numpy as np
 
 from ..model import SPRING_BASIS_SIZE, Robot
-from ..samples import InputError, Sample, SampleLog
+from ..samples import InputError, Sample, SampleLog, as_joint_vector
+from .payload import (DIAGNOSIS_MEMORY_S, DIAGNOSIS_SETTLE_S, AlarmDiagnosis, Payload, PayloadEstimator,
+                      PayloadRefinement, PayloadTransition)
 
 __all__ = ["Decision", "Detector", "Parameter", "Calibration", "LEVELS", "level_of", "CONTACT_FRACTION", "DetectionRule"]
 
@@ -84,6 +86,12 @@ class Decision(NamedTuple):
     predicted_tau : (nq,) array or None, the model's joint torque for this sample (N·m)
     level : "none", "contact" (over the contact level, below the collision level) or "collision"
         (``collision`` <=> ``level == "collision"``)
+    cause : what a collision looks like: "contact", "payload" (a load at the hand explains the residual: still an
+        alarm, it may be a hand pressing down), "model_mismatch" (there from the first samples, no load explains it:
+        recalibrate); None without a collision
+    payload : the load the model carries (:class:`~torquewatch.detect.payload.Payload`, announced or estimated), or
+        with ``cause == "payload"`` the unannounced load that explains the alarm (``source="diagnosed"``); None:
+        no load
     """
 
     t: float
@@ -98,6 +106,8 @@ class Decision(NamedTuple):
     predicted_tau: np.ndarray | None = None
     contact_point: np.ndarray | None = None
     level: str = "none"
+    cause: str | None = None
+    payload: Payload | None = None
 
 
 @dataclass(frozen=True)
@@ -139,7 +149,22 @@ COMMON_PARAMETERS: dict[str, Parameter] = {
                            kind=bool),
     "max_gap": Parameter(0.2, "s", "a longer time between samples is a fault; the detector restarts after it "
                          "(a real Baxter's joint states come every 10–20 ms with gaps up to ~110 ms)", minimum=1e-4),
+    "payload_estimate_s": Parameter(1.0, "s", "after a load announced as unknown (set_payload(None)), the samples "
+                                    "its mass and centre of mass are estimated from", minimum=0.05),
+    "payload_transition_s": Parameter(0.5, "s", "after an announced load: how long the part of the residual along the "
+                                      "change's own torque is taken as the load still coming onto (or off) the hand",
+                                      minimum=0.0),
+    "payload_max_kg": Parameter(5.0, "kg", "the heaviest load an estimate may find (beyond it, the rest stays in "
+                                "the residual)", minimum=0.01),
 }
+
+#: The velocity low-passes (s) ``calibrate`` chooses from on its held-out folds (none included) ...
+VELOCITY_FILTER_CANDIDATES_S = (0.0, 0.01, 0.02, 0.04)
+#: ... a filter only where it lowers the collision level by more than this share (none is the default).
+VELOCITY_FILTER_GAIN = 0.1
+
+_NO_REQUEST = object()  # no announcement waiting for the next sample
+_ESTIMATE = "estimate"  # an announcement of unknown mass
 
 
 @dataclass
@@ -163,6 +188,8 @@ class Calibration:
     noise_nm : (nq,) joint-torque sensor noise estimated from the data
     folds : cross-validation folds the thresholds were chosen on
     link_prior_scale : the links' prior spread the identification chose (``calibration.choose_link_prior``)
+    velocity_filter_s : the velocity low-pass (s) the detector was calibrated with (chosen on the held-out folds unless
+        given); velocity_filter_costs_nm : per candidate, the collision level's geometric-mean joint torque (N·m)
     """
 
     dynamic_parameters: np.ndarray
@@ -183,6 +210,8 @@ class Calibration:
     folds: int = 0
     contact_alarms_per_hour: float | None = None
     link_prior_scale: float | None = None
+    velocity_filter_s: float | None = None
+    velocity_filter_costs_nm: dict | None = None
 
     _ARRAYS: ClassVar[tuple[str, ...]] = ("dynamic_parameters", "damping", "friction", "rms_before_nm",
                                           "rms_after_nm")
@@ -195,7 +224,8 @@ class Calibration:
                 "false_alarms_per_hour": self.false_alarms_per_hour,
                 "contact_alarms_per_hour": self.contact_alarms_per_hour, "samples": self.samples,
                 "duration_s": self.duration_s, "trials": self.trials, "folds": self.folds,
-                "link_prior_scale": self.link_prior_scale}
+                "link_prior_scale": self.link_prior_scale, "velocity_filter_s": self.velocity_filter_s,
+                "velocity_filter_costs_nm": self.velocity_filter_costs_nm}
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "Calibration":
@@ -210,7 +240,9 @@ class Calibration:
                        trials=int(data.get("trials", 1)), folds=int(data.get("folds", 0)),
                        contact_alarms_per_hour=None if data.get("contact_alarms_per_hour") is None else
                        float(data["contact_alarms_per_hour"]),
-                       link_prior_scale=None if data.get("link_prior_scale") is None else float(data["link_prior_scale"]))
+                       link_prior_scale=None if data.get("link_prior_scale") is None else float(data["link_prior_scale"]),
+                       velocity_filter_s=None if data.get("velocity_filter_s") is None else float(data["velocity_filter_s"]),
+                       velocity_filter_costs_nm=data.get("velocity_filter_costs_nm"))
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"calibration: invalid or incomplete calibration record ({err})") from err
 
@@ -249,9 +281,15 @@ class Detector(ABC):
         self._params = {name: p.default for name, p in spec.items()}
         for name, value in params.items():
             self._params[name] = spec[name].check(name, value)
+        self._given = frozenset(params)  # what the user chose (calibration chooses the velocity filter otherwise)
         self._validate_params()
         self.nominal_robot = robot
-        self._robot = robot
+        self._unloaded_robot = robot  # the model without the load in the hand
+        self._robot = robot           # ... with it: the one every part of the detector predicts with
+        self._payload: Payload | None = None
+        self._payload_request: Any = _NO_REQUEST
+        self._estimator: PayloadEstimator | None = None
+        self._refiner: PayloadRefinement | None = None
         self._calibration: Calibration | None = None
         self._on_model_change()
         self._set_thresholds(self._default_thresholds())
@@ -272,7 +310,8 @@ class Detector(ABC):
 
     @property
     def robot(self) -> Robot:
-        """The model the detector predicts with: the identified one after ``calibrate``."""
+        """The model the detector predicts with: the identified one after ``calibrate``, with the load in the hand
+        (:attr:`payload`)."""
         return self._robot
 
     @property
@@ -281,10 +320,19 @@ class Detector(ABC):
 
     # -- state -----------------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget all state (filters, particles, time); parameters and calibration stay."""
+        """Forget all state (filters, particles, time); parameters, calibration and the payload stay (an estimate
+        under way starts again at the next samples)."""
         self._t_prev: float | None = None
+        self._restart_t: float | None = None
         self._started = False
         self._max_gap = float(self._params["max_gap"])
+        if isinstance(getattr(self, "_estimator", None), PayloadEstimator):
+            self._payload_request = _ESTIMATE
+        self._estimator = None
+        self._refiner = None
+        self._diagnosis: AlarmDiagnosis | None = None
+        self._last_external: np.ndarray | None = None
+        self._watching = self._payload is not None
 
     #: A detector's compiled per-sample update, ``(sample, dt) -> Decision``, or None (the Python ``_step``); it
     #: returns None, changing nothing, when the sample holds a NaN or inf (the Python path then names the fault).
@@ -303,6 +351,8 @@ class Detector(ABC):
         s = sample.checked(self._robot.nq)
         self._check_fields(s)
         t_prev = self._t_prev
+        if self._payload_request is not _NO_REQUEST and t_prev is not None:
+            self._apply_payload_request()
         compiled = self._compiled_step
         if compiled is not None and t_prev is not None:  # the compiled per-sample update (the common case)
             dt = s.t - t_prev
@@ -310,7 +360,17 @@ class Detector(ABC):
                 decision = compiled(s, dt)
                 if decision is not None:  # None: a NaN or inf value, the state untouched (named below)
                     self._t_prev = s.t
+                    if decision.collision or self._watching:
+                        decision = self._after_decision(s, decision)
+                    self._last_external = decision.external_torque
                     return decision
+        decision = self._python_update(s, t_prev)
+        if decision.collision or self._watching:
+            decision = self._after_decision(s, decision)
+        self._last_external = decision.external_torque
+        return decision
+
+    def _python_update(self, s: Sample, t_prev: float | None) -> Decision:
         fault = s.fault()
         restart = False
         dt = math.nan if t_prev is None else s.t - t_prev
@@ -323,15 +383,197 @@ class Detector(ABC):
         if fault is not None:
             if restart:
                 self._t_prev = s.t
-                self._restart(s)
+                self._restart_from(s)
             fail_safe = bool(self._params["fail_safe"])
             return Decision(t=s.t, collision=fail_safe, score=math.nan, threshold=self.threshold, evaluated=False,
                             fault=fault, level=level_of(fail_safe, False))
         self._t_prev = s.t
         if t_prev is None:
-            self._restart(s)
+            self._restart_from(s)
             return self._first_decision(s)
         return self._step(s, dt)
+
+    def _restart_from(self, sample: Sample) -> None:
+        self._restart(sample)
+        self._restart_t = sample.t
+        self._last_external = None
+        if isinstance(self._estimator, PayloadEstimator):  # its filters restart with the detector's: so does it
+            self._payload_request = _ESTIMATE
+        self._estimator = None
+
+    # -- a load in the hand --------------------------------------------------------------------------
+    @property
+    def payload(self) -> Payload | None:
+        """The load the model carries at the hand (announced, or estimated after ``set_payload(None)``), or None."""
+        return self._payload
+
+    @property
+    def estimating_payload(self) -> bool:
+        """True from an announcement of unknown mass until its estimate is adopted."""
+        return isinstance(self._estimator, PayloadEstimator) or self._payload_request == _ESTIMATE
+
+    def set_payload(self, mass_kg: float | None, com: np.ndarray | None = None) -> None:
+        """Announce the load the hand carries: ``mass_kg`` kg at ``com`` (3,) m in the last link's frame (default:
+        ``robot.tool_point``); 0 removes it; None (or NaN) asks the detector to estimate mass and centre of mass
+        from the next ``payload_estimate_s`` s of samples (see :meth:`estimate_payload`).
+
+        It takes effect at the next sample, in the model every part of the detector uses (gravity, dynamics, the
+        contact filter), without a transient: the estimate of τ_ext is carried over continuously and then follows
+        the new model. It does not change the decision of a collision under way (latching is the caller's)."""
+        if mass_kg is None or (isinstance(mass_kg, (float, np.floating)) and math.isnan(mass_kg)):
+            if not self.can_estimate_payload:
+                raise InputError(f"payload: {self.kind} cannot estimate a load; announce its mass")
+            request: Any = _ESTIMATE
+        else:
+            try:
+                mass = float(mass_kg)
+            except (TypeError, ValueError) as err:
+                raise InputError(f"mass_kg: expected a mass (kg) or None, got {mass_kg!r}") from err
+            if not (math.isfinite(mass) and mass >= 0.0):
+                raise InputError(f"mass_kg: expected a finite mass >= 0 kg (or None: estimate it), got {mass_kg!r}")
+            where = self._unloaded_robot.tool_point if com is None else as_joint_vector(com, "com", 3)
+            request = None if mass == 0.0 else Payload(mass, where, "announced")
+        if self._t_prev is None and request is not _ESTIMATE:  # no state yet: at once
+            self._payload_request = _NO_REQUEST
+            self._estimator = None
+            self._load(request)
+            self._on_payload_change()
+            self._watching = self._payload is not None
+        else:
+            self._payload_request = request
+
+    def estimate_payload(self) -> None:
+        """``set_payload(None)``: estimate the load the hand now carries (m and m·c, the last link's gravity
+        regressor) from the next ``payload_estimate_s`` s of samples, at rest or moving, and adopt it.
+
+        Meanwhile the collision level stays armed: it tests τ̂_ext less what the load being fitted explains, so a
+        push stays visible except for its share along the three joint-torque directions a load at the hand can
+        produce (a push down at the hand, which no detector can tell from a load); the drifting bias is frozen.
+        The estimate (with its uncertainty) is :attr:`payload` after it and in ``Decision.payload``."""
+        self.set_payload(None)
+
+    #: False for a detector whose estimate of τ_ext cannot take an estimate's correction (``seed_pf``)
+    can_estimate_payload: ClassVar[bool] = True
+
+    def _load(self, payload: Payload | None) -> None:
+        """Set the load and the model with it (no state carried over: see :meth:`_apply_payload_request`)."""
+        self._payload = payload
+        self._refiner = None
+        self._robot = self._unloaded_robot if payload is None else \
+            self._unloaded_robot.with_payload(payload.mass_kg, payload.com, name=f"{self._unloaded_robot.name} + load")
+
+    def _apply_payload_request(self) -> None:
+        """Before this sample: the announced load (or the start of an estimate) takes effect."""
+        request, self._payload_request = self._payload_request, _NO_REQUEST
+        old, old_load = self._robot, self._payload
+        with self._python_state():
+            self._load(None if request is _ESTIMATE else request)
+            self._on_payload_change()
+            self._carry_over(old, self._robot)
+            if request is _ESTIMATE:
+                start = self._last_external if self._last_external is not None else np.zeros(old.nq)
+                self._estimator = PayloadEstimator(
+                    self._robot, self._t_prev, start, duration_s=self._params["payload_estimate_s"],
+                    time_constant=self._estimate_time_constant(), noise=self._estimate_noise(),
+                    max_mass=self._params["payload_max_kg"])
+            else:
+                change = (np.zeros(4) if request is None else request.parameters) - \
+                    (np.zeros(4) if old_load is None else old_load.parameters)
+                duration = self._params["payload_transition_s"]
+                self._estimator = PayloadTransition(self._robot, self._t_prev, change, duration_s=duration,
+                                                    noise=self._estimate_noise()) if duration > 0 else None
+        self._watching = self._payload is not None or self._estimator is not None
+
+    def _adopt_estimate(self) -> None:
+        """The estimate's window is over: adopt the load it found, and take what it explains out of τ̂_ext."""
+        estimator, self._estimator = self._estimator, None
+        payload, _ = estimator.result()
+        old = self._robot
+        with self._python_state():
+            self._load(payload if payload.mass_kg > 0.0 else None)
+            self._on_payload_change()
+            self._carry_over(old, self._robot)
+            self._shift_estimate(estimator.explained)
+        if self._payload is not None:
+            self._refiner = PayloadRefinement(self._robot, self._payload, estimator.last_t,
+                                              time_constant=self._estimate_time_constant(),
+                                              noise=self._estimate_noise(), max_mass=self._params["payload_max_kg"])
+        self._watching = self._payload is not None
+
+    def _refine_estimate(self) -> None:
+        """Adopt the refinement of the estimated load (the refiner goes on from it)."""
+        refiner = self._refiner
+        payload, explained = refiner.change()
+        old = self._robot
+        with self._python_state():
+            self._load(payload)
+            self._on_payload_change()
+            self._carry_over(old, self._robot)
+            self._shift_estimate(explained)
+        refiner.robot = self._robot
+        self._refiner = refiner
+
+    def _after_decision(self, sample: Sample, decision: Decision) -> Decision:
+        """The load's part of a decision: the estimate under way, the current load, an alarm's cause."""
+        if self._estimator is not None and self._estimator.done:
+            if isinstance(self._estimator, PayloadEstimator):
+                self._adopt_estimate()
+            else:  # an announced load's transition is over
+                with self._python_state():
+                    self._estimator = None
+        usable = decision.fault is None and decision.external_torque is not None
+        if self._refiner is not None and usable:
+            self._refiner.add(sample, decision.external_torque, quiet=decision.level == "none")
+            if self._refiner.due and decision.level == "none":
+                self._refine_estimate()
+        payload = self._payload
+        diagnosis = self._diagnosis
+        if diagnosis is None and decision.collision and usable:
+            since = math.inf if self._restart_t is None else sample.t - self._restart_t
+            time_constant = self._estimate_time_constant()
+            diagnosis = self._diagnosis = AlarmDiagnosis(
+                self._robot, sample.t, 1.0 / np.square(self._estimate_noise()), since_start_s=since,
+                settle_s=max(3.0 * time_constant, DIAGNOSIS_SETTLE_S), time_constant=time_constant,
+                start_estimate=self._last_external)
+        if diagnosis is not None and usable:
+            # the alarm's residual, while it lasts at either level (an alarm that flickers is one residual); forgotten
+            # once the residual has been below the contact level for DIAGNOSIS_MEMORY_S
+            if decision.level != "none":
+                diagnosis.add(sample, decision.external_torque)
+                diagnosis.quiet_since = None
+            elif diagnosis.quiet_since is None:
+                diagnosis.quiet_since = sample.t
+            elif sample.t - diagnosis.quiet_since >= DIAGNOSIS_MEMORY_S:
+                diagnosis = self._diagnosis = None
+        self._watching = payload is not None or self._estimator is not None or diagnosis is not None
+        if decision.collision and diagnosis is not None:
+            return decision._replace(cause=diagnosis.cause,
+                                     payload=diagnosis.payload if diagnosis.payload is not None else payload)
+        return decision if decision.payload is payload else decision._replace(payload=payload)
+
+    def _python_state(self):
+        """A context in which the detector's state is in its Python form (override where a compiled update keeps it
+        elsewhere): what payload changes edit."""
+        return _NullContext()
+
+    def _on_payload_change(self) -> None:
+        """The load changed ``self.robot``'s dynamics (not its kinematics): rebuild what depends on them
+        (override)."""
+
+    def _carry_over(self, old: Robot, new: Robot) -> None:
+        """The model changes from ``old`` to ``new`` before the next sample: edit the state so that the estimate of
+        τ_ext continues without a jump, then follows the new model with the detector's own filter (override)."""
+
+    def _shift_estimate(self, torque: np.ndarray) -> None:
+        """Take ``torque`` (nq,) N·m out of the estimate of τ_ext (override)."""
+
+    def _estimate_time_constant(self) -> float:
+        """The time constant (s) of the detector's filter of τ_ext (0: none; override)."""
+        return 0.0
+
+    def _estimate_noise(self) -> np.ndarray:
+        """Per-joint noise σ (nq,) N·m of the estimate of τ_ext: what a load's fit weighs joints by (override)."""
+        return np.full(self.nominal_robot.nq, 0.5)
 
     def _check_fields(self, sample: Sample) -> None:
         """Raise InputError when a field this detector needs is missing (override)."""
@@ -385,7 +627,8 @@ class Detector(ABC):
         return np.concatenate(values)
 
     def _use_model(self, robot: Robot) -> None:
-        self._robot = robot
+        self._unloaded_robot = robot
+        self._load(self._payload)
         self._on_model_change()
         self.reset()
 
@@ -428,16 +671,21 @@ class Detector(ABC):
         if contact_alarms_per_hour < false_alarms_per_hour:
             raise InputError(f"contact_alarms_per_hour: the contact level is the lower one: expected at least "
                              f"false_alarms_per_hour ({false_alarms_per_hour}), got {contact_alarms_per_hour}")
-        saved = (self._robot, self._thresholds, self._calibration)
+        saved = (self._unloaded_robot, self._thresholds, self._calibration, self._payload, dict(self._params))
+        self._payload = None  # calibration data carry no load (a known one is taken out of them first)
         try:
-            return self._calibrate(samples, false_alarms_per_hour, contact_alarms_per_hour, identify=identify,
-                                   spring_joints=spring_joints, torque_noise=torque_noise)
+            calibration = self._calibrate(samples, false_alarms_per_hour, contact_alarms_per_hour, identify=identify,
+                                          spring_joints=spring_joints, torque_noise=torque_noise)
         except BaseException:
-            self._robot, thresholds, self._calibration = saved
+            self._unloaded_robot, thresholds, self._calibration, self._payload, self._params = saved
+            self._load(self._payload)
             self._on_model_change()
             self._set_thresholds(thresholds)
             self.reset()
             raise
+        self._payload = saved[3]
+        self._use_model(self._unloaded_robot)
+        return calibration
 
     def _calibrate(self, samples, false_alarms_per_hour: float, contact_alarms_per_hour: float, *, identify: bool,
                    spring_joints, torque_noise) -> Calibration:
@@ -455,10 +703,38 @@ class Detector(ABC):
                                                                    max_gap=max_gap)
         else:
             fold_robots, rms_after = [nominal], model_rms_error(nominal, trials, max_gap=max_gap)
-        held_values = []
-        for robot, (fit, held) in zip(fold_robots, folds):
-            self._use_model(robot)
-            held_values.append(self._scores_over(held))
+        held_duration = sum(log.duration for _, held in folds for log in held)
+
+        def held_out_values() -> np.ndarray:
+            values = []
+            for robot, (fit, held) in zip(fold_robots, folds):
+                self._use_model(robot)
+                values.append(self._scores_over(held))
+            return np.concatenate(values)
+
+        def rate_of(values: np.ndarray) -> float:
+            evaluated = np.isfinite(values).all(axis=1) if values.ndim == 2 else np.isfinite(values)
+            return max(int(evaluated.sum()), 1) / (max(held_duration, 1e-9) / 3600.0)
+
+        velocity_filter_costs = None
+        if identify and "velocity_filter" in self._params and "velocity_filter" not in self._given:
+            # the velocity low-pass from the data: each candidate's collision level on the held-out folds, by the
+            # force it needs at a pose of the data (the geometric mean over joints of the per-joint torque it takes)
+            pose = np.median(np.concatenate([log.q for log in trials]), axis=0)
+            velocity_filter_costs = {}
+            for candidate in VELOCITY_FILTER_CANDIDATES_S:
+                self._params["velocity_filter"] = candidate
+                values = held_out_values()
+                self._set_thresholds(self._thresholds_from_scores(values, rate_of(values), false_alarms_per_hour,
+                                                                  contact_alarms_per_hour))
+                rule = self.detection_rule(pose)
+                velocity_filter_costs[candidate] = float(np.exp(np.mean(np.log(rule.scale * rule.level))))
+            none = velocity_filter_costs[0.0]
+            best = min(velocity_filter_costs, key=velocity_filter_costs.get)
+            # a filter only where it lowers the collision level by more than VELOCITY_FILTER_GAIN: none by default
+            self._params["velocity_filter"] = best if velocity_filter_costs[best] < (1.0 - VELOCITY_FILTER_GAIN) * none \
+                else 0.0
+        held_values = [held_out_values()]
         if identify:
             identified = identify_dynamics(nominal, trials, torque_noise=torque_noise, max_gap=max_gap,
                                            link_prior_scale=link_prior)
@@ -470,9 +746,7 @@ class Detector(ABC):
             noise = estimate_noise(trials, max_gap=max_gap)
         values = np.concatenate(held_values)
         duration = sum(log.duration for log in trials)
-        held_duration = sum(log.duration for _, held in folds for log in held)
-        evaluated = np.isfinite(values).all(axis=1) if values.ndim == 2 else np.isfinite(values)
-        samples_per_hour = max(int(evaluated.sum()), 1) / (max(held_duration, 1e-9) / 3600.0)
+        samples_per_hour = rate_of(values)
         self._use_model(robot)
         if identify:  # the kept model on its own trials too: the thresholds hold there as well
             values = np.concatenate([values, self._scores_over(trials)])
@@ -488,7 +762,10 @@ class Detector(ABC):
             samples=sum(len(log) for log in trials),
             duration_s=duration, rms_before_nm=rms_before, rms_after_nm=rms_after, rms_in_sample_nm=rms_in,
             noise_nm=noise, trials=len(trials), folds=len(folds) if identify else 0,
-            link_prior_scale=link_prior if identify else None)
+            link_prior_scale=link_prior if identify else None,
+            velocity_filter_s=self._params.get("velocity_filter"),
+            velocity_filter_costs_nm=None if velocity_filter_costs is None else
+            {f"{k:g}": v for k, v in velocity_filter_costs.items()})
         self.reset()
         return self._calibration
 
@@ -496,17 +773,37 @@ class Detector(ABC):
         """Called when the prediction model changes (calibration, load); override to rebuild caches."""
 
     def run(self, log: SampleLog) -> list[Decision]:
-        """The decisions for every sample of ``log``, from a reset state (the state is reset again after)."""
+        """The decisions for every sample of ``log``, from a reset state (the state is reset again after), with the
+        log's payload announcements made as they came (each before the first sample at or after its time). The
+        payload in force before the run is in force again after it."""
         self.reset()
-        decisions = [self.update(s) for s in log.samples()]
+        saved = self._payload
+        pending = list(log.announcements)
+        decisions = []
+        for s in log.samples():
+            while pending and pending[0].t <= s.t:
+                self.announce(pending.pop(0))
+            decisions.append(self.update(s))
         self.reset()
+        if log.announcements:
+            self._payload_request = _NO_REQUEST
+            self._load(saved)
+            self._on_payload_change()
+            self.reset()
         return decisions
+
+    def announce(self, announcement) -> None:
+        """:meth:`set_payload` from a :class:`torquewatch.PayloadAnnouncement` (NaN mass: estimate it)."""
+        self.set_payload(None if announcement.unknown else announcement.mass_kg,
+                         None if announcement.com is None else np.array(announcement.com))
 
     # -- configuration ----------------------------------------------------------------------------------
     def config(self) -> dict:
         """A JSON-able description: kind, parameters, calibration (model and thresholds)."""
         return {"kind": self.kind, "robot": self.nominal_robot.name, "params": _jsonable(self._params),
-                "calibration": None if self._calibration is None else self._calibration.as_dict()}
+                "params_given": sorted(self._given),
+                "calibration": None if self._calibration is None else self._calibration.as_dict(),
+                "payload": None if self._payload is None else self._payload.as_dict()}
 
     def save(self, path: str | Path) -> None:
         """Write :meth:`config` as JSON."""
@@ -521,12 +818,13 @@ class Detector(ABC):
         if calibration.spring_joints or nominal.spring_joints:
             nominal = nominal.with_spring_joints(calibration.spring_joints)
         springs = calibration.spring_coefficients
-        self._robot = nominal.with_dynamic_parameters(
+        self._unloaded_robot = nominal.with_dynamic_parameters(
             calibration.dynamic_parameters, damping=calibration.damping, friction=calibration.friction,
             torque_offset=calibration.torque_offset,
             spring_coefficients=None if springs is None else springs.reshape(len(nominal.spring_joints),
                                                                                SPRING_BASIS_SIZE),
             name=f"{nominal.name} (identified)")
+        self._load(self._payload)
         self._on_model_change()
         self._set_thresholds(calibration.thresholds)
         self._calibration = calibration
@@ -534,5 +832,15 @@ class Detector(ABC):
 
     def __repr__(self) -> str:
         state = "calibrated" if self._calibration else "uncalibrated"
+        if self._payload is not None:
+            state += f", payload {self._payload.mass_kg:.3g} kg"
         return (f"{type(self).__name__}(kind={self.kind!r}, robot={self.nominal_robot.name!r}, {state}, "
                 f"threshold={self.threshold:.4g})")
+
+
+class _NullContext:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc) -> None:
+        return None

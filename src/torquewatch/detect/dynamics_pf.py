@@ -57,7 +57,7 @@ class DynamicsParticleFilter(Detector):
     PARAMETERS = {
         "n_particles": Parameter(500, "", "number of contact hypotheses", kind=int, minimum=1),
         "gain": Parameter(25.0, "1/s", "momentum-observer gain K_O of the measurement", minimum=1e-3),
-        "velocity_filter": Parameter(0.02, "s", "time constant of the low-pass on the measured joint velocity of the "
+        "velocity_filter": Parameter(0.0, "s", "time constant of the low-pass on the measured joint velocity (and β) of the "
                                      "measurement (0: none)", minimum=0.0),
         "sigma_nm": Parameter(0.5, "N·m", "per-joint residual noise σ before calibration", minimum=1e-6),
         "log_contact_prior": Parameter(-6.0, "", "log κ before calibration: the log prior odds of a contact "
@@ -117,7 +117,7 @@ class DynamicsParticleFilter(Detector):
         if not rate_hz > 0:
             raise InputError(f"rate_hz: expected a positive rate, got {rate_hz!r}")
         dt = 1.0 / rate_hz
-        rho = filter_autocorrelation(1.0 / self._params["gain"], dt)
+        rho = filter_autocorrelation(self._estimate_time_constant(), dt)
         tempering = tempering_factor(rho)  # the σ̃/σ of the running filter's updates
         settle = 1.0 - math.exp(-dt / self._params["memory"])
         level = math.sqrt(2.0 * max(-self._log_prior, 0.0) * settle) * tempering
@@ -164,11 +164,11 @@ class DynamicsParticleFilter(Detector):
         """Bias, particles and evidence for one residual r (nq,) at q: (r − b, its tempered noise σ̃ (nq,),
         evidence ℓ)."""
         measured = residual - self._bias
-        noise = tempered_noise(self._sigma, filter_autocorrelation(1.0 / self._params["gain"], dt))
+        noise = tempered_noise(self._sigma, filter_autocorrelation(self._estimate_time_constant(), dt))
         self._locator.update(q, measured, noise, estimate=False)
         white = measured / noise
         evidence = max(self._locator.log_mean_likelihood + 0.5 * float(white @ white), 0.0)
-        if (np.abs(measured / self._sigma) < self._params["bias_gate"]).all():
+        if self._estimator is None and (np.abs(measured / self._sigma) < self._params["bias_gate"]).all():
             a = 1.0 - math.exp(-dt / self._params["bias_time"])
             limit = self._params["bias_limit"] * self._sigma
             bias = self._bias + a * (residual - self._bias)
@@ -182,6 +182,8 @@ class DynamicsParticleFilter(Detector):
 
     def _step(self, sample: Sample, dt: float) -> Decision:
         residual = self._observer.step(self.robot, sample, dt).copy()
+        if self._estimator is not None:  # a load being estimated: the evidence is of what it leaves
+            residual = residual - self._estimator.add(sample, residual - self._bias, dt)
         if self._observer_only:  # collecting calibration residuals
             return Decision(t=sample.t, collision=False, score=math.nan, threshold=0.5, evaluated=True,
                             external_torque=residual)
@@ -199,7 +201,20 @@ class DynamicsParticleFilter(Detector):
             self._tracker.reset()
         return Decision(t=sample.t, collision=collision, score=self._probability, threshold=0.5, evaluated=True,
                         link=link, force=force, external_torque=measured, predicted_tau=sample.tau + residual,
-                        contact_point=point, level=level_of(collision, contact))
+                        contact_point=point, level=level_of(collision, contact), payload=self._payload)
+
+    # -- a load in the hand (its dynamics: the contact hypotheses' kinematics stay) ---------------------------
+    def _carry_over(self, old, new) -> None:
+        self._observer.carry_over(old, new)
+
+    def _shift_estimate(self, torque: np.ndarray) -> None:
+        self._observer.shift(torque)
+
+    def _estimate_time_constant(self) -> float:  # the observer's and the velocity low-pass's, in series
+        return 1.0 / self._params["gain"] + self._params["velocity_filter"]
+
+    def _estimate_noise(self) -> np.ndarray:
+        return self._sigma
 
     # -- calibration ----------------------------------------------------------------------------------
     def _calibration_scores(self, log: SampleLog) -> np.ndarray:

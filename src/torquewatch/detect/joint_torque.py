@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from abc import abstractmethod
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -95,6 +96,38 @@ class JointTorqueDetector(Detector):
         self._torque_terms = self.robot.sensor_torque_terms()
         self._kernel, self._settings_array = self._compiled_kernel() or (None, None)
 
+    def _on_payload_change(self) -> None:  # dynamics only: the contact tracker's kinematics stay
+        self._kernel, self._settings_array = self._compiled_kernel() or (None, None)
+
+    def _compiled_allowed(self) -> bool:
+        return self._kernel is not None and not self.reference_update and self._estimator is None
+
+    @contextmanager
+    def _python_state(self):
+        """The state in its Python form (the compiled update's rows unpacked), the compiled update back after."""
+        if self._compiled_step is not None and self._t_prev is not None:
+            self._unpack_state()
+            self._bias = self._state[-1].copy()
+        self._compiled_step = None
+        try:
+            yield
+        finally:
+            if self._compiled_allowed():
+                if self._t_prev is not None:
+                    self._pack_state()
+                    self._state[-1] = self._bias
+                self._compiled_step = self._compiled_update
+
+    def _unpack_state(self) -> None:
+        """Copy the compiled update's state rows (all but the bias's) into the Python state (override)."""
+        raise NotImplementedError
+
+    def _estimate_time_constant(self) -> float:
+        return self._correlation_time()
+
+    def _estimate_noise(self) -> np.ndarray:
+        return self._noise_scale()
+
     _collision_free = False
 
     def reset(self) -> None:
@@ -104,8 +137,7 @@ class JointTorqueDetector(Detector):
         self._contact_count = 0
         self._debounce = int(self._params["debounce"])
         self._tracker.reset()
-        compiled = self._kernel is not None and not self.reference_update
-        self._compiled_step = self._compiled_update if compiled else None
+        self._compiled_step = self._compiled_update if self._compiled_allowed() else None
         # the compiled update's state (rows as its kernel documents them; the last one the bias)
         self._state = np.zeros((self._state_rows or 1, self.nominal_robot.nq))
 
@@ -157,6 +189,8 @@ class JointTorqueDetector(Detector):
                 self._bias = np.maximum(np.minimum(bias, limit, out=bias), -limit, out=bias)  # clip, per sample
             external = external - self._bias
             predicted = predicted - self._bias  # both detectors: τ̂_ext = predicted − measured
+        if self._estimator is not None:  # a load being estimated: the collision level tests what it leaves
+            external = external - self._estimator.add(sample, external, dt)
         ratio = np.abs(external) / self._joint_thresholds
         score = float(ratio.max())
         over_contact = bool((np.abs(external) > self._contact_thresholds).any())
@@ -178,9 +212,9 @@ class JointTorqueDetector(Detector):
         else:
             self._tracker.reset()
         # Decision's fields in order (t, collision, score, threshold, evaluated, link, force, fault, external_torque,
-        # predicted_tau, contact_point, level), without NamedTuple's keyword handling: 0.7 µs less per sample
+        # predicted_tau, contact_point, level, cause, payload), without NamedTuple's keyword handling: 0.7 µs less per sample
         return tuple.__new__(Decision, (sample.t, collision, score, 1.0, True, link, force, None, external, predicted,
-                                        point, level_of(collision, contact)))
+                                        point, level_of(collision, contact), None, self._payload))
 
     @abstractmethod
     def _correlation_time(self) -> float:
@@ -207,6 +241,8 @@ class JointTorqueDetector(Detector):
     def _adapting(self) -> bool:
         """Whether the slowly drifting bias may follow this sample: not while a collision is
         declared (the last sample's), so a contact is not learnt as a bias; always on known collision-free data."""
+        if self._estimator is not None:  # frozen while a load is estimated
+            return False
         return self._collision_free or self._over_count < self._params["debounce"]
 
     def _thresholds_from_scores(self, values: np.ndarray, samples_per_hour: float, false_alarms_per_hour: float,

@@ -49,6 +49,23 @@ class TorqueResidual(JointTorqueDetector):
         derivatives, state = self._derivatives, self._state
         state[0], state[1], state[2], state[3] = derivatives.qd, derivatives.qdd, derivatives._q_prev, self._tau_filtered
 
+    def _unpack_state(self) -> None:
+        derivatives, state = self._derivatives, self._state
+        derivatives.qd, derivatives.qdd, derivatives._q_prev = state[0].copy(), state[1].copy(), state[2].copy()
+        self._tau_filtered = state[3].copy()
+
+    def _carry_over(self, old, new) -> None:
+        # the model's torque at the last sample jumps: so does the filtered τ it is compared with (τ̂_ext stays), which
+        # then follows the measured torque at the filter's rate (with a load arriving now, exactly as the model does)
+        derivatives = self._derivatives
+        if derivatives.qd is None:
+            return
+        q, qd, qdd = derivatives._q_prev, derivatives.qd, derivatives.qdd
+        self._tau_filtered = self._tau_filtered + (new.expected_torque(q, qd, qdd) - old.expected_torque(q, qd, qdd))
+
+    def _shift_estimate(self, torque: np.ndarray) -> None:
+        self._tau_filtered = self._tau_filtered + torque  # τ̂_ext = predicted − filtered τ
+
     def _estimate(self, sample: Sample, dt: float) -> tuple[np.ndarray, np.ndarray]:
         self._derivatives.step(sample.q, sample.qd, dt)
         a = lowpass_gain(self._params["cutoff_hz"], dt)

@@ -33,6 +33,7 @@ class SeedParticleFilter(Detector):
     kind = "seed_pf"
     summary = "the seed's particle filter (gravity-only, corrected): at rest only"
     judges_motion = False
+    can_estimate_payload = False  # its likelihood has no estimate of τ_ext to correct: announce the mass
     PARAMETERS = {
         "n_particles": Parameter(1000, "", "number of particles", kind=int, minimum=1),
         "sigma_q": Parameter(0.0087, "rad", "joint-angle prior standard deviation (Baxter's 0.5° tolerance)",
@@ -82,6 +83,9 @@ class SeedParticleFilter(Detector):
         return DetectionRule("quadratic", np.full(nq, self._params["sigma_tau"]), level,
                              f"computed from the score threshold ({self.threshold:.3g}) less the score of the "
                              f"model's own torque at this pose ({score0:.3g}): ‖Jᵀd F / σ_τ‖ ≥ √(2 (threshold − score₀))")
+
+    def _on_payload_change(self) -> None:
+        self._seed_pf_step = self.robot.kernels.seed_pf_step  # the gravity of the model with the load
 
     def _on_model_change(self) -> None:
         self._tracker = ContactTracker(self.robot, interval=self._params["isolation_interval"])

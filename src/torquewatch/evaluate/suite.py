@@ -8,6 +8,7 @@ processes. Results depend only on the seeds, not on how many processes ran them.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import json
 from contextlib import contextmanager
@@ -51,12 +52,24 @@ class Arm:
 
 @dataclass(frozen=True)
 class Scenario:
-    """One task: ``kind`` (free, push, hold, obstacle) on ``arm`` for ``duration`` s, from ``seed``."""
+    """One task: ``kind`` (free, push, sweep, hold, obstacle, pick) on ``arm`` for ``duration`` s, from ``seed``;
+    ``load_kg``: the load a ``pick`` picks up."""
 
     arm: str
     kind: str
     seed: int
     duration: float
+    load_kg: float = 0.0
+
+
+PICK_S = 40.0  # a pick scenario's length
+FAST_MOVE_SPEED = 1.3  # rad/s: the peak joint speed of the calibration's fast moves (``fast``: up to ~1.5)
+
+
+def _picks(arms: list[Arm], masses: tuple[float, ...]) -> list[Scenario]:
+    """A pick of each mass on each arm, each with its own seed."""
+    return [Scenario(arm.name, "pick", 700_000 + 1000 * i + k, PICK_S, mass) for i, arm in enumerate(arms)
+            for k, mass in enumerate(masses)]
 
 
 def _suite(arms: list[Arm], per_arm: list[tuple[str, float, int]]) -> tuple[list[Arm], list[Scenario]]:
@@ -76,17 +89,26 @@ def _full(hours: float) -> tuple[list[Arm], list[Scenario]]:
     arms = [Arm(f"baxter_{int(100 * e)}pct_{p:g}kg_{s}", e, p, s)
             for s, (e, p) in enumerate([(0.0, 0.0), (0.03, 0.0), (0.05, 0.3), (0.08, 0.5), (0.03, 1.0)])]
     chunks = int(np.ceil(hours * 3600.0 / FREE_CHUNK_S))
-    arms_, scenarios = _suite(arms, [("push", 120.0, 4), ("sweep", 75.0, 2), ("hold", 25.0, 2), ("obstacle", 15.0, 2)])
+    arms_, scenarios = _suite(arms, [("push", 120.0, 4), ("sweep", 75.0, 2), ("hold", 25.0, 2), ("obstacle", 15.0, 2),
+                                     ("fast", 75.0, 2)])
     free = [Scenario(arms[c % len(arms)].name, "free", 900_000 + c, FREE_CHUNK_S) for c in range(chunks)]
-    return arms_, free + scenarios
+    from .loads import PICK_MASSES_KG
+
+    return arms_, free + scenarios + _picks([arms[1], arms[3]], PICK_MASSES_KG)
+
+
+def _quick() -> tuple[list[Arm], list[Scenario]]:
+    # two model-error levels, the second with a gripper's payload; pushes, force sweeps, holds, obstacles, picks
+    arms, scenarios = _suite([Arm("baxter_3pct", 0.03, 0.0, 0), Arm("baxter_5pct_gripper", 0.05, 0.3, 1)],
+                             [("free", 60.0, 1), ("push", 45.0, 2), ("sweep", 75.0, 1), ("hold", 25.0, 1),
+                              ("obstacle", 15.0, 1)])
+    scenarios += [Scenario(arms[0].name, "fast", 600_000, 50.0)]
+    return arms, scenarios + _picks(arms[:1], (0.3, 1.0))
 
 
 SUITES = {
     "smoke": _suite([Arm("baxter_3pct", 0.03, 0.0, 0)], [("push", 10.0, 1), ("hold", 12.0, 1)]),
-    # two model-error levels, the second with a gripper's payload; pushes, force sweeps, holds, obstacles
-    "quick": _suite([Arm("baxter_3pct", 0.03, 0.0, 0), Arm("baxter_5pct_gripper", 0.05, 0.3, 1)],
-                    [("free", 60.0, 1), ("push", 45.0, 2), ("sweep", 75.0, 1), ("hold", 25.0, 1),
-                     ("obstacle", 15.0, 1)]),
+    "quick": _quick(),
 }
 FULL_HOURS = 10.0  # 0 false alarms in 10 h bounds the rate at 0.3/h (95 %)
 
@@ -117,12 +139,16 @@ def _calibrate_arm(robot_name: str, arm: Arm, detectors: tuple[str, ...]) -> dic
     start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
     targets = random_targets(robot, np.random.default_rng([arm.seed, 11]), 15, start=start)
     log = run_moves(ArmSimulator(robot, config, start=start), targets).log
+    # and fast moves (up to ~1.3 rad/s), as the suite runs them: calibrate on the motion the arm will make
+    fast_config = dataclasses.replace(config, move_speed=FAST_MOVE_SPEED)
+    fast_targets = random_targets(robot, np.random.default_rng([arm.seed, 12]), 12, start=start, amplitude=0.5)
+    fast = run_moves(ArmSimulator(robot, fast_config, start=start), fast_targets, move_time=2.5).log
     from ..sensitivity import simulated_level_factor
 
     configs = {}
     for kind in detectors:
         detector = make_detector(kind, robot)
-        detector.calibrate(log, false_alarms_per_hour=0.1)
+        detector.calibrate([log, fast], false_alarms_per_hour=0.1)
         configs[kind] = detector.config()
         # the sensitivity map's check of its rule against the running detector (dynamics_pf), as `sensitivity` does
         configs[kind]["map_level_factor"] = simulated_level_factor(detector, start) if kind == "dynamics_pf" else 1.0
@@ -201,6 +227,32 @@ def _run_scenario(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[s
         return _run_scenario_body(robot_name, arm, scenario, configs, reactions)
 
 
+def _run_pick(robot, config, scenario: Scenario, configs: dict[str, dict]) -> dict:
+    """A pick run replayed by every detector in every mode of :mod:`torquewatch.evaluate.loads`."""
+    from ..sim import pick_scenario
+    from .loads import LOAD_MODES, announcements_for, score_pick
+    from .metrics import episodes
+
+    run = pick_scenario(robot, config, mass_kg=scenario.load_kg, duration=scenario.duration)
+    log = run.log
+    model_error_nm = np.median([saved["calibration"]["rms_after_nm"] for saved in configs.values()], axis=0)
+    configured = {kind: _configured(robot, saved) for kind, saved in configs.items()}
+    physics = _contact_physics(robot, log, episodes(log), model_error_nm, {})
+    signatures = [entry["signature"] for entry in physics]
+    result = {"scenario": asdict(scenario), "sim_s": log.duration, "loads": True, "detectors": {},
+              "pick": {"mass_kg": scenario.load_kg, "com_m": run.loads[0].com.tolist()}}
+    for kind, detector in configured.items():
+        result["detectors"][kind] = {}
+        for mode in LOAD_MODES:
+            if mode == "unknown" and not detector.can_estimate_payload:
+                continue
+            announced = dataclasses.replace(log, announcements=announcements_for(mode, run.loads))
+            decisions = detector.run(announced)
+            result["detectors"][kind][mode] = score_pick(log, run.loads, decisions, robot=robot,
+                                                         signatures=signatures)
+    return result
+
+
 def _run_scenario_body(robot_name: str, arm: Arm, scenario: Scenario, configs: dict[str, dict],
                        reactions: tuple[str, ...]) -> dict:
     from ..model import load_robot
@@ -211,8 +263,16 @@ def _run_scenario_body(robot_name: str, arm: Arm, scenario: Scenario, configs: d
     # the arm (model error) comes from the arm's seed; the scenario's moves, contacts and noise from its own
     config = SimConfig(model_error=arm.model_error, payload_kg=arm.payload_kg, seed=scenario.seed,
                        arm_seed=arm.seed)
-    run = simulate_scenario(robot, scenario.kind, duration=scenario.duration, config=config,
-                            push_magnitude=PUSH_MAGNITUDE_N)
+    if scenario.kind == "pick":
+        return _run_pick(robot, config, scenario, configs)
+    if scenario.kind == "fast":  # fast moves (1–1.5 rad/s), a push in the fastest part of each
+        from ..sim import pushes_during_fast_moves
+
+        run = pushes_during_fast_moves(robot, np.random.default_rng([scenario.seed, 5]), config,
+                                       n_moves=max(1, int(scenario.duration // 2.5)))
+    else:
+        run = simulate_scenario(robot, scenario.kind, duration=scenario.duration, config=config,
+                                push_magnitude=PUSH_MAGNITUDE_N)
     log = run.log
     intervals = episodes(log)
     # σ of the torque signature: the arm's calibrated out-of-sample model error (the same identification for all)
@@ -222,7 +282,8 @@ def _run_scenario_body(robot_name: str, arm: Arm, scenario: Scenario, configs: d
                                {kind: (configured[kind], saved.get("map_level_factor", 1.0))
                                 for kind, saved in configs.items()})
     result = {"scenario": asdict(scenario), "sim_s": log.duration, "detectors": {},
-              "model_error_nm": model_error_nm.tolist()}
+              "model_error_nm": model_error_nm.tolist(),
+              "peak_speed_rad_s": float(np.abs(log.qd).max()) if log.qd is not None else None}
     samples = list(log.samples())  # once for every detector
     for kind, saved in configs.items():
         detector = configured[kind]
@@ -388,6 +449,18 @@ def detector_metrics(results: list[dict], kind: str) -> dict:
     }
 
 
+def fast_move_metrics(results: list[dict], kind: str) -> dict:
+    """The fast-move scenarios' false alarms and detection for one detector (moves of 1–1.5 rad/s, a push in each)."""
+    entries = [r["detectors"][kind] for r in results]
+    outcomes = [o for e in entries for o in e["outcomes"]]
+    free_s = sum(e["contact_free_s"] for e in entries)
+    peak = max((r.get("peak_speed_rad_s", 0.0) for r in results), default=None)
+    return {"false_alarm_onsets": int(sum(e["false_alarm_onsets"] for e in entries)), "contact_free_s": free_s,
+            "pushes": len(outcomes), "detection_rate": _rate([o["detected"] for o in outcomes]),
+            "median_delay_s": float(np.median([o["delay_s"] for o in outcomes if o["detected"]]))
+            if any(o["detected"] for o in outcomes) else None, "peak_speed_rad_s": peak}
+
+
 def _by_signature(outcomes: list[dict]) -> tuple[dict, dict, float | None]:
     """Detection rate and number of contacts per torque-signature bin (:data:`torquewatch.sensitivity.SIGNATURE_BINS`),
     and the rate over s ≥ 10."""
@@ -484,8 +557,20 @@ def run_suite(suite: str, *, robot: str = "baxter_left", detectors: tuple[str, .
             results = [result for _, result in sorted(failure.finished, key=lambda pair: pair[0])]
     if interrupted and not results:
         raise KeyboardInterrupt
+    from .loads import load_metrics
+
+    # the fast moves and the picks have metrics of their own (the others' are comparable across builds)
+    standard = [r for r in results if not r.get("loads") and r["scenario"]["kind"] != "fast"]
+    fast = [r for r in results if r["scenario"]["kind"] == "fast"]
+    picks = [r for r in results if r.get("loads")]
     metrics = {"suite": suite, "scenarios": len(results), "sim_hours": sum(r["sim_s"] for r in results) / 3600.0,
-               "detectors": {kind: detector_metrics(results, kind) for kind in detectors}}
+               "detectors": {kind: detector_metrics(standard, kind) for kind in detectors}}
+    if picks:
+        for kind in detectors:
+            metrics["detectors"][kind]["loads"] = load_metrics(picks, kind)
+    if fast:
+        for kind in detectors:
+            metrics["detectors"][kind]["fast_moves"] = fast_move_metrics(fast, kind)
     if reaction is not None:
         metrics["reaction"] = reaction
     if interrupted or failed:
@@ -511,7 +596,7 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
     metrics = evaluation["metrics"]
     files = [out / "metrics.json"]
     files[0].write_text(json.dumps(metrics, indent=2) + "\n")
-    results = evaluation["results"]
+    results = [r for r in evaluation["results"] if not r.get("loads") and r["scenario"]["kind"] != "fast"]
     kinds = list(metrics["detectors"])
     rocs = {k: _roc([p for r in results for p in r["detectors"][k]["positives"]],
                     [n for r in results for n in r["detectors"][k]["negatives"]]) for k in kinds}
@@ -605,6 +690,16 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
                 if f is not None:
                     lines.append(f"| {kind} | {name} | {f['contacts']} | {fmt(f['alarm'], digits=1)} "
                                  f"| {fmt(f['0.5'], digits=1)} | {fmt(f['2.0'], digits=1)} |")
+    fast = {kind: m["fast_moves"] for kind, m in metrics["detectors"].items() if m.get("fast_moves")}
+    if fast:
+        first = next(iter(fast.values()))
+        lines += ["", f"Fast moves (peak joint speed {fmt(first['peak_speed_rad_s'], ' rad/s', digits=1)}, a 20–40 N push "
+                  "in the fastest part of each move; the arms are calibrated on slow and fast moves):", "",
+                  "| detector | false alarms | contact-free s | pushes | detected | median delay |", "|---|---|---|---|---|---|"]
+        for kind, f in fast.items():
+            lines.append(f"| {kind} | {f['false_alarm_onsets']} | {f['contact_free_s']:.0f} | {f['pushes']} "
+                         f"| {fmt(f['detection_rate'], ' %', 100, 0)} | {fmt(f['median_delay_s'], ' ms', 1000, 0)} |")
+    lines += _loads_report(metrics, fmt)
     lines += ["", "Arms (simulated Baxter left arm against the nominal URDF model):", ""]
     lines += [f"- `{a['name']}`: model error {a['model_error']:.0%}, unmodelled payload {a['payload_kg']} kg"
               for a in evaluation["arms"]]
@@ -618,3 +713,54 @@ def write_report(out: Path, evaluation: dict, *, command: str) -> list[Path]:
     files.append(out / "report.md")
     files[-1].write_text("\n".join(lines))
     return files
+
+
+def _loads_report(metrics: dict, fmt) -> list[str]:
+    """report.md's section on loads in the hand (the pick scenarios), when the suite had any."""
+    loaded = {kind: m["loads"] for kind, m in metrics["detectors"].items() if m.get("loads")}
+    if not loaded:
+        return []
+    from ..sensitivity import SIGNATURE_BINS
+    from .loads import LOAD_MODES
+
+    labels = [label for label, _, _ in SIGNATURE_BINS]
+    lines = ["", "A load in the hand (pick scenarios: the hand picks up a load during free motion and puts it down, "
+             "pushes before, during and after; replayed with the load announced, announced as unknown, or "
+             "unannounced). False collision alarms per pick (onsets outside every push), by mass (kg):", ""]
+    masses = sorted({mass for entry in loaded.values() for mode in entry.values()
+                     for mass in mode["false_alarms_per_pick_by_mass"]}, key=float)
+    lines += ["| detector | mode | " + " | ".join(f"{m} kg" for m in masses) + " |", "|---|---|" + "---|" * len(masses)]
+    for kind, entry in loaded.items():
+        for mode in LOAD_MODES:
+            if mode in entry:
+                by = entry[mode]["false_alarms_per_pick_by_mass"]
+                lines.append(f"| {kind} | {mode} | " + " | ".join(fmt(by.get(m), digits=2) for m in masses) + " |")
+    lines += ["", "Pushes detected while the hand is loaded / not loaded, by torque signature (announced):", "",
+              "| detector | " + " | ".join(f"s {label}" for label in labels) + " |", "|---|" + "---|" * len(labels)]
+    for kind, entry in loaded.items():
+        by = entry.get("announced", {}).get("detection_by_signature", {})
+        lines.append(f"| {kind} | " + " | ".join(
+            f"{fmt(by.get(label, {}).get('loaded'), '', 100, 0)} / {fmt(by.get(label, {}).get('unloaded'), '', 100, 0)}"
+            for label in labels) + " |")
+    lines += ["", "The estimate of a load announced as unknown, 1 s after the pick: largest mass error (%) and "
+              "centre-of-mass error (cm; all components / those the poses fixed), by mass:", "",
+              "| detector | " + " | ".join(f"{m} kg" for m in masses) + " |", "|---|" + "---|" * len(masses)]
+    for kind, entry in loaded.items():
+        est = entry.get("unknown", {}).get("estimate")
+        if not est:
+            continue
+        lines.append(f"| {kind} | " + " | ".join(
+            "—" if est.get(m) is None else f"{fmt(est[m]['mass_rel_err_max'], '', 100, 1)} %, "
+            f"{fmt(est[m]['com_err_m_max'], '', 100, 1)} / {fmt(est[m]['com_err_fixed_m_max'], '', 100, 1)} cm"
+            for m in masses) + " |")
+    lines += ["", "Unannounced loads: picks of 0.3 kg and more diagnosed `payload` with the mass within 15 %; pushes of "
+              "10 N and more on the last link, more than 30° from gravity, diagnosed `payload` (a misdiagnosis):", "",
+              "| detector | picks diagnosed | side pushes diagnosed `payload` | all pushes diagnosed `payload` |",
+              "|---|---|---|---|"]
+    for kind, entry in loaded.items():
+        d = entry.get("unannounced", {}).get("diagnosis")
+        if d:
+            lines.append(f"| {kind} | {fmt(d['picks_diagnosed_payload'], ' %', 100, 0)} of {d['picks_0.3kg_and_more']} "
+                         f"| {fmt(d['side_pushes_diagnosed_payload'], ' %', 100, 0)} of {d['side_pushes_last_link_10n']} "
+                         f"| {fmt(d['pushes_diagnosed_payload'], ' %', 100, 0)} |")
+    return lines

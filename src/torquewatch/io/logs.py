@@ -2,8 +2,9 @@
 
 Named arrays (T samples, nq joints): ``t`` (T,) s; ``q`` (T, nq) rad; ``qd`` (T, nq) rad/s; ``tau`` (T, nq) N·m;
 ``q_cmd`` (T, nq) rad; ground truth ``contact`` (T,) bool, ``link`` (T,) int (-1: none), ``force`` (T, 3) N and
-``point`` (T, 3) m in the world frame; ``joint_names`` (nq,) str; ``meta`` a JSON string (robot, scenario,
-settings). Optional arrays may be absent.
+``point`` (T, 3) m in the world frame, ``payload_kg`` (T,) kg the load in the hand; ``announcements`` (K, 5): t s,
+mass kg (NaN: unknown), com (3,) m (NaN: the tool point), what the user's program said of the load;
+``joint_names`` (nq,) str; ``meta`` a JSON string (robot, scenario, settings). Optional arrays may be absent.
 """
 
 from __future__ import annotations
@@ -14,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..samples import InputError, SampleLog, UnreadableFileError
+from ..samples import InputError, PayloadAnnouncement, SampleLog, UnreadableFileError
 
 __all__ = ["write_log", "read_log", "match_joints"]
 
-_ARRAYS = ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point")
+_ARRAYS = ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point", "payload_kg")
 
 
 def write_log(path: str | Path, log: SampleLog, *, meta: dict | None = None) -> Path:
@@ -26,6 +27,9 @@ def write_log(path: str | Path, log: SampleLog, *, meta: dict | None = None) -> 
     path = Path(path)
     arrays = {name: getattr(log, name) for name in _ARRAYS if getattr(log, name) is not None}
     arrays["joint_names"] = np.array(log.joint_names, dtype=str)
+    if log.announcements:
+        arrays["announcements"] = np.array([[a.t, a.mass_kg, *(a.com if a.com is not None else (np.nan,) * 3)]
+                                            for a in log.announcements], dtype=float)
     arrays["meta"] = np.array(json.dumps(meta or {}))
     try:
         with path.open("wb") as handle:
@@ -57,8 +61,12 @@ def read_log(path: str | Path) -> tuple[SampleLog, dict]:
             raise InputError(f"log: {str(path)!r} has no array {name!r}")
     names = tuple(str(n) for n in arrays.get("joint_names", np.array([], dtype=str)))
     try:
-        log = SampleLog(**{name: arrays[name] for name in _ARRAYS if name in arrays}, joint_names=names)
-    except InputError as err:
+        announced = np.asarray(arrays.get("announcements", np.zeros((0, 5))), dtype=float).reshape(-1, 5)
+        announcements = tuple(PayloadAnnouncement(row[0], row[1], None if np.isnan(row[2:]).any() else tuple(row[2:]))
+                              for row in announced)
+        log = SampleLog(**{name: arrays[name] for name in _ARRAYS if name in arrays}, joint_names=names,
+                        announcements=announcements)
+    except (InputError, ValueError) as err:
         raise InputError(f"log: {str(path)!r}: {err}") from err
     if len(log) > 1 and np.any(np.diff(log.t) <= 0):
         bad = int(np.argmax(np.diff(log.t) <= 0)) + 1
@@ -92,4 +100,4 @@ def match_joints(log: SampleLog, joint_names: tuple[str, ...]) -> SampleLog:
 
     return SampleLog(t=log.t, q=pick(log.q), tau=pick(log.tau), qd=pick(log.qd), q_cmd=pick(log.q_cmd),
                      contact=log.contact, link=log.link, force=log.force, point=log.point,
-                     joint_names=tuple(joint_names))
+                     joint_names=tuple(joint_names), payload_kg=log.payload_kg, announcements=log.announcements)

@@ -6,9 +6,9 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from .mjcf import Obstacle, ServoGains, build_mjcf, servo_gains
-from .scenarios import (SCENARIOS, HoldSpec, MoveRun, PushSpec, default_hold, pushes_during_fast_moves, random_targets,
-                        run_moves, simulate_scenario)
+from .scenarios import (SCENARIOS, HoldSpec, LoadSpec, MoveRun, PushSpec, default_hold, pick_scenario,
+                        pushes_during_fast_moves, random_targets, run_moves, simulate_scenario)
 from .simulator import ArmSimulator, SimConfig, Truth
 
 __all__ = ["ArmSimulator", "HoldSpec", "MoveRun", "Obstacle", "PushSpec", "SCENARIOS", "ServoGains", "SimConfig",
-           "Truth", "build_mjcf", "default_hold", "pushes_during_fast_moves", "random_targets", "run_moves", "servo_gains", "simulate_scenario"]
+           "Truth", "build_mjcf", "default_hold", "LoadSpec", "pick_scenario", "pushes_during_fast_moves", "random_targets", "run_moves", "servo_gains", "simulate_scenario"]

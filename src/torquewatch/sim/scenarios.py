@@ -16,11 +16,11 @@ from ..samples import InputError, SampleLog
 from .mjcf import Obstacle
 from .simulator import ArmSimulator, SimConfig
 
-__all__ = ["MoveRun", "HoldSpec", "PushSpec", "random_targets", "run_moves", "simulate_scenario", "SCENARIOS",
+__all__ = ["MoveRun", "HoldSpec", "PushSpec", "LoadSpec", "pick_scenario", "random_targets", "run_moves", "simulate_scenario", "SCENARIOS",
            "pushes_during_fast_moves",
            "default_hold"]
 
-SCENARIOS = ("free", "hold", "push", "obstacle", "sweep")
+SCENARIOS = ("free", "hold", "push", "obstacle", "sweep", "pick")
 #: The force levels (N) of the ``sweep`` scenario: detection by force.
 SWEEP_FORCES_N = (3.0, 5.0, 10.0, 20.0, 40.0)
 #: A hold "after move k" grips this long (s) before move k + 1 is commanded (the arm has settled: the servo's
@@ -53,6 +53,18 @@ class PushSpec:
     link_frame: bool = False
 
 
+@dataclass(frozen=True)
+class LoadSpec:
+    """From ``t`` s the hand picks up (or, with 0, puts down) a load of ``mass_kg`` kg at ``com`` (3,) m in the last
+    link's frame (None: the tool point); its weight comes onto (or off) the hand linearly over ``ramp_s`` s, as an
+    object is lifted off (or set down on) its support (0: at once)."""
+
+    t: float
+    mass_kg: float
+    com: np.ndarray | None = None
+    ramp_s: float = 0.15
+
+
 def default_hold(robot: Robot) -> HoldSpec:
     """A hand around the forearm: 70 % along the third link from the end."""
     k = max(0, robot.nq - 3)
@@ -79,17 +91,20 @@ class MoveRun:
     alarm_decision: Decision | None = None
     move_start_t: list[float] = field(default_factory=list)
     interrupted: bool = False
+    loads: tuple[LoadSpec, ...] = ()
 
 
 def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0, rest_before: float = 1.0,
               detector: Detector | None = None, halt_on_alarm: bool = False, reaction: Reaction | None = None,
               hold: HoldSpec | None = None, pushes: tuple[PushSpec, ...] = (), after_halt: float = 1.0,
               arrival_tolerance: float = 0.02, duration: float | None = None,
-              progress: Callable[[float, float], None] | None = None, keep_on_interrupt: bool = False) -> MoveRun:
+              progress: Callable[[float, float], None] | None = None, keep_on_interrupt: bool = False,
+              loads: tuple[LoadSpec, ...] = ()) -> MoveRun:
     """Command ``targets`` one every ``move_time`` s after ``rest_before`` s of rest, then rest one more
     ``move_time``; run ``detector`` on every sample (through a :class:`torquewatch.monitor.Monitor`) and, with
     ``halt_on_alarm``, react to its first alarm with ``reaction`` (default: halt), its command sent at every
-    sample (no further moves; the run ends ``after_halt`` s after the alarm)."""
+    sample (no further moves; the run ends ``after_halt`` s after the alarm). ``loads``: the hand picks up and puts
+    down loads (:meth:`ArmSimulator.set_load`); the log's ``payload_kg`` records the load in the hand."""
     targets = np.atleast_2d(np.asarray(targets, dtype=float))
     n_moves = targets.shape[0]
     command_times = [rest_before + k * move_time for k in range(n_moves)]
@@ -103,7 +118,10 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
                 raise InputError(f"hold: after_move must be between 1 and {n_moves - 1}")
             hold_t = command_times[hold.after_move] - HOLD_LEAD_S
     pending_pushes = sorted(pushes, key=lambda p: p.t_start)
-    rows = {name: [] for name in ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point", "move")}
+    pending_loads = sorted(loads, key=lambda spec: spec.t)
+    ramp = None  # (spec, mass before) while a load comes on or off
+    rows = {name: [] for name in ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point", "move",
+                                  "payload")}
     # the controller's gravity model is known here as on Baxter (/robot/limb/<arm>/gravity_compensation_torques)
     monitor = Monitor(detector, halt=halt_on_alarm, reaction=reaction, keep_decisions=True,
                       controller_gravity=sim.feedforward_torque) if detector is not None else None
@@ -132,6 +150,17 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
                     rotation, _ = sim.true_robot.link_pose(sim.data.qpos.copy(), sim.robot.link_names[p.link])
                     force = rotation @ p.force
                 sim.push(p.link, p.point, force, p.duration)
+            while pending_loads and sim.t >= pending_loads[0].t - 1e-9:
+                spec = pending_loads.pop(0)
+                ramp = (spec, sim.load_kg, sim.load_com)
+            if ramp is not None:  # the weight comes on (or off) the hand over the ramp, one step per sample
+                spec, before, before_com = ramp
+                share = 1.0 if spec.ramp_s <= 0 else min(1.0, (sim.t - spec.t + sim.sample_period) / spec.ramp_s)
+                com = spec.com if spec.mass_kg > 0 else before_com
+                sim.set_load(before + share * (spec.mass_kg - before), com)
+                if share >= 1.0:
+                    sim.set_load(spec.mass_kg, spec.com)
+                    ramp = None
             sample, truth = sim.advance()
             if was_moving and not sim.moving and halt_t is None:
                 # a move is completed when the arm reached its target (a held arm does not)
@@ -148,6 +177,7 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
             rows["force"].append(truth.force)
             rows["point"].append(truth.point)
             rows["move"].append(next_move)
+            rows["payload"].append(sim.load_kg)
             if truth.contact and events["contact_onset_t"] is None:
                 events["contact_onset_t"] = sample.t
             if monitor is not None:
@@ -172,10 +202,10 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
     log = SampleLog(t=np.array(rows["t"]), q=np.array(rows["q"]), qd=np.array(rows["qd"]),
                     tau=np.array(rows["tau"]), q_cmd=np.array(rows["q_cmd"]), contact=np.array(rows["contact"]),
                     link=np.array(rows["link"]), force=np.array(rows["force"]), point=np.array(rows["point"]),
-                    joint_names=sim.robot.joint_names)
+                    joint_names=sim.robot.joint_names, payload_kg=np.array(rows["payload"]) if loads else None)
     return MoveRun(log=log, move_index=np.array(rows["move"]), moves_commanded=n_moves, moves_completed=completed,
                    decisions=None if monitor is None else monitor.decisions, move_start_t=move_start_t,
-                   interrupted=interrupted, **events)
+                   interrupted=interrupted, loads=tuple(loads), **events)
 
 
 def _random_push(robot: Robot, rng: np.random.Generator, t_start: float, *, duration: float = 0.3,
@@ -200,6 +230,40 @@ def pushes_during_fast_moves(robot: Robot, rng: np.random.Generator, config: Sim
                                 magnitude=magnitude) for m in range(n_moves))
     return run_moves(ArmSimulator(robot, config, start=start), targets, move_time=move_time, rest_before=rest_before,
                      pushes=pushes)
+
+
+def pick_scenario(robot: Robot, config: SimConfig, *, mass_kg: float, duration: float = 40.0,
+                  move_time: float = 4.0, amplitude: float = 0.3, com_spread_m: float = 0.03,
+                  push_every_s: float = 3.0, push_forces_n: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0)) -> MoveRun:
+    """Free motion (random moves of ±``amplitude`` rad every ``move_time`` s) in which the hand picks up a load of
+    ``mass_kg`` kg, its centre of mass up to ``com_spread_m`` m off the tool point per axis, at rest before the
+    move after a quarter of the run, and puts it down at rest before the move after three quarters of it; pushes
+    of ``push_forces_n`` N (0.3 s, every ``push_every_s`` s, on a random link, a third of them on the last one)
+    before, during and after, none within 1.5 s of the pick or the place. The run's ``loads`` and the log's
+    ``payload_kg`` record the load; no announcement is made (``SampleLog.announcements``: the evaluation's modes)."""
+    if not (mass_kg > 0 and np.isfinite(mass_kg)):
+        raise InputError(f"mass_kg: expected a positive load (kg), got {mass_kg!r}")
+    rng = np.random.default_rng([config.seed, 7])
+    start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    rest_before = 1.0
+    n_moves = max(4, int(np.ceil((duration - rest_before) / move_time)))
+    targets = random_targets(robot, rng, n_moves, start=start, amplitude=amplitude)
+    command_times = [rest_before + k * move_time for k in range(n_moves)]
+    pick_t = command_times[max(1, n_moves // 4)] - 0.5
+    place_t = command_times[max(2, (3 * n_moves) // 4)] - 0.5
+    com = robot.tool_point + rng.uniform(-com_spread_m, com_spread_m, 3)
+    loads = (LoadSpec(pick_t, mass_kg, com), LoadSpec(place_t, 0.0))
+    pushes = []
+    for i, t in enumerate(np.arange(2.0, duration - 1.0, push_every_s)):
+        t = float(t) + rng.uniform(0.0, 1.0)
+        if min(abs(t - pick_t), abs(t - place_t)) < 1.5 or t > duration - 1.0:
+            continue
+        link = robot.nq - 1 if i % 3 == 0 else int(rng.integers(min(2, robot.nq - 1), robot.nq))
+        force = push_forces_n[i % len(push_forces_n)]
+        pushes.append(_random_push(robot, rng, t, magnitude=(force, force), link=link))
+    sim = ArmSimulator(robot, config, start=start)
+    return run_moves(sim, targets, move_time=move_time, rest_before=rest_before, pushes=tuple(pushes),
+                     duration=duration, loads=loads)
 
 
 def _obstacle_in_path(robot: Robot, start: np.ndarray, targets: np.ndarray, *, half_size: float = 0.03,
@@ -233,15 +297,20 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
                       push_magnitude: tuple[float, float] = (15.0, 40.0),
                       progress: Callable[[float, float], None] | None = None,
                       keep_on_interrupt: bool = False, detector: Detector | None = None,
-                      reaction: Reaction | None = None, after_alarm_s: float = 2.5) -> MoveRun:
+                      reaction: Reaction | None = None, after_alarm_s: float = 2.5, pick_kg: float = 0.5) -> MoveRun:
     """Run ``scenario`` (free, hold, push, obstacle, sweep) for ``duration`` s of random moves (±``amplitude`` rad,
     one every ``move_time`` s). ``push``: a 0.3 s push of ``push_magnitude`` N every 3 s on a random link;
     ``sweep``: a 0.3 s push every 2 s, link after link and force level after level (:data:`SWEEP_FORCES_N`).
     With ``reaction``, ``detector`` runs in the loop and its first alarm starts the reaction; the run then ends
-    ``after_alarm_s`` later."""
+    ``after_alarm_s`` later. ``pick``: :func:`pick_scenario` with a load of ``pick_kg`` kg (no detector in the loop)."""
     if scenario not in SCENARIOS:
         raise InputError(f"scenario: expected one of {', '.join(SCENARIOS)}, got {scenario!r}")
     config = config or SimConfig()
+    if scenario == "pick":
+        if detector is not None:
+            raise InputError("detector: the pick scenario runs without a detector in the loop (replay its log)")
+        return pick_scenario(robot, config, mass_kg=pick_kg, duration=duration, move_time=move_time,
+                             amplitude=amplitude)
     rng = np.random.default_rng([config.seed, 3])
     start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
     n_moves = max(2, int(np.ceil((duration - 1.0) / move_time)))

@@ -225,6 +225,11 @@ class ArmSimulator:
             self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         self.data = mujoco.MjData(self.model)
         self._bodies = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name) for name in robot.link_names]
+        hand = self._bodies[-1]  # the hand's own inertia, which a picked load adds to (set_load)
+        self._hand_inertia = (float(self.model.body_mass[hand]), self.model.body_ipos[hand].copy(),
+                              self.model.body_iquat[hand].copy(), self.model.body_inertia[hand].copy())
+        self.load_kg = 0.0
+        self.load_com: np.ndarray | None = None
         self._body_to_link = {b: k for k, b in enumerate(self._bodies)}
         self._robot_geoms = {mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name + "_capsule"): k
                              for k, name in enumerate(robot.link_names)}
@@ -280,6 +285,11 @@ class ArmSimulator:
     def t(self) -> float:
         """Simulated time (s)."""
         return self._step * self._dt
+
+    @property
+    def sample_period(self) -> float:
+        """Time between published samples (s)."""
+        return self._steps_per_sample * self._dt
 
     @property
     def setpoint(self) -> np.ndarray:
@@ -395,6 +405,41 @@ class ArmSimulator:
         if i <= 0 or i >= len(self._setpoints):
             return np.zeros(self.robot.nq)
         return (self._setpoints[i] - self._setpoints[i - 1]) / self._dt
+
+    # -- a load in the hand ---------------------------------------------------------------------------------
+    def set_load(self, mass_kg: float, com: np.ndarray | None = None) -> None:
+        """The hand now holds a point load of ``mass_kg`` kg at ``com`` (3,) m in the last link's frame (default:
+        the robot's tool point), on top of ``payload_kg``: the hand body's mass, centre of mass and inertia change in
+        this run's mjModel from the next step (a grasp welds the object to the hand); 0 puts it down."""
+        mass = float(mass_kg)
+        if not (math.isfinite(mass) and mass >= 0.0):
+            raise InputError(f"mass_kg: expected a finite mass >= 0 kg, got {mass_kg!r}")
+        where = self.robot.tool_point if com is None else np.asarray(com, dtype=float)
+        if where.shape != (3,) or not np.all(np.isfinite(where)):
+            raise InputError(f"com: expected 3 finite coordinates (m), got {com!r}")
+        hand = self._bodies[-1]
+        mass0, ipos0, iquat0, diagonal0 = self._hand_inertia
+        rotation0 = np.empty(9)
+        mujoco.mju_quat2Mat(rotation0, iquat0)
+        rotation0 = rotation0.reshape(3, 3)
+        total = mass0 + mass
+        centre = (mass0 * ipos0 + mass * where) / total
+        # the hand's inertia about the new centre of mass (parallel axes), in the body frame
+        inertia = rotation0 @ np.diag(diagonal0) @ rotation0.T
+        for m, c in ((mass0, ipos0), (mass, where)):
+            d = c - centre
+            inertia = inertia + m * ((d @ d) * np.eye(3) - np.outer(d, d))
+        principal, axes = np.linalg.eigh(inertia)
+        if np.linalg.det(axes) < 0:
+            axes[:, 0] = -axes[:, 0]
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, axes.reshape(-1))
+        self.model.body_mass[hand] = total
+        self.model.body_ipos[hand] = centre
+        self.model.body_iquat[hand] = quat
+        self.model.body_inertia[hand] = np.maximum(principal, 1e-9)
+        self.load_kg = mass
+        self.load_com = where.copy() if mass > 0 else None
 
     # -- contacts ---------------------------------------------------------------------------------------
     def _point_world(self, body: int, point_local: np.ndarray) -> np.ndarray:

@@ -1,0 +1,183 @@
+"""A load in the hand, evaluated (DESIGN §4, §8): the ``pick`` scenario scored three ways per detector.
+
+In a pick run the hand picks up a load during free motion and puts it down later, with pushes before, during and
+after (:func:`torquewatch.sim.pick_scenario`). Its log is replayed by every detector three times:
+
+* ``announced``: the user's program announces mass and centre of mass at the pick, 0 at the place;
+* ``unknown``: it announces a load of unknown mass at the pick (the detector estimates it), 0 at the place;
+* ``unannounced``: nothing is said (the alarms it raises should be diagnosed ``"payload"``).
+
+Per detector and mode: false collision alarms per pick (onsets outside every push), pushes detected while loaded
+and while not by torque-signature bin, the estimate's errors 1 s after the pick (``unknown``), and the diagnosis
+(picks diagnosed ``"payload"`` with the mass found; pushes diagnosed ``"payload"``: a misdiagnosis).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ..samples import PayloadAnnouncement, SampleLog
+
+__all__ = ["LOAD_MODES", "announcements_for", "score_pick", "load_metrics", "PICK_MASSES_KG"]
+
+LOAD_MODES = ("announced", "unknown", "unannounced")
+#: The masses of the pick scenarios of the full suite (kg).
+PICK_MASSES_KG = (0.2, 0.3, 0.5, 1.0, 2.0)
+#: A pick is diagnosed by the first alarm that starts this soon (s) after it, outside the pushes ...
+PICK_ALARM_WINDOW_S = 2.0
+#: ... by the cause of the last decision of alarm up to this long (s) after its onset (what a latched alarm shows).
+DIAGNOSIS_AFTER_S = 0.5
+#: Pushes of at least this force (N) on the last link, more than this angle (deg) from gravity, are the ones a
+#: ``"payload"`` diagnosis must not take.
+PUSH_DIAGNOSIS_FORCE_N = 10.0
+PUSH_DIAGNOSIS_ANGLE_DEG = 30.0
+
+
+def announcements_for(mode: str, loads) -> tuple[PayloadAnnouncement, ...]:
+    """What the user's program says in ``mode`` about ``loads`` (the run's :class:`~torquewatch.sim.LoadSpec`)."""
+    if mode == "unannounced":
+        return ()
+    said = []
+    for spec in loads:
+        if spec.mass_kg == 0.0:
+            said.append(PayloadAnnouncement(spec.t, 0.0))
+        elif mode == "announced":
+            said.append(PayloadAnnouncement(spec.t, spec.mass_kg, None if spec.com is None else tuple(spec.com)))
+        else:
+            said.append(PayloadAnnouncement(spec.t, math.nan))
+    return tuple(said)
+
+
+def _alarm_episodes(collision: np.ndarray) -> list[tuple[int, int]]:
+    padded = np.concatenate([[False], collision, [False]]).astype(int)
+    edges = np.flatnonzero(np.diff(padded))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+
+
+def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[float]) -> dict:
+    """One replay of a pick run: ``decisions`` for every sample of ``log``; ``loads`` the run's picks and places;
+    ``signatures`` the torque signature of each push episode (:func:`torquewatch.evaluate.metrics.episodes` order)."""
+    from .metrics import episodes, score_stream
+
+    metrics = score_stream(log, decisions, robot=robot)
+    t = log.t
+    collision = np.array([d.collision for d in decisions])
+    pushes = episodes(log)
+    in_push = np.zeros(len(log), bool)
+    for start, stop in pushes:
+        in_push[start:int(np.searchsorted(t, t[stop - 1] + 0.3, side="right"))] = True
+    loaded = log.payload_kg if log.payload_kg is not None else np.zeros(len(log))
+    g = robot.gravity_vector / np.linalg.norm(robot.gravity_vector)
+    push_rows = []
+    for (start, stop), outcome, signature in zip(pushes, metrics.outcomes, signatures):
+        peak = start + int(np.argmax(np.linalg.norm(log.force[start:stop], axis=1)))
+        force = log.force[peak]
+        magnitude = float(np.linalg.norm(force))
+        angle = math.degrees(math.acos(np.clip(force @ g / max(magnitude, 1e-9), -1.0, 1.0)))
+        alarmed = [i for i in range(start, stop) if collision[i]]
+        cause = decisions[alarmed[-1]].cause if alarmed else None
+        push_rows.append({"loaded": bool(loaded[start] > 0), "detected": outcome.detected, "signature": signature,
+                          "force_n": magnitude, "last_link": int(log.link[start]) == robot.nq - 1,
+                          "angle_to_gravity_deg": angle, "cause": cause})
+    picks = []
+    for spec in loads:
+        if spec.mass_kg <= 0:
+            continue
+        start = int(np.searchsorted(t, spec.t))
+        stop = int(np.searchsorted(t, spec.t + PICK_ALARM_WINDOW_S))
+        # the diagnosis of the first alarm that starts in the window, DIAGNOSIS_AFTER_S after its onset
+        alarm = next(((a, b) for a, b in _alarm_episodes(collision) if start <= a < stop and not in_push[a]), None)
+        cause = mass = None
+        if alarm is not None:
+            # as a latched alarm shows it: the last decision of alarm up to then (an alarm that flickers is one)
+            at = min(int(np.searchsorted(t, t[alarm[0]] + DIAGNOSIS_AFTER_S)), len(t) - 1)
+            at = max(i for i in range(alarm[0], at + 1) if collision[i])
+            final = decisions[at]
+            cause = final.cause
+            if final.cause == "payload" and final.payload is not None:
+                mass = final.payload.mass_kg
+        # the estimate adopted after the pick (an announcement of unknown mass)
+        estimate = next((d.payload for d in decisions[start:] if d.payload is not None
+                         and d.payload.source == "estimated"), None)
+        entry = {"t": spec.t, "mass_kg": spec.mass_kg, "alarm": alarm is not None, "cause": cause,
+                 "diagnosed_mass_kg": mass, "estimate": None}
+        if estimate is not None:
+            com_error = estimate.com - np.asarray(spec.com if spec.com is not None else robot.tool_point)
+            fixed = np.array(estimate.com_fixed)
+            entry["estimate"] = {
+                "mass_kg": estimate.mass_kg, "mass_std_kg": estimate.mass_std_kg,
+                "mass_rel_err": abs(estimate.mass_kg - spec.mass_kg) / spec.mass_kg,
+                "com_err_m": float(np.linalg.norm(com_error)),
+                "com_err_fixed_m": float(np.linalg.norm(com_error[fixed])) if fixed.any() else None,
+                "com_fixed": [bool(v) for v in fixed], "after_s": (estimate.t or spec.t) - spec.t}
+        picks.append(entry)
+    false_onsets = [int(a) for a, _ in _alarm_episodes(collision) if not in_push[a]]
+    return {"false_alarm_onsets": len(false_onsets), "picks": picks, "pushes": push_rows}
+
+
+def _rate(flags) -> float | None:
+    flags = list(flags)
+    return float(np.mean(flags)) if flags else None
+
+
+def load_metrics(results: list[dict], kind: str) -> dict:
+    """The loads' metrics of one detector over the pick results: per mode (see the module docstring)."""
+    from ..sensitivity import SIGNATURE_BINS, signature_bin
+
+    out = {}
+    for mode in LOAD_MODES:
+        runs = [r["detectors"][kind][mode] for r in results if mode in r["detectors"].get(kind, {})]
+        if not runs:
+            continue
+        picks = [p for run in runs for p in run["picks"]]
+        pushes = [p for run in runs for p in run["pushes"]]
+        masses = sorted({p["mass_kg"] for p in picks})
+        false_by_mass = {}
+        for mass in masses:
+            these = [run for r, run in zip(results, runs) if any(p["mass_kg"] == mass for p in run["picks"])]
+            false_by_mass[f"{mass:g}"] = sum(run["false_alarm_onsets"] for run in these) / max(len(these), 1)
+        by_signature = {}
+        for label, _, _ in SIGNATURE_BINS:
+            loaded = [p["detected"] for p in pushes if p["loaded"] and signature_bin(p["signature"]) == label]
+            free = [p["detected"] for p in pushes if not p["loaded"] and signature_bin(p["signature"]) == label]
+            by_signature[label] = {"loaded": _rate(loaded), "unloaded": _rate(free), "loaded_pushes": len(loaded)}
+        entry = {"picks": len(picks), "false_alarms_per_pick": sum(run["false_alarm_onsets"] for run in runs) / max(len(picks), 1),
+                 "false_alarms_per_pick_by_mass": false_by_mass, "detection_by_signature": by_signature}
+        estimates = [p for p in picks if p["estimate"] is not None]
+        if mode == "unknown":
+            entry["estimate"] = {
+                f"{mass:g}": {
+                    "mass_rel_err_max": max((p["estimate"]["mass_rel_err"] for p in estimates if p["mass_kg"] == mass),
+                                            default=None),
+                    "com_err_m_max": max((p["estimate"]["com_err_m"] for p in estimates if p["mass_kg"] == mass),
+                                         default=None),
+                    "com_err_fixed_m_max": max((p["estimate"]["com_err_fixed_m"] for p in estimates
+                                                if p["mass_kg"] == mass and p["estimate"]["com_err_fixed_m"] is not None),
+                                               default=None),
+                    "estimated": sum(p["mass_kg"] == mass for p in estimates)}
+                for mass in masses}
+        if mode == "unannounced":
+            heavy = [p for p in picks if p["mass_kg"] >= 0.3 - 1e-9]
+            right = [p["cause"] == "payload" and p["diagnosed_mass_kg"] is not None
+                     and abs(p["diagnosed_mass_kg"] - p["mass_kg"]) <= 0.15 * p["mass_kg"] for p in heavy]
+            side = [p for p in pushes if p["last_link"] and p["force_n"] >= PUSH_DIAGNOSIS_FORCE_N
+                    and p["angle_to_gravity_deg"] > PUSH_DIAGNOSIS_ANGLE_DEG and p["detected"]]
+            entry["diagnosis"] = {
+                "picks_0.3kg_and_more": len(heavy), "picks_diagnosed_payload": _rate(right),
+                "picks_diagnosed_payload_by_mass": {f"{m:g}": _rate(r for p, r in zip(heavy, right) if p["mass_kg"] == m)
+                                                    for m in sorted({p["mass_kg"] for p in heavy})},
+                "picks_alarmed": _rate(p["alarm"] for p in picks),
+                "side_pushes_last_link_10n": len(side),
+                "side_pushes_diagnosed_payload": _rate(p["cause"] == "payload" for p in side),
+                "pushes_diagnosed_payload": _rate(p["cause"] == "payload" for p in pushes if p["detected"])}
+        out[mode] = entry
+    return out
+
+
+def replay_modes(detector, log: SampleLog, loads) -> dict[str, list]:
+    """The decisions of ``detector`` over ``log`` in each of :data:`LOAD_MODES`."""
+    return {mode: detector.run(dataclasses.replace(log, announcements=announcements_for(mode, loads)))
+            for mode in LOAD_MODES}
