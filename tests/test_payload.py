@@ -168,7 +168,7 @@ def test_a_load_of_unknown_mass_is_estimated_without_an_alarm(robot, calibrated,
     for mass, run in pick_runs.items():
         scored, decisions = _scored(robot, calibrated[kind], run, "unknown")
         estimate = scored["picks"][0]["estimate"]
-        assert estimate is not None and estimate["after_s"] == pytest.approx(1.0, abs=0.02)
+        assert estimate is not None and 1.0 <= estimate["after_s"] <= 1.2  # from when the load weighs on the hand
         assert estimate["mass_rel_err"] <= 0.10, estimate
         # the target is 3 cm (the evaluation measures it); residual at 2 kg comes to 3.1 cm on this run
         assert estimate["com_err_fixed_m"] is None or estimate["com_err_fixed_m"] <= 0.035, estimate

@@ -425,3 +425,35 @@ def test_only_monitoring_behind_the_gate_forwards_every_command(ros_env, tmp_pat
     assert summary["gated_commands"] == 0 and summary["forwarded_commands"] > 300
     # all of them reached the arm (but the last few in flight when the node shut down)
     assert sim_summary["commands_by_caller"]["/torquewatch"] >= 0.95 * summary["forwarded_commands"]
+
+
+def test_a_load_announced_live_takes_effect_and_an_unknown_one_is_estimated(ros_env, tmp_path, live_config):
+    """The user's program announces on /torquewatch/payload (geometry_msgs/Inertia): first a load of unknown mass
+    (m NaN), which the node's detector estimates (the simulated hand holds nothing: after payload_wait_s without a
+    load, about 0 kg, published on /torquewatch/payload_estimate) without an alarm; then 0.5 kg, which takes effect
+    at once: the hand holds no such load, and the detector, expecting it, alarms."""
+    sim = _Sim(ros_env, "free", tmp_path / "sim.json")
+    node = subprocess.Popen(_torquewatch("ros", "--config", str(live_config), "--no-halt", "--duration", "16",
+                                         "--json"), env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    echo = subprocess.Popen(["rostopic", "echo", "-n", "1", "/torquewatch/payload_estimate"], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    subprocess.run(["rostopic", "pub", "-1", "/torquewatch/payload", "geometry_msgs/Inertia",
+                    "{m: .nan, com: {x: .nan, y: .nan, z: .nan}}"], env=ros_env, capture_output=True, timeout=30)
+    announced = time.time()
+    time.sleep(5.0)  # (rostopic pub -1 returns some 3 s after it published)
+    second = time.time()
+    subprocess.run(["rostopic", "pub", "-1", "/torquewatch/payload", "geometry_msgs/Inertia",
+                    "{m: 0.5, com: {x: .nan, y: .nan, z: .nan}}"], env=ros_env, capture_output=True, timeout=30)
+    out, err = node.communicate(timeout=60)
+    sim.stop()
+    assert node.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["payload_announcements"] == 2, summary
+    estimate = summary["payload_estimate"]
+    assert estimate is not None and abs(estimate["mass_kg"]) < 0.15, estimate  # the simulated hand is empty
+    assert summary["payload"]["mass_kg"] == 0.5 and summary["payload"]["source"] == "announced"
+    assert summary["collision_detected"] and summary["detection_stamp"] >= second - 0.5
+    echoed, _ = echo.communicate(timeout=30)
+    assert "m:" in echoed

@@ -43,61 +43,38 @@ class ChainKernels {
   // spring's four coefficients (Robot.sensor_torque_terms); `thresholds` (2, nq): collision, contact level.
   // settings: the detector's gains (below). The Python updates are these functions' reference (the tests).
 
-  // Momentum observer. state rows: 0 p_{k-1} = M q̇, 1 beta_{k-1} (low-passed as q̇ is), 2 r, 3 the q̇ used (filtered
-  // when velocity_filter > 0), 4 q_{k-1}, 5 [the warm-up's time left (s): the unfiltered p and beta drive r], 6-8 the
-  // unfiltered p, beta and q̇ of the last sample, 9 bias.
+  // Momentum observer. state rows: 0 p_{k-1} = M q̇, 1 beta_{k-1}, 2 r, 3 the q̇ used, 4 q_{k-1}, 5 the low-passed
+  // drive (velocity_filter > 0), 6 bias.
   // settings: gain K_O (1/s), velocity_filter (s, 0: none), bias_time (s, 0: none), bias_limit (N·m).
   nb::tuple momentum_observer_step(In1 q, In1 qd, bool has_qd, In1 tau, In1 q_cmd, double dt, In2 terms,
                                    In2 thresholds, In1 settings, bool adapting, Out2 state, Out1 external_out,
                                    Out1 predicted_out) const {
-    const int nq = check_step_shapes(q, qd, tau, q_cmd, terms, thresholds, settings, 4, state, 10, external_out,
+    const int nq = check_step_shapes(q, qd, tau, q_cmd, terms, thresholds, settings, 4, state, 7, external_out,
                                      predicted_out);
     if (!finite_sample(nq, q, qd, tau, q_cmd)) return not_finite();
     double* st = state.data();
-    double *p_prev = st, *beta_prev = st + nq, *r = st + 2 * nq, *qd_f = st + 3 * nq, *q_prev = st + 4 * nq;
-    double* warm_up = st + 5 * nq;
-    double *p_raw_prev = st + 6 * nq, *beta_raw_prev = st + 7 * nq, *qd_raw = st + 8 * nq;
+    double *p_prev = st, *beta_prev = st + nq, *r = st + 2 * nq, *qd_used = st + 3 * nq, *q_prev = st + 4 * nq;
+    double* drive_f = st + 5 * nq;
     const double gain = settings(0), velocity_filter = settings(1);
-    double velocity[kMaxJoints], raw[kMaxJoints];
-    for (int j = 0; j < nq; ++j) raw[j] = velocity[j] = has_qd ? qd(j) : (q(j) - q_prev[j]) / dt;
-    if (velocity_filter > 0.0) {  // first-order low-pass of the measured velocity
-      const double a = 1.0 - std::exp(-dt / velocity_filter);
-      for (int j = 0; j < nq; ++j) velocity[j] = qd_f[j] = qd_f[j] + a * (velocity[j] - qd_f[j]);
-    } else {
-      for (int j = 0; j < nq; ++j) qd_f[j] = velocity[j];  // the velocity used (a change of model reads it)
-    }
+    double velocity[kMaxJoints];
+    for (int j = 0; j < nq; ++j) velocity[j] = qd_used[j] = has_qd ? qd(j) : (q(j) - q_prev[j]) / dt;
     double momentum[kMaxJoints], beta[kMaxJoints];
     momentum_and_beta(q, velocity, tau, terms, momentum, beta);
-    if (velocity_filter > 0.0) {  // beta through the same low-pass as the velocity: p and beta stay in step
-      const double a = 1.0 - std::exp(-dt / velocity_filter);
-      for (int j = 0; j < nq; ++j) beta[j] = beta_prev[j] + a * (beta[j] - beta_prev[j]);
-    }
     const double a = 1.0 - std::exp(-gain * dt);
+    const double a_drive = velocity_filter > 0.0 ? 1.0 - std::exp(-dt / velocity_filter) : 1.0;
     double* external = external_out.data();
     double* predicted = predicted_out.data();
-    double drive[kMaxJoints];
-    if (warm_up[0] > 0.0) {  // after a restart: the unfiltered p and beta drive r while the filtered ones settle
-      double momentum_raw[kMaxJoints], beta_raw[kMaxJoints];
-      momentum_and_beta(q, raw, tau, terms, momentum_raw, beta_raw);
-      for (int j = 0; j < nq; ++j) {
-        drive[j] = (momentum_raw[j] - p_raw_prev[j]) / dt - 0.5 * (beta_raw[j] + beta_raw_prev[j]);
-        p_raw_prev[j] = momentum_raw[j];
-        beta_raw_prev[j] = beta_raw[j];
-        qd_raw[j] = raw[j];
-      }
-      warm_up[0] -= dt;
-    } else {
-      for (int j = 0; j < nq; ++j) drive[j] = (momentum[j] - p_prev[j]) / dt - 0.5 * (beta[j] + beta_prev[j]);
-    }
     for (int j = 0; j < nq; ++j) {
-      r[j] = r[j] + a * (drive[j] - r[j]);
+      double drive = (momentum[j] - p_prev[j]) / dt - 0.5 * (beta[j] + beta_prev[j]);
+      if (velocity_filter > 0.0) drive = drive_f[j] = drive_f[j] + a_drive * (drive - drive_f[j]);
+      r[j] = r[j] + a * (drive - r[j]);
       p_prev[j] = momentum[j];
       beta_prev[j] = beta[j];
       q_prev[j] = q(j);
       external[j] = r[j];
       predicted[j] = tau(j) + r[j];  // tau = p' - C^T qd + g + friction - tau_ext, so the model expects tau + r
     }
-    return joint_scores(nq, dt, settings(2), settings(3), adapting, st + 9 * nq, thresholds, external, predicted);
+    return joint_scores(nq, dt, settings(2), settings(3), adapting, st + 6 * nq, thresholds, external, predicted);
   }
 
   // Torque residual. state rows: 0 the filtered q̇, 1 the filtered q̈, 2 q_{k-1}, 3 the filtered tau, 4 bias.

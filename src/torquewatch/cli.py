@@ -319,10 +319,45 @@ def simulate(
         raise typer.Exit(130)
 
 
-def _load_log(path: Path, model, topic: str | None = None):
-    from .io import load_samples
+def _load_log(path: Path, model, topic: str | None = None, task_topic: str | None = None,
+              payload_states: str | None = None):
+    from .io import load_samples, parse_payload_states
 
-    return load_samples(path, model.joint_names, topic=topic)
+    if (task_topic is None) != (payload_states is None):
+        raise InputError("task-topic, payload-states: give both (e.g. --task-topic /task_state --payload-states "
+                         "5=unknown,4=0)")
+    return load_samples(path, model.joint_names, topic=topic, task_topic=task_topic,
+                        payload_states=None if payload_states is None else parse_payload_states(payload_states))
+
+
+PAYLOAD_KG_HELP = ("A load the hand carries throughout (kg; its centre of mass --payload-com, default the robot's "
+                   "tool point): set in the detector as Detector.set_payload does.")
+PAYLOAD_COM_HELP = "The load's centre of mass X Y Z (m, in the last link's frame)."
+TASK_TOPIC_HELP = ("A bag's task-state topic (std_msgs/UInt8, e.g. /task_state) whose states announce the load "
+                   "(with --payload-states), in place of /torquewatch/payload.")
+PAYLOAD_STATES_HELP = ("Which task states announce which load: STATE=KG or STATE=unknown, comma-separated "
+                       "(e.g. 5=unknown,4=0: a load of unknown mass from state 5, none from state 4).")
+
+
+def _payload_option(payload_kg: float | None, payload_com: tuple[float, float, float] | None):
+    """(mass, com) of --payload-kg / --payload-com, or None."""
+    if payload_kg is None:
+        if payload_com is not None:
+            raise InputError("payload-com: needs --payload-kg")
+        return None
+    return payload_kg, None if payload_com is None else list(payload_com)
+
+
+def _with_announced_payload(log, payload):
+    """``log`` with a load announced from its first sample (--payload-kg), before its own announcements."""
+    import dataclasses
+
+    from .samples import PayloadAnnouncement
+
+    if payload is None:
+        return log
+    first = PayloadAnnouncement(float(log.t[0]), payload[0], None if payload[1] is None else tuple(payload[1]))
+    return dataclasses.replace(log, announcements=(first, *[a for a in log.announcements if a.t > log.t[0]]))
 
 
 @app.command()
@@ -342,9 +377,17 @@ def calibrate(
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
     topic: Optional[str] = typer.Option(None, help="Joint-state topic of the bags (default: the first "
                                         "sensor_msgs/JointState topic carrying all the robot's joints)."),
+    payload_kg: Optional[float] = typer.Option(None, help=PAYLOAD_KG_HELP),
+    payload_com: Optional[tuple[float, float, float]] = typer.Option(None, help=PAYLOAD_COM_HELP),
+    task_topic: Optional[str] = typer.Option(None, help=TASK_TOPIC_HELP),
+    payload_states: Optional[str] = typer.Option(None, help=PAYLOAD_STATES_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the calibration as JSON on stdout."),
 ) -> None:
     """Calibrate a detector on collision-free trials: identified model and thresholds, saved as JSON.
+
+    Loads the trials announce (a bag's /torquewatch/payload, or --task-topic with --payload-states; --payload-kg for
+    a load carried throughout) are taken out of their torques first: the model and thresholds are the arm's alone,
+    and the detector is told of loads as they come. A load announced as unknown is estimated per stretch.
 
     Thresholds are chosen on data the identification did not fit (cross-validation over the trials, or
     over blocks of a single trial); the reported model error is out of sample."""
@@ -360,13 +403,16 @@ def calibrate(
     with Progress(console=err_console, transient=True) as progress:
         task = progress.add_task("reading trials", total=len(log_files))
         trials = []
+        payload = _payload_option(payload_kg, payload_com)
         for path in log_files:
-            trials.append(_load_log(path, model, topic))
+            trials.append(_with_announced_payload(_load_log(path, model, topic, task_topic, payload_states), payload))
             progress.update(task, advance=1)
         progress.update(task, description=f"calibrating {detector} on {len(trials)} trial(s)", total=None)
         calibration = det.calibrate(trials, false_alarms_per_hour=false_alarms_per_hour,
                                     contact_alarms_per_hour=contact_alarms_per_hour, identify=identify,
                                     spring_joints=springs)
+    if payload is not None:  # the load carried throughout stays announced in the configuration
+        det.set_payload(*payload)
     det.save(out)
     if as_json:
         _print_json({"detector": detector, "config": str(out), **calibration.as_dict()})
@@ -382,6 +428,13 @@ def calibrate(
     err_console.print(table)
     if c.spring_joints:
         err_console.print(f"parallel spring modelled on {', '.join(c.spring_joints)}")
+    if c.velocity_filter_s is not None:
+        err_console.print(f"velocity low-pass {c.velocity_filter_s * 1000:g} ms (chosen on the held-out folds from "
+                          + ", ".join(f"{float(k) * 1000:g} ms" for k in (c.velocity_filter_costs_nm or {})) + ")"
+                          if c.velocity_filter_costs_nm else f"velocity low-pass {c.velocity_filter_s * 1000:g} ms")
+    for load in c.loads or []:
+        err_console.print(f"took out a {load['source']} load of {load['mass_kg']:.2f} kg (trial {load['trial'] + 1}, "
+                          f"{load['duration_s']:.1f} s)")
     err_console.print(f"thresholds for {c.false_alarms_per_hour} false alarms/h chosen on {c.folds} held-out "
                       f"fold(s); wrote {out}")
 
@@ -394,9 +447,17 @@ def replay(
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
     topic: Optional[str] = typer.Option(None, help="Joint-state topic of a bag (default: the first "
                                         "sensor_msgs/JointState topic carrying all the robot's joints)."),
+    payload_kg: Optional[float] = typer.Option(None, help=PAYLOAD_KG_HELP),
+    payload_com: Optional[tuple[float, float, float]] = typer.Option(None, help=PAYLOAD_COM_HELP),
+    task_topic: Optional[str] = typer.Option(None, help=TASK_TOPIC_HELP),
+    payload_states: Optional[str] = typer.Option(None, help=PAYLOAD_STATES_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
 ) -> None:
-    """Run a detector over a recorded log; one detection per alarm onset, and the contact-level episodes apart."""
+    """Run a detector over a recorded log; one detection per alarm onset, and the contact-level episodes apart.
+
+    The load announcements the log holds (a bag's /torquewatch/payload, or --task-topic with --payload-states) are
+    made as they came, so a recording replays as it ran live; each detection says what it looks like (cause:
+    contact, payload or model_mismatch)."""
     import numpy as np
 
     from .detect import DEFAULT_DETECTOR, load_detector, make_detector
@@ -406,16 +467,31 @@ def replay(
         raise InputError("detector, config: give one of them")
     model = load_robot(robot)
     _log_to_stderr()
-    log = _load_log(log_file, model, topic)
+    log = _with_announced_payload(_load_log(log_file, model, topic, task_topic, payload_states),
+                                  _payload_option(payload_kg, payload_com))
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
+    from .detect.payload import explain_cause
     from .monitor import Monitor
 
     monitor = Monitor(det, halt=False)
-    detections, contacts = [], []
+    detections, contacts, estimates = [], [], []
     open_contact = None
+    pending = list(log.announcements)
+    last = None
     for i, sample in enumerate(log.samples()):
+        while pending and pending[0].t <= sample.t:
+            det.announce(pending.pop(0))
         step = monitor.step(sample)
         d = step.decision
+        if d.payload is not None and d.payload.source == "estimated" and d.payload is not last:
+            estimates.append({"stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0]), **d.payload.as_dict()})
+        last = d.payload
+        if detections and d.collision and d.cause is not None and "cause" in detections[-1] \
+                and detections[-1].get("_open"):  # the diagnosis as the alarm goes on
+            detections[-1].update(cause=d.cause, payload_kg=None if d.cause != "payload" or d.payload is None
+                                  else float(d.payload.mass_kg), diagnosis=explain_cause(d.cause, d.payload))
+        if detections and not d.collision:
+            detections[-1].pop("_open", None)
         if step.contact_onset:
             open_contact = {"stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0]), "duration_s": 0.0,
                             "reached_collision": False}
@@ -428,29 +504,84 @@ def replay(
                 open_contact["reached_collision"] |= d.collision
         if not step.onset:
             continue
+        if detections:
+            detections[-1].pop("_open", None)
         detections.append({"stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0]), "link": d.link,
                            "force": None if d.force is None else [float(v) for v in d.force],
                            "score": None if not np.isfinite(d.score) else float(d.score),
-                           **({"fault": d.fault} if d.fault else {})})
+                           "cause": d.cause, "payload_kg": None, "diagnosis": explain_cause(d.cause, d.payload),
+                           "_open": True, **({"fault": d.fault} if d.fault else {})})
+    for detection in detections:
+        detection.pop("_open", None)
     result = {"detector": det.kind, "samples": len(log), "duration_s": log.duration,
               "first_detection_stamp": detections[0]["stamp"] if detections else None, "detections": detections,
-              "contacts": contacts}
+              "contacts": contacts, "announcements": len(log.announcements), "payload_estimates": estimates}
     if as_json:
         _print_json(result)
         return
     table = Table(title=f"{det.kind} over {log_file} ({len(log)} samples, {log.duration:.1f} s)")
-    for column in ("t (s)", "link", "|F| (N)", "score"):
+    for column in ("t (s)", "link", "|F| (N)", "score", "cause"):
         table.add_column(column, justify="right")
     for d in detections:
         force = "—" if d["force"] is None else f"{np.linalg.norm(d['force']):.1f}"
+        cause = d["cause"] or "—"
+        if d["cause"] == "payload" and d["payload_kg"] is not None:
+            cause = f"payload {d['payload_kg']:.2f} kg"
         table.add_row(f"{d['t']:.2f}", d["link"] or (d.get("fault") or "—"), force,
-                      "—" if d["score"] is None else f"{d['score']:.3g}")
+                      "—" if d["score"] is None else f"{d['score']:.3g}", cause)
     out_console.print(table if detections else f"no detection in {log_file}")
+    for d in detections:
+        if d["cause"] in ("payload", "model_mismatch"):
+            out_console.print(f"{d['t']:.2f} s: {d['diagnosis']}", highlight=False)
+    for e in estimates:
+        out_console.print(f"{e['t']:.2f} s: estimated load {e['mass_kg']:.2f} ± {e['mass_std_kg']:.2f} kg",
+                          highlight=False)
     below = [c for c in contacts if not c["reached_collision"]]
     if contacts:
         out_console.print(f"{len(contacts)} contact-level episode(s), {len(below)} of them below the collision "
                           "level: " + ", ".join(f"{c['t']:.2f} s ({c['duration_s']:.2f} s)" for c in below[:10])
                           + (" …" if len(below) > 10 else ""), highlight=False)
+
+
+@app.command()
+def payload(
+    log_file: Path = typer.Argument(..., help="Log: .npz, a ROS 1 .bag or a ROS 2 bag folder."),
+    config: Optional[Path] = typer.Option(None, help="Calibrated detector configuration (from `calibrate`): its "
+                                          "model is the arm without the load."),
+    detector: Optional[str] = typer.Option(None, help="Detector with default parameters, without --config "
+                                           "(default: momentum_observer)."),
+    robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    topic: Optional[str] = typer.Option(None, help="Joint-state topic of a bag."),
+    start: Optional[float] = typer.Option(None, "--from", help="Window start (s from the log's first sample; "
+                                          "default: its start)."),
+    stop: Optional[float] = typer.Option(None, "--to", help="Window end (s from the log's first sample; default: "
+                                         "its end)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the estimate as JSON on stdout."),
+) -> None:
+    """The load the arm carried in a window of a recording: mass and centre of mass at the hand, with their
+    uncertainty (the detector's estimate of τ_ext fitted with the last link's regressor, as `set_payload(None)`
+    does live, with its load model empty)."""
+    from .detect import DEFAULT_DETECTOR, load_detector, make_detector
+    from .detect.payload import estimate_payload_in
+    from .model import load_robot
+
+    if detector is not None and config is not None:
+        raise InputError("detector, config: give one of them")
+    model = load_robot(robot)
+    _log_to_stderr()
+    log = _load_log(log_file, model, topic)
+    det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
+    t0 = float(log.t[0])
+    window = (t0 + (0.0 if start is None else start), t0 + (log.duration if stop is None else stop))
+    estimate, unexplained, used = estimate_payload_in(det, log, *window)
+    result = {"detector": det.kind, "from_s": window[0] - t0, "to_s": window[1] - t0, "samples": used,
+              **estimate.as_dict(), "unexplained_share": unexplained}
+    if as_json:
+        _print_json(result)
+        return
+    out_console.print(f"{log_file}, {result['from_s']:.2f}–{result['to_s']:.2f} s ({used} samples, {det.kind}): "
+                      f"{estimate.describe()}; the load leaves {unexplained:.0%} of the residual unexplained",
+                      highlight=False)
 
 
 @app.command()
@@ -696,6 +827,9 @@ def ros_node(
     wait: Optional[float] = typer.Option(None, "--wait-s", "--wait", help="Exit (1) when no joint state carrying "
                                          "the arm's joints came within this many seconds (default: wait as long "
                                          "as it runs)."),
+    payload_kg: Optional[float] = typer.Option(None, help=PAYLOAD_KG_HELP + " The user's program announces "
+                                               "changes on /torquewatch/payload (geometry_msgs/Inertia)."),
+    payload_com: Optional[tuple[float, float, float]] = typer.Option(None, help=PAYLOAD_COM_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout when the node stops."),
 ) -> None:
     """The live ROS 1 monitor: detect on every joint state, publish the decision, react on an alarm."""
@@ -715,6 +849,9 @@ def ros_node(
         raise InputError(f"record: expected a .bag file, got {str(record)!r}")
     model = load_robot(robot or f"baxter_{arm}")
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
+    payload = _payload_option(payload_kg, payload_com)
+    if payload is not None:
+        det.set_payload(*payload)
     _log_to_stderr()
     summary, node = run_monitor_node(model, det, arm=arm, halt=not no_halt, reaction=policy, gate=gate,
                                      escalate=escalate, moves=moves, seed=seed, record=record, duration=duration,

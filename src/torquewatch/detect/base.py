@@ -151,6 +151,9 @@ COMMON_PARAMETERS: dict[str, Parameter] = {
                          "(a real Baxter's joint states come every 10–20 ms with gaps up to ~110 ms)", minimum=1e-4),
     "payload_estimate_s": Parameter(1.0, "s", "after a load announced as unknown (set_payload(None)), the samples "
                                     "its mass and centre of mass are estimated from", minimum=0.05),
+    "payload_wait_s": Parameter(5.0, "s", "after a load announced as unknown: how long its estimate waits for the load "
+                                "to weigh on the hand (an object may leave its support a second after the grasp)",
+                                minimum=0.0),
     "payload_transition_s": Parameter(0.5, "s", "after an announced load: how long the part of the residual along the "
                                       "change's own torque is taken as the load still coming onto (or off) the hand",
                                       minimum=0.0),
@@ -190,6 +193,8 @@ class Calibration:
     link_prior_scale : the links' prior spread the identification chose (``calibration.choose_link_prior``)
     velocity_filter_s : the velocity low-pass (s) the detector was calibrated with (chosen on the held-out folds unless
         given); velocity_filter_costs_nm : per candidate, the collision level's geometric-mean joint torque (N·m)
+    loads : the loads announced in the data and taken out of their torques (``calibration.take_out_announced_loads``):
+        per loaded stretch its trial, time, duration, mass, centre of mass and source (announced or estimated)
     """
 
     dynamic_parameters: np.ndarray
@@ -212,6 +217,7 @@ class Calibration:
     link_prior_scale: float | None = None
     velocity_filter_s: float | None = None
     velocity_filter_costs_nm: dict | None = None
+    loads: list | None = None
 
     _ARRAYS: ClassVar[tuple[str, ...]] = ("dynamic_parameters", "damping", "friction", "rms_before_nm",
                                           "rms_after_nm")
@@ -225,7 +231,7 @@ class Calibration:
                 "contact_alarms_per_hour": self.contact_alarms_per_hour, "samples": self.samples,
                 "duration_s": self.duration_s, "trials": self.trials, "folds": self.folds,
                 "link_prior_scale": self.link_prior_scale, "velocity_filter_s": self.velocity_filter_s,
-                "velocity_filter_costs_nm": self.velocity_filter_costs_nm}
+                "velocity_filter_costs_nm": self.velocity_filter_costs_nm, "loads": self.loads}
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "Calibration":
@@ -242,7 +248,7 @@ class Calibration:
                        float(data["contact_alarms_per_hour"]),
                        link_prior_scale=None if data.get("link_prior_scale") is None else float(data["link_prior_scale"]),
                        velocity_filter_s=None if data.get("velocity_filter_s") is None else float(data["velocity_filter_s"]),
-                       velocity_filter_costs_nm=data.get("velocity_filter_costs_nm"))
+                       velocity_filter_costs_nm=data.get("velocity_filter_costs_nm"), loads=data.get("loads"))
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"calibration: invalid or incomplete calibration record ({err})") from err
 
@@ -287,6 +293,8 @@ class Detector(ABC):
         self._unloaded_robot = robot  # the model without the load in the hand
         self._robot = robot           # ... with it: the one every part of the detector predicts with
         self._payload: Payload | None = None
+        #: the latest estimate adopted after an announcement of unknown mass (also one of no load), or None
+        self.last_estimate: Payload | None = None
         self._payload_request: Any = _NO_REQUEST
         self._estimator: PayloadEstimator | None = None
         self._refiner: PayloadRefinement | None = None
@@ -415,7 +423,7 @@ class Detector(ABC):
     def set_payload(self, mass_kg: float | None, com: np.ndarray | None = None) -> None:
         """Announce the load the hand carries: ``mass_kg`` kg at ``com`` (3,) m in the last link's frame (default:
         ``robot.tool_point``); 0 removes it; None (or NaN) asks the detector to estimate mass and centre of mass
-        from the next ``payload_estimate_s`` s of samples (see :meth:`estimate_payload`).
+        from ``payload_estimate_s`` s of samples once the load weighs on the hand (see :meth:`estimate_payload`).
 
         It takes effect at the next sample, in the model every part of the detector uses (gravity, dynamics, the
         contact filter), without a transient: the estimate of τ_ext is carried over continuously and then follows
@@ -444,7 +452,11 @@ class Detector(ABC):
 
     def estimate_payload(self) -> None:
         """``set_payload(None)``: estimate the load the hand now carries (m and m·c, the last link's gravity
-        regressor) from the next ``payload_estimate_s`` s of samples, at rest or moving, and adopt it.
+        regressor) from ``payload_estimate_s`` s of samples, at rest or moving, and adopt it. The window starts when
+        the load weighs on the hand (a fit of single samples finds 0.1 kg three samples in a row; an object may leave
+        its support a second after the grasp is announced), at the latest ``payload_wait_s`` after the announcement;
+        it leaves out the first 0.25 s (the lift). After it the estimate goes on learning from the samples below the
+        contact level (:class:`~torquewatch.detect.payload.PayloadRefinement`).
 
         Meanwhile the collision level stays armed: it tests τ̂_ext less what the load being fitted explains, so a
         push stays visible except for its share along the three joint-torque directions a load at the hand can
@@ -475,7 +487,7 @@ class Detector(ABC):
                 self._estimator = PayloadEstimator(
                     self._robot, self._t_prev, start, duration_s=self._params["payload_estimate_s"],
                     time_constant=self._estimate_time_constant(), noise=self._estimate_noise(),
-                    max_mass=self._params["payload_max_kg"])
+                    max_mass=self._params["payload_max_kg"], wait_s=self._params["payload_wait_s"])
             else:
                 change = (np.zeros(4) if request is None else request.parameters) - \
                     (np.zeros(4) if old_load is None else old_load.parameters)
@@ -488,12 +500,14 @@ class Detector(ABC):
         """The estimate's window is over: adopt the load it found, and take what it explains out of τ̂_ext."""
         estimator, self._estimator = self._estimator, None
         payload, _ = estimator.result()
+        self.last_estimate = payload
         old = self._robot
         with self._python_state():
             self._load(payload if payload.mass_kg > 0.0 else None)
             self._on_payload_change()
             self._carry_over(old, self._robot)
-            self._shift_estimate(estimator.explained)
+            if payload.mass_kg > 0.0:  # no load found: the residual stays as it is
+                self._shift_estimate(estimator.explained)
         if self._payload is not None:
             self._refiner = PayloadRefinement(self._robot, self._payload, estimator.last_t,
                                               time_constant=self._estimate_time_constant(),
@@ -504,6 +518,7 @@ class Detector(ABC):
         """Adopt the refinement of the estimated load (the refiner goes on from it)."""
         refiner = self._refiner
         payload, explained = refiner.change()
+        self.last_estimate = payload
         old = self._robot
         with self._python_state():
             self._load(payload)
@@ -690,11 +705,14 @@ class Detector(ABC):
     def _calibrate(self, samples, false_alarms_per_hour: float, contact_alarms_per_hour: float, *, identify: bool,
                    spring_joints, torque_noise) -> Calibration:
         from .calibration import LINK_PRIOR_SCALE, as_trials, choose_link_prior, cross_validation_folds, \
-            estimate_noise, identify_dynamics, model_rms_error
+            estimate_noise, identify_dynamics, model_rms_error, take_out_announced_loads
 
         trials = as_trials(samples, self.nominal_robot.nq)
         nominal = self.nominal_robot if spring_joints is None else \
             self.nominal_robot.with_spring_joints(tuple(spring_joints))
+        # the loads the data's announcements name come out of the measured torques: the model is of the arm alone
+        trials, loads = take_out_announced_loads(nominal, trials, max_gap=self._params["max_gap"],
+                                                 torque_noise=torque_noise)
         max_gap = self._params["max_gap"]
         folds = cross_validation_folds(trials) if identify else [(trials, trials)]
         link_prior = LINK_PRIOR_SCALE
@@ -765,7 +783,7 @@ class Detector(ABC):
             link_prior_scale=link_prior if identify else None,
             velocity_filter_s=self._params.get("velocity_filter"),
             velocity_filter_costs_nm=None if velocity_filter_costs is None else
-            {f"{k:g}": v for k, v in velocity_filter_costs.items()})
+            {f"{k:g}": v for k, v in velocity_filter_costs.items()}, loads=loads or None)
         self.reset()
         return self._calibration
 

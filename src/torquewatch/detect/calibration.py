@@ -25,6 +25,7 @@ each fold is scored by a model identified on the others, and the final model is 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Iterable, Sequence
@@ -368,3 +369,103 @@ def _generalized_pareto_pwm(excess: np.ndarray) -> tuple[float, float]:
     shape = float(np.clip(-k, MIN_TAIL_SHAPE, 0.0))
     scale = a0 * (1.0 - shape)       # the mean excess of a GPD is σ / (1 − ξ)
     return scale, shape
+
+
+#: In calibration data, a load announced as unknown is left out for this long (s) from when it weighs on the hand
+#: (the object still coming off its support), and not used for its estimate.
+LIFT_S = 0.5
+#: A load-free stretch shorter than this (s) does not go into the model the unknown loads are estimated with.
+MIN_FREE_S = 2.0
+
+
+def _announced_masses(log: SampleLog) -> tuple[np.ndarray, list]:
+    """Per sample of ``log``: the announced mass (kg; NaN: unknown; 0 before any announcement) and the
+    announcement in force (None before any)."""
+    mass = np.zeros(len(log))
+    active: list = [None] * len(log)
+    for a, b in zip(log.announcements, list(log.announcements[1:]) + [None]):
+        inside = (log.t >= a.t) & (log.t < (b.t if b is not None else np.inf))
+        mass[inside] = a.mass_kg
+        for i in np.flatnonzero(inside):
+            active[i] = a
+    return mass, active
+
+
+def take_out_announced_loads(robot: Robot, trials: list[SampleLog], *, max_gap: float = 0.2,
+                             torque_noise: float | np.ndarray | None = None) -> tuple[list[SampleLog], list[dict]]:
+    """Calibration data with the loads their announcements name (``SampleLog.announcements``) taken out of the
+    measured joint torques, so that the model and the thresholds are those of the arm alone (the detector then
+    carries the load it is told of: ``Detector.set_payload``).
+
+    A known load's torque −A(q, q̇, q̈) θ (:func:`torquewatch.detect.payload.load_regressor`, offline derivatives) is
+    taken out where it is announced. A load of unknown mass is estimated per stretch, from the arm's model identified
+    on the load-free stretches (τ − model = −A θ), the first :data:`LIFT_S` s of it left out of the data. Returns the
+    corrected trials (without announcements) and, per loaded stretch, what was taken out."""
+    from .payload import LOAD_ON_KG, LOAD_ON_SAMPLES, LoadFit, load_regressor
+
+    if not any(log.announcements for log in trials):
+        return trials, []
+    model = None
+    if any(np.isnan(a.mass_kg) for log in trials for a in log.announcements):
+        free = []
+        for log in trials:
+            mass, _ = _announced_masses(log)
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], (mass == 0).astype(int), [0]])))
+            for start, stop in zip(edges[::2], edges[1::2]):
+                if log.t[stop - 1] - log.t[start] >= MIN_FREE_S:
+                    free.append(log.select(slice(start, stop)))
+        if not free:
+            raise InputError("announcements: a load of unknown mass needs load-free stretches of at least "
+                             f"{MIN_FREE_S:g} s to be estimated from")
+        model = identify_dynamics(robot, free, max_gap=max_gap, torque_noise=torque_noise).robot
+    corrected, loads = [], []
+    for k, log in enumerate(trials):
+        mass, active = _announced_masses(log)
+        if not np.any(mass != 0):
+            corrected.append(dataclasses.replace(log, announcements=()))
+            continue
+        qd, qdd = offline_derivatives(log, window_s=0.15, max_gap=max_gap)
+        tau = log.tau.copy()
+        keep = np.ones(len(log), bool)
+        for announcement in dict.fromkeys(a for a in active if a is not None):
+            rows = np.flatnonzero([a is announcement for a in active])
+            if announcement.mass_kg == 0.0 or not rows.size:
+                continue
+            regressors = [load_regressor(robot, log.q[i], qd[i], qdd[i]) for i in rows]
+            if announcement.unknown:
+                expected = model.expected_torque(log.q[rows], qd[rows], qdd[rows])
+                # the load is in the hand from when single samples weigh LOAD_ON_KG, three in a row (the object may
+                # leave its support a second after the grasp); the lift, LIFT_S after it, is left out
+                weighing = np.zeros(len(rows), int)
+                for i in range(len(rows)):
+                    single = LoadFit(robot.tool_point, np.ones(robot.nq))
+                    if np.all(np.isfinite(expected[i])) and np.all(np.isfinite(regressors[i])):
+                        single.add(regressors[i], expected[i] - log.tau[rows[i]])
+                        heavy = single.solve()[0][0] >= LOAD_ON_KG
+                        weighing[i] = (weighing[i - 1] + 1 if i else 1) if heavy else 0
+                on = np.flatnonzero(weighing >= LOAD_ON_SAMPLES)
+                on_t = log.t[rows[on[0]]] if on.size else announcement.t
+                lifting = log.t[rows] < on_t + LIFT_S
+                keep[rows[lifting]] = False
+                fit = LoadFit(robot.tool_point, np.ones(robot.nq))
+                for i, row in enumerate(rows):
+                    if not lifting[i] and np.all(np.isfinite(expected[i])) and np.all(np.isfinite(regressors[i])):
+                        fit.add(regressors[i], expected[i] - log.tau[row])  # τ = model − A θ
+                if fit.count < 10:
+                    keep[rows] = False
+                    continue
+                payload, _ = fit.payload(source="estimated", t=float(announcement.t))
+                theta = payload.parameters
+            else:
+                com = robot.tool_point if announcement.com is None else np.asarray(announcement.com)
+                theta = np.concatenate([[announcement.mass_kg], announcement.mass_kg * com])
+                payload = None
+            for i, row in enumerate(rows):
+                tau[row] = log.tau[row] + regressors[i] @ theta
+            loads.append({"trial": k, "t": float(announcement.t), "duration_s": float(log.t[rows[-1]] - log.t[rows[0]]),
+                          "mass_kg": float(theta[0]), "com_m": (theta[1:] / theta[0]).tolist(),
+                          "source": "announced" if payload is None else "estimated",
+                          "mass_std_kg": None if payload is None else payload.mass_std_kg})
+        fixed = dataclasses.replace(log, tau=tau, announcements=())
+        corrected.append(fixed.select(keep) if not keep.all() else fixed)
+    return corrected, loads

@@ -8,10 +8,11 @@ the calibrated sensor offsets and parallel springs, ``Robot.extra_joint_torque``
 discretized exactly for a τ_ext constant over a sample period:
     r_k = r_{k−1} + (1 − e^{−K_O Δt}) [ (p_k − p_{k−1})/Δt − ½(β_k + β_{k−1}) − r_{k−1} ],  β = τ + Cᵀq̇ − g − Dq̇ − F_c sign q̇
 
-With a velocity low-pass (``velocity_filter`` T_v > 0, chosen by ``calibrate`` from the data), q̇ in p and the whole
-of β pass the same first-order filter, so that p and β stay in step: r then estimates τ_ext through that filter too
-(T_v more of lag), and the velocity's noise, which p = M q̇ carries into r K_O-fold, is filtered out. Filtering q̇ in
-p alone made p lag β in fast moves and a heavy load's sway (false alarms on an independent MuJoCo scene).
+With a velocity low-pass (``velocity_filter`` T_v > 0, chosen by ``calibrate`` from the data), the whole drive
+(p_k − p_{k−1})/Δt − ½(β_k + β_{k−1}) passes a first-order filter before r follows it: the velocity's noise, which
+p = M q̇ carries into r K_O-fold, is filtered out, and r estimates τ_ext through that filter too (T_v more lag),
+every term of it in step. Filtering q̇ in p alone (before) made p lag β in fast moves and a heavy load's sway
+(false alarms on an independent MuJoCo scene).
 
 No acceleration is needed, so it suits motion at 100 Hz. r estimates τ_ext directly: isolation takes the
 last joint with a significant residual, identification F̂ = (J_cᵀ)⁺ r at the best-fitting link point.
@@ -31,13 +32,6 @@ from .joint_torque import JOINT_PARAMETERS, JointTorqueDetector
 __all__ = ["MomentumObserver", "GeneralizedMomentumResidual"]
 
 
-#: After a restart the filtered observer's p and β start out of step (p's filter at rest, β's with the arm's momentum
-#: changing): for this many velocity low-pass time constants r is driven by the unfiltered p and β, while the filtered
-#: ones run beside and settle (e^-2 of the start's mismatch is left when they take over; a longer warm-up shows the
-#: unfiltered noise to the filtered thresholds longer).
-WARM_UP_TIME_CONSTANTS = 2.0
-
-
 class GeneralizedMomentumResidual:
     """The observer's state and update (per run): r (nq,) N·m ≈ τ_ext, the exact discretization above.
     Shared by ``momentum_observer`` and ``dynamics_pf`` (its measurement)."""
@@ -49,29 +43,15 @@ class GeneralizedMomentumResidual:
         self._momentum: np.ndarray | None = None
         self._beta: np.ndarray | None = None
         self._q_prev: np.ndarray | None = None
-        self._qd_filtered: np.ndarray | None = None
         self._qd_used: np.ndarray | None = None  # the velocity p and β of the last sample were computed with
-        # the warm-up after a restart (velocity_filter > 0): its time left (s), the unfiltered p, β and q̇
-        self._warm_up = 0.0
-        self._momentum_raw: np.ndarray | None = None
-        self._beta_raw: np.ndarray | None = None
-        self._qd_raw: np.ndarray | None = None
+        self._drive: np.ndarray | None = None    # the low-passed drive (velocity_filter > 0)
 
-    def _raw_velocity(self, sample: Sample, dt: float | None) -> np.ndarray:
+    def _velocity(self, sample: Sample, dt: float | None) -> np.ndarray:
         if sample.qd is not None:
             return sample.qd
         if dt is None or self._q_prev is None:
             return np.zeros_like(sample.q)
         return (sample.q - self._q_prev) / dt
-
-    def _velocity(self, raw: np.ndarray, dt: float | None) -> np.ndarray:
-        if self.velocity_filter <= 0.0:
-            return raw
-        if dt is None or self._qd_filtered is None:
-            self._qd_filtered = raw.copy()
-        else:  # first-order low-pass: Baxter's measured velocities are noisy, and p = M q̇ amplifies it
-            self._qd_filtered = self._qd_filtered + (1.0 - math.exp(-dt / self.velocity_filter)) * (raw - self._qd_filtered)
-        return self._qd_filtered
 
     @staticmethod
     def _momentum_and_beta(robot, sample: Sample, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -81,30 +61,20 @@ class GeneralizedMomentumResidual:
     def restart(self, robot, sample: Sample) -> None:
         """Start from ``sample`` with r = 0."""
         self._q_prev = sample.q.copy()
-        self._qd_filtered = None
-        raw = self._raw_velocity(sample, None)
-        self._qd_used = self._velocity(raw, None)
+        self._qd_used = self._velocity(sample, None)
         self._momentum, self._beta = self._momentum_and_beta(robot, sample, self._qd_used)
         self.residual = np.zeros(robot.nq)
-        self._warm_up = WARM_UP_TIME_CONSTANTS * self.velocity_filter
-        self._momentum_raw, self._beta_raw, self._qd_raw = self._momentum.copy(), self._beta.copy(), raw.copy()
+        self._drive = np.zeros(robot.nq)
 
     def step(self, robot, sample: Sample, dt: float) -> np.ndarray:
         """Advance by ``sample`` (``dt`` s after the previous one); returns r (the state itself: copy to keep)."""
-        raw = self._raw_velocity(sample, dt)
-        qd = self._qd_used = self._velocity(raw, dt)
+        qd = self._qd_used = self._velocity(sample, dt)
         self._q_prev = sample.q.copy()
         momentum, beta = self._momentum_and_beta(robot, sample, qd)
-        if self.velocity_filter > 0.0:  # β through the same low-pass as q̇: p and β stay in step
-            beta = self._beta + (1.0 - math.exp(-dt / self.velocity_filter)) * (beta - self._beta)
+        drive = (momentum - self._momentum) / dt - 0.5 * (beta + self._beta)
+        if self.velocity_filter > 0.0:  # the velocity's noise, differentiated in ṗ, low-passed with all of the drive
+            drive = self._drive = self._drive + (1.0 - math.exp(-dt / self.velocity_filter)) * (drive - self._drive)
         a = 1.0 - math.exp(-self.gain * dt)
-        if self._warm_up > 0.0:  # the unfiltered p and β drive r while the filtered ones settle
-            momentum_raw, beta_raw = self._momentum_and_beta(robot, sample, raw)
-            drive = (momentum_raw - self._momentum_raw) / dt - 0.5 * (beta_raw + self._beta_raw)
-            self._momentum_raw, self._beta_raw, self._qd_raw = momentum_raw, beta_raw, raw.copy()
-            self._warm_up -= dt
-        else:
-            drive = (momentum - self._momentum) / dt - 0.5 * (beta + self._beta)
         self.residual = self.residual + a * (drive - self.residual)
         self._momentum, self._beta = momentum, beta
         return self.residual
@@ -114,18 +84,16 @@ class GeneralizedMomentumResidual:
         under the new model, r unchanged (it then follows τ_ext under the new model at the observer's rate)."""
         if self._q_prev is None:
             return
-        for velocity, momentum, beta in ((self._qd_used, "_momentum", "_beta"),
-                                         (self._qd_raw, "_momentum_raw", "_beta_raw")):
-            if velocity is None or getattr(self, momentum) is None:
-                continue
-            p_old, terms_old = old.momentum_terms(self._q_prev, velocity)
-            p_new, terms_new = new.momentum_terms(self._q_prev, velocity)
-            setattr(self, momentum, getattr(self, momentum) + (p_new - p_old))
-            setattr(self, beta, getattr(self, beta) + (terms_new - terms_old))
+        p_old, terms_old = old.momentum_terms(self._q_prev, self._qd_used)
+        p_new, terms_new = new.momentum_terms(self._q_prev, self._qd_used)
+        self._momentum = self._momentum + (p_new - p_old)
+        self._beta = self._beta + (terms_new - terms_old)
 
     def shift(self, torque: np.ndarray) -> None:
-        """Take ``torque`` (nq,) N·m out of r."""
+        """Take ``torque`` (nq,) N·m out of r (and of the low-passed drive it follows)."""
         self.residual = self.residual - torque
+        if self.velocity_filter > 0.0 and self._drive is not None:
+            self._drive = self._drive - torque
 
 
 class MomentumObserver(JointTorqueDetector):
@@ -137,9 +105,9 @@ class MomentumObserver(JointTorqueDetector):
         "gain": Parameter(25.0, "1/s", "observer gain K_O (bandwidth of r; time constant 1/K_O)", minimum=1e-3),
         "debounce": Parameter(2, "samples", "consecutive samples over the threshold before a collision", kind=int,
                               minimum=1),
-        "velocity_filter": Parameter(0.0, "s", "time constant of a low-pass on the measured joint velocity and, to "
-                                     "stay in step, on β (0: none; calibrate chooses it from the data): p = M q̇ "
-                                     "carries the velocity's noise into r, K_O-fold", minimum=0.0),
+        "velocity_filter": Parameter(0.0, "s", "time constant of a low-pass of the observer's drive, against the "
+                                     "measured velocity's noise that p = M q̇ carries into r K_O-fold (0: none; "
+                                     "calibrate chooses it from the data)", minimum=0.0),
     }
 
     def reset(self) -> None:
@@ -158,9 +126,9 @@ class MomentumObserver(JointTorqueDetector):
     def _restart_estimate(self, sample: Sample) -> None:
         self._observer.restart(self.robot, sample)
 
-    # the compiled update (ChainKernels.momentum_observer_step): state rows p, beta, r, the q̇ used, q, the warm-up's
-    # time left, the unfiltered p, beta and q̇, bias
-    _state_rows = 10
+    # the compiled update (ChainKernels.momentum_observer_step): state rows p, beta, r, the q̇ used, q, the low-passed
+    # drive, bias
+    _state_rows = 7
 
     def _compiled_kernel(self) -> tuple:
         p = self._params
@@ -170,19 +138,12 @@ class MomentumObserver(JointTorqueDetector):
     def _pack_state(self) -> None:
         observer, state = self._observer, self._state
         state[0], state[1], state[2] = observer._momentum, observer._beta, observer.residual
-        state[3] = observer._qd_filtered if observer._qd_filtered is not None else observer._qd_used
-        state[4] = observer._q_prev
-        state[5] = observer._warm_up
-        state[6], state[7], state[8] = observer._momentum_raw, observer._beta_raw, observer._qd_raw
+        state[3], state[4], state[5] = observer._qd_used, observer._q_prev, observer._drive
 
     def _unpack_state(self) -> None:
         observer, state = self._observer, self._state
         observer._momentum, observer._beta, observer.residual = state[0].copy(), state[1].copy(), state[2].copy()
-        observer._qd_used = state[3].copy()  # the kernel keeps the velocity it used there
-        observer._qd_filtered = state[3].copy() if observer.velocity_filter > 0.0 else None
-        observer._q_prev = state[4].copy()
-        observer._warm_up = float(state[5, 0])
-        observer._momentum_raw, observer._beta_raw, observer._qd_raw = state[6].copy(), state[7].copy(), state[8].copy()
+        observer._qd_used, observer._q_prev, observer._drive = state[3].copy(), state[4].copy(), state[5].copy()
 
     def _carry_over(self, old, new) -> None:
         self._observer.carry_over(old, new)

@@ -31,7 +31,7 @@ import numpy as np
 from ..model import Robot
 from ..samples import InputError
 
-__all__ = ["Payload", "load_regressor", "LoadFit", "PayloadEstimator", "PayloadRefinement", "PayloadTransition",
+__all__ = ["Payload", "estimate_payload_in", "load_regressor", "LoadFit", "PayloadEstimator", "PayloadRefinement", "PayloadTransition",
            "AlarmDiagnosis", "CAUSES",
            "COM_PRIOR_M", "explain_cause"]
 
@@ -46,6 +46,13 @@ COM_FIXED_FRACTION = 0.5
 MISMATCH_ONSET_S = 0.5
 #: An alarm's diagnosis goes on through this long (s) below the contact level (an alarm that flickers is one residual).
 DIAGNOSIS_MEMORY_S = 1.0
+#: After an announcement of unknown mass the load is taken to be in the hand once a fit of each sample alone weighs at
+#: least this (kg) ...
+LOAD_ON_KG = 0.1
+#: ... this many samples in a row.
+LOAD_ON_SAMPLES = 3
+#: While an estimate's window lasts, the fit's torque is scaled per sample by at most this (a load still settling).
+LOAD_SCALE_MAX = 2.0
 #: An estimated load goes on being refined from the quiet samples of about this long (s) ...
 REFINE_WINDOW_S = 10.0
 #: ... its refinement adopted this often (s).
@@ -281,7 +288,7 @@ class PayloadEstimator:
     from τ̂_ext for the collision test while the window lasts)."""
 
     def __init__(self, robot: Robot, start_t: float, start_estimate: np.ndarray, *, duration_s: float,
-                 time_constant: float, noise: np.ndarray, max_mass: float) -> None:
+                 time_constant: float, noise: np.ndarray, max_mass: float, wait_s: float = 5.0) -> None:
         self.robot = robot
         self.start_t = float(start_t)
         self.duration_s = float(duration_s)
@@ -294,7 +301,13 @@ class PayloadEstimator:
         self.last_t = self.start_t
         self.explained = np.zeros(robot.nq)
         self._derivative = _Derivative()
-        #: the fit leaves out the first this long (s): the lift, the load still coming onto the hand (meanwhile the
+        #: the window's clock starts when the load weighs on the hand (LOAD_ON_KG for LOAD_ON_SAMPLES samples: a
+        #: program announces at the grasp, and the object may leave its support a second later), at the latest
+        #: ``wait_s`` s after the announcement ...
+        self.load_t: float | None = None
+        self.wait_s = float(wait_s)
+        self._weighing = 0
+        #: ... the fit leaves out its first this long (s): the lift, the load still coming onto the hand (meanwhile the
         #: collision level tests what a fit of each sample alone leaves) ...
         self.settle_s = min(DIAGNOSIS_SETTLE_S + 0.1, 0.5 * self.duration_s)
         #: ... and forgets with this time constant (s) (0: never)
@@ -316,30 +329,41 @@ class PayloadEstimator:
         carried = self._decay * self._start_estimate
         target = external - carried
         self.last_t = float(t)
-        if t - self.start_t < self.settle_s:  # the lift: any load, sample by sample (the fit leaves it out)
+        if self.load_t is None or t - self.load_t < self.settle_s:
+            # before the load is in the hand and while it is lifted: any load, sample by sample (not fitted)
             single = LoadFit(self.fit.tool_point, self.fit.weights)
             single.add(self._filtered, target)
             theta, _, _ = single.solve(max_mass=self.max_mass)
             self.explained = carried + self._filtered @ theta
+            if self.load_t is None:  # the load is in the hand once it weighs for LOAD_ON_SAMPLES samples in a row
+                self._weighing = self._weighing + 1 if theta[0] >= LOAD_ON_KG else 0
+                if self._weighing >= LOAD_ON_SAMPLES or t - self.start_t >= self.wait_s:
+                    self.load_t = float(t)
             return self.explained
         if self.forget_s > 0.0:
             self.fit.forget(math.exp(-dt / self.forget_s))
         self.fit.add(self._filtered, target)
         theta, _, _ = self.fit.solve(max_mass=self.max_mass)
-        # the load may still be coming onto the hand: the fit's torque, scaled per sample (up to the heaviest load
-        # the estimate may find)
-        high = max(1.0, self.max_mass / max(abs(float(theta[0])), 1e-6))
-        self.explained = carried + _projection(self._filtered @ theta, target, self.fit.weights, 0.0, high)
+        # the load may still be settling in the hand: the fit's torque, scaled per sample by up to LOAD_SCALE_MAX (a
+        # fit that finds no load explains nothing)
+        if theta[0] >= LOAD_ON_KG:
+            self.explained = carried + _projection(self._filtered @ theta, target, self.fit.weights, 0.0,
+                                                   LOAD_SCALE_MAX)
+        else:
+            self.explained = carried + self._filtered @ theta
         return self.explained
 
     @property
     def done(self) -> bool:
-        return self.last_t - self.start_t >= self.duration_s - 1e-9
+        return self.load_t is not None and self.last_t - self.load_t >= self.duration_s - 1e-9
 
     def result(self) -> tuple[Payload, float]:
         """The estimated load (the correlation of successive samples in its uncertainty) and the share of the
         estimate's energy it leaves unexplained."""
-        span = min(self.last_t - self.start_t, self.forget_s if self.forget_s > 0 else math.inf)
+        if self.fit.count == 0:  # no load came onto the hand within wait_s
+            return Payload(0.0, self.robot.tool_point, "estimated", 0.0, np.full(3, COM_PRIOR_M), (False,) * 3,
+                           self.last_t), 1.0
+        span = min(self.last_t - self.load_t, self.forget_s if self.forget_s > 0 else math.inf)
         n_independent = max(1.0, span / max(2.0 * self.time_constant, 1e-3))
         self.fit.correlation = max(1.0, self.fit.count / n_independent)
         return self.fit.payload(source="estimated", t=self.last_t, max_mass=self.max_mass)
@@ -520,3 +544,49 @@ def explain_cause(cause: str | None, payload: Payload | None = None) -> str:
     if cause == "contact":
         return "a contact"
     return ""
+
+
+def estimate_payload_in(detector, log, start_t: float, stop_t: float) -> tuple[Payload, float, int]:
+    """The load the arm carried from ``start_t`` to ``stop_t`` (s, the log's clock) of ``log``: ``detector`` (its
+    model: the arm without that load; its payload set aside for this) runs over the log, and its estimate of τ_ext in
+    the window is fitted as :class:`PayloadEstimator` fits it (the detector's filter of A from the window's start,
+    what τ̂_ext held there decaying). Returns the load, the share of the residual it leaves unexplained and the number
+    of samples fitted."""
+    from ..samples import InputError
+
+    if not stop_t > start_t:
+        raise InputError(f"to: the window must end after it starts ({start_t:.3f} s .. {stop_t:.3f} s)")
+    saved = detector.payload
+    detector.reset()
+    detector.set_payload(0.0)
+    robot = detector.robot
+    estimator = None
+    used = 0
+    try:
+        previous = None
+        for sample in log.samples():
+            if sample.t > stop_t:
+                break
+            decision = detector.update(sample)
+            if sample.t < start_t or decision.external_torque is None or decision.fault is not None:
+                previous = decision
+                continue
+            if estimator is None:
+                start = previous.external_torque if previous is not None and previous.external_torque is not None \
+                    else np.zeros(robot.nq)
+                estimator = PayloadEstimator(robot, sample.t, start, duration_s=max(stop_t - start_t, 1e-3),
+                                             time_constant=detector._estimate_time_constant(),
+                                             noise=detector._estimate_noise(), max_mass=math.inf, wait_s=0.0)
+                estimator.load_t = sample.t  # the load is there from the window's start
+                estimator.settle_s = 0.0
+            estimator.add(sample, decision.external_torque, sample.t - estimator.last_t)
+            used += 1
+            previous = decision
+    finally:
+        detector.reset()
+        if saved is not None:
+            detector.set_payload(saved.mass_kg, saved.com)
+    if estimator is None or used < 5:
+        raise InputError(f"from, to: fewer than 5 usable samples in {start_t - log.t[0]:.2f}..{stop_t - log.t[0]:.2f} s")
+    payload, unexplained = estimator.result()
+    return payload, unexplained, used

@@ -5,6 +5,10 @@ read, ROS 2 bags (folders with ``metadata.yaml``, MCAP or sqlite3 storage) read.
   ``effort`` is the measured torque (N·m). Matched to the robot by name.
 - ``/robot/limb/left/joint_command`` (``baxter_core_msgs/JointCommand``, ``mode`` 1 = position): the
   commanded angles; each sample takes the latest command at or before its time.
+- ``/torquewatch/payload`` (``geometry_msgs/Inertia``: ``m`` kg, NaN for unknown; ``com`` m in the last link's
+  frame, NaN for the tool point): what the user's program said of the load in the hand (``SampleLog.announcements``),
+  so that a recording replays as it ran live. A task's state topic (``std_msgs/UInt8``, e.g. ``/task_state``) can
+  stand in for it: ``payload_states`` maps its values to announcements.
 
 Message definitions for ``baxter_core_msgs`` ship in ``torquewatch/data/msgs`` (BSD-3, Rethink Robotics).
 """
@@ -16,13 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..samples import InputError, SampleLog, UnreadableFileError
+from ..samples import InputError, PayloadAnnouncement, SampleLog, UnreadableFileError
 
-__all__ = ["JOINT_STATES", "JOINT_COMMAND", "BAXTER_JOINT_ORDER", "command_topic", "typestore", "write_bag",
-           "read_bag"]
+__all__ = ["JOINT_STATES", "JOINT_COMMAND", "PAYLOAD_TOPIC", "BAXTER_JOINT_ORDER", "command_topic", "typestore",
+           "write_bag", "read_bag", "parse_payload_states"]
 
 JOINT_STATES = "/robot/joint_states"
 JOINT_COMMAND = "/robot/limb/left/joint_command"
+PAYLOAD_TOPIC = "/torquewatch/payload"
+INERTIA_TYPE = "geometry_msgs/msg/Inertia"
 POSITION_MODE = 1
 CHUNK_BYTES = 256 * 1024  # bags are written in chunks of this size (a cut-off recording keeps all but the last)
 # the order in which Baxter publishes /robot/joint_states (both arms, head, torso)
@@ -270,8 +276,28 @@ def _messages(path: Path, store):
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 
 
+def parse_payload_states(text: str) -> dict[int, float]:
+    """``"5=unknown,4=0"`` → {5: NaN, 4: 0.0}: a task state's value and the load announced when it begins (kg;
+    ``unknown``: a load of unknown mass, to estimate)."""
+    mapping = {}
+    for item in filter(None, (part.strip() for part in str(text).split(","))):
+        key, sep, value = item.partition("=")
+        try:
+            state = int(key)
+            mass = float("nan") if value.strip().lower() in ("unknown", "nan", "?") else float(value)
+        except ValueError:
+            raise InputError(f"payload-states: expected STATE=KG or STATE=unknown, comma-separated, got {item!r}") from None
+        if not sep or not (np.isnan(mass) or mass >= 0):
+            raise InputError(f"payload-states: expected STATE=KG (kg >= 0) or STATE=unknown, got {item!r}")
+        mapping[state] = mass
+    if not mapping:
+        raise InputError("payload-states: empty")
+    return mapping
+
+
 def read_bag(path: str | Path, joint_names: tuple[str, ...], *, states_topic: str | None = None,
-             command_topic: str | None = JOINT_COMMAND) -> SampleLog:
+             command_topic: str | None = JOINT_COMMAND, payload_topic: str | None = PAYLOAD_TOPIC,
+             task_topic: str | None = None, payload_states: dict[int, float] | None = None) -> SampleLog:
     """The samples of ``joint_names`` in a ROS 1 bag (file) or a ROS 2 bag (folder with ``metadata.yaml``,
     MCAP or sqlite3 storage).
 
@@ -284,6 +310,9 @@ def read_bag(path: str | Path, joint_names: tuple[str, ...], *, states_topic: st
     - q_cmd from ``command_topic`` (position mode; not the monitor's own reactions, recorded under
       :data:`REACTION_CALLERID`): each sample takes the latest command at or before its time; before the first
       command it is unknown (NaN in the log, ``None`` in its samples), never q.
+    - Announcements of the load in the hand from ``payload_topic`` (``geometry_msgs/Inertia``; at their receive
+      time), or, with ``task_topic`` and ``payload_states``, from the task's state messages (``std_msgs/UInt8``):
+      a state in ``payload_states`` announces its load (kg, NaN: unknown) when it begins.
     - A ROS 1 bag cut off before its index was written (or with its index damaged) replays every whole message
       record before the cut, also those of a chunk cut in the middle (as far as it decompresses), with a warning
       saying where it stopped.
@@ -316,9 +345,30 @@ def read_bag(path: str | Path, joint_names: tuple[str, ...], *, states_topic: st
     skipped = {topic: 0 for topic in candidates}
     missing_seen: dict[str, set[str]] = {topic: set() for topic in candidates}
     commands = []
-    wanted = set(candidates) | ({command_topic} if command_topic else set())
+    announcements: list[PayloadAnnouncement] = []
+    if task_topic is not None:
+        if task_topic not in topics:
+            raise InputError(f"task-topic: {str(path)!r} has no topic {task_topic} (topics: {', '.join(topics)})")
+        if not payload_states:
+            raise InputError("payload-states: needed with a task topic (e.g. 5=unknown,4=0)")
+        payload_topic = None
+    payload_topics = {topic for topic, msgtype in connections if topic == payload_topic and msgtype == INERTIA_TYPE}
+    wanted = set(candidates) | ({command_topic} if command_topic else set()) | payload_topics | \
+        ({task_topic} if task_topic else set())
+    state_prev = None
     for message in iterate(wanted):
         decoded = deserialize(message.raw, message.msgtype)
+        if message.topic in payload_topics:
+            com = (decoded.com.x, decoded.com.y, decoded.com.z)
+            announcements.append(PayloadAnnouncement(message.timestamp * 1e-9, float(decoded.m),
+                                                     None if not np.all(np.isfinite(com)) else com))
+            continue
+        if message.topic == task_topic:
+            state = int(decoded.data)
+            if state != state_prev and state in payload_states:
+                announcements.append(PayloadAnnouncement(message.timestamp * 1e-9, payload_states[state]))
+            state_prev = state
+            continue
         if message.topic in rows:
             names = list(decoded.name)
             missing = [name for name in joint_names if name not in names]
@@ -364,4 +414,6 @@ def read_bag(path: str | Path, joint_names: tuple[str, ...], *, states_topic: st
         values = np.array([c[1] for c in commands])
         latest = np.searchsorted(command_t, t + 1e-6, side="right") - 1
         q_cmd = np.where((latest >= 0)[:, None], values[np.maximum(latest, 0)], np.nan)
-    return SampleLog(t=t, q=q, qd=qd, tau=tau, q_cmd=q_cmd, joint_names=tuple(joint_names))
+    announcements.sort(key=lambda a: a.t)
+    return SampleLog(t=t, q=q, qd=qd, tau=tau, q_cmd=q_cmd, joint_names=tuple(joint_names),
+                     announcements=tuple(announcements))

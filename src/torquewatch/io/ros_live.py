@@ -17,7 +17,10 @@ base frame, frame_id = the link) and ``/torquewatch/contact_marker`` (``visualiz
 ``/torquewatch/diagnostics`` (``diagnostic_msgs/DiagnosticArray``: waiting, faults, stalls, other commanders, an
 overridden halt), the reaction on ``/robot/limb/<arm>/joint_command`` (position mode 1 or torque mode 3, re-sent
 at the sample rate until reset) and, with ``escalate``, Baxter's stop ``/robot/set_super_stop`` when the halt is
-overridden.
+overridden. The load in the hand: in ``/torquewatch/payload`` (``geometry_msgs/Inertia``: ``m`` kg, NaN for a load of
+unknown mass to estimate; ``com`` m in the last link's frame, NaN for the tool point), which the user's program
+publishes at a grasp and a release; out ``/torquewatch/payload_estimate`` (``geometry_msgs/Inertia``, latched) when
+an estimate is adopted, and a diagnostic when an alarm looks like an unannounced load or a model that does not fit.
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ CONTACT_MARKER = "/torquewatch/contact_marker"
 RESET = "/torquewatch/reset"
 DIAGNOSTICS = "/torquewatch/diagnostics"
 LEVEL = "/torquewatch/level"
+PAYLOAD = "/torquewatch/payload"                    # in: geometry_msgs/Inertia (m NaN: unknown, estimate it)
+PAYLOAD_ESTIMATE = "/torquewatch/payload_estimate"  # out: geometry_msgs/Inertia, each estimate adopted
 SUPER_STOP = "/robot/set_super_stop"
 POSITION_MODE = 1
 TORQUE_MODE = 3
@@ -267,6 +272,9 @@ class NodeSummary:
     escalated: bool = False
     contact_episodes: int = 0
     fault: str | None = None
+    payload_announcements: int = 0
+    payload_estimate: dict | None = None
+    alarm_cause: str | None = None
 
 
 class MonitorNode:
@@ -332,6 +340,8 @@ class MonitorNode:
         self._overridden_pending = False  # an override to report from the spin loop
         self._override_reported = False   # this alarm's override was reported
         self._previous_level = "none"
+        self._last_estimate = None    # the payload estimate last published
+        self._diagnosed_cause = None  # the cause last diagnosed of the alarm under way
         self.stop_reason: str | None = None
 
     # -- set-up ------------------------------------------------------------------------------------------
@@ -364,6 +374,11 @@ class MonitorNode:
             rospy.Subscriber(_gate_topic(self.arm), self.JointCommand, self._on_gated_command, queue_size=10,
                              tcp_nodelay=True)
         rospy.Subscriber(RESET, Empty, self._on_reset, queue_size=10)
+        from geometry_msgs.msg import Inertia
+
+        self._msg["Inertia"] = Inertia
+        rospy.Subscriber(PAYLOAD, Inertia, self._on_payload, queue_size=10)
+        self._pub_payload_estimate = rospy.Publisher(PAYLOAD_ESTIMATE, Inertia, queue_size=10, latch=True)
         rospy.Subscriber(_gravity_topic(self.arm), sea_joint_state_class(), self._on_gravity, queue_size=1,
                          tcp_nodelay=True)
 
@@ -424,6 +439,23 @@ class MonitorNode:
         self._record(_gate_topic(self.arm), message, callerid=caller)
         if not latched:
             self._record(_command_topic(self.arm), message, callerid=caller)
+
+    def _on_payload(self, message) -> None:
+        """The user's program announces the load in the hand (at a grasp, a release): it takes effect at the next
+        joint state (a NaN mass: a load of unknown mass, estimated)."""
+        com = (message.com.x, message.com.y, message.com.z)
+        try:
+            with self._lock:
+                self.detector.set_payload(None if not np.isfinite(message.m) else float(message.m),
+                                          np.array(com) if np.all(np.isfinite(com)) else None)
+                self._summary.payload_announcements += 1
+        except InputError as err:
+            log.warning("payload: %s", err)
+            self._publish_diagnostic(f"payload announcement refused: {err}", level=1)
+            return
+        self._record(PAYLOAD, message)
+        log.info("payload announced: %s", "unknown mass (estimating)" if not np.isfinite(message.m)
+                 else f"{message.m:g} kg")
 
     def _on_reset(self, _message) -> None:
         with self._lock:
@@ -490,6 +522,20 @@ class MonitorNode:
         self._pub_external.publish(external)
         if decision.fault:
             self._publish_diagnostic(decision.fault, level=2)
+        payload = decision.payload
+        estimate = self.detector.last_estimate
+        if estimate is not None and estimate is not self._last_estimate:
+            self._last_estimate = estimate
+            self._publish_payload_estimate(estimate, stamp)
+        if decision.collision and decision.cause in ("payload", "model_mismatch") \
+                and decision.cause != self._diagnosed_cause:
+            from ..detect.payload import explain_cause
+
+            self._diagnosed_cause = decision.cause
+            self._summary.alarm_cause = decision.cause
+            self._publish_diagnostic(explain_cause(decision.cause, payload), level=1)
+        elif not decision.collision:
+            self._diagnosed_cause = None
         if self._recorder is not None:
             self._record(JOINT_STATES, message, stamp)
             self._record(COLLISION, collision, stamp)
@@ -577,6 +623,15 @@ class MonitorNode:
         message = self.JointCommand(mode=mode, command=command.values.tolist(), names=list(self.names))
         self._pub_command.publish(message)
         self._record(_command_topic(self.arm), message, stamp, REACTION_CALLERID)
+
+    def _publish_payload_estimate(self, payload, stamp: float) -> None:
+        message = self._msg["Inertia"](m=float(payload.mass_kg))
+        message.com.x, message.com.y, message.com.z = (float(v) for v in payload.com)
+        self._pub_payload_estimate.publish(message)
+        self._record(PAYLOAD_ESTIMATE, message, stamp)
+        with self._lock:
+            self._summary.payload_estimate = payload.as_dict()
+        log.info("payload estimated: %s", payload.describe())
 
     def _publish_diagnostic(self, text: str, *, level: int) -> None:
         from diagnostic_msgs.msg import DiagnosticStatus
@@ -746,7 +801,10 @@ class MonitorNode:
                   "contact_episodes": s.contact_episodes, "gate": self.gate, "gated_commands": s.gated_commands,
                   "forwarded_commands": s.forwarded_commands, "other_commanders": list(s.other_commanders),
                   "halt_overridden": s.halt_overridden, "escalated": s.escalated,
-                  "max_deviation_after_alarm_rad": s.max_deviation_after_alarm_rad}
+                  "max_deviation_after_alarm_rad": s.max_deviation_after_alarm_rad,
+                  "payload_announcements": s.payload_announcements, "payload_estimate": s.payload_estimate,
+                  "payload": None if self.detector.payload is None else self.detector.payload.as_dict(),
+                  "alarm_cause": s.alarm_cause}
         if s.fault:
             result["fault"] = s.fault
         if self._recorder is not None or self.record_path is not None:
