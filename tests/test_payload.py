@@ -259,3 +259,96 @@ def test_an_announcement_during_a_latched_alarm_does_not_clear_it(robot):
         step = monitor.step(tw.Sample(t=0.01 * k, q=q, qd=np.zeros(7), tau=load))
     assert monitor.latched and step.command is not None
     assert not step.decision.collision  # the detector itself is quiet again: the load explains the torque
+
+
+# -- the command line and bags -------------------------------------------------------------------------------
+def _cli(*args, timeout=600):
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-m", "torquewatch", *args], capture_output=True, text=True,
+                            timeout=timeout, env={**__import__("os").environ, "COLUMNS": "120"})
+    assert result.returncode == 0, result.stderr
+    return result
+
+
+def test_the_cli_replays_announcements_diagnoses_and_estimates(tmp_path):
+    import json
+
+    _cli("simulate", "--scenario", "free", "--duration", "60", "--arm-seed", "3", "--out", str(tmp_path / "free.npz"))
+    _cli("calibrate", str(tmp_path / "free.npz"), "--out", str(tmp_path / "det.json"))
+    # unannounced: the pick's alarm is diagnosed an unannounced load of about its mass
+    _cli("simulate", "--scenario", "pick", "--pick-kg", "1.0", "--duration", "40", "--seed", "3", "--arm-seed", "3",
+         "--out", str(tmp_path / "pick.npz"))
+    result = json.loads(_cli("replay", str(tmp_path / "pick.npz"), "--config", str(tmp_path / "det.json"),
+                             "--json").stdout)
+    pick = [d for d in result["detections"] if d["cause"] == "payload"]
+    assert pick and abs(pick[0]["payload_kg"] - 1.0) <= 0.15 and "announce it" in pick[0]["diagnosis"]
+    # announced as unknown, in a bag (/torquewatch/payload): estimated, no alarm at the pick
+    _cli("simulate", "--scenario", "pick", "--pick-kg", "1.0", "--duration", "40", "--seed", "3", "--arm-seed", "3",
+         "--announce", "unknown", "--bag", str(tmp_path / "pick.bag"))
+    result = json.loads(_cli("replay", str(tmp_path / "pick.bag"), "--config", str(tmp_path / "det.json"),
+                             "--json").stdout)
+    assert result["announcements"] == 2 and result["payload_estimates"]
+    assert abs(result["payload_estimates"][0]["mass_kg"] - 1.0) <= 0.1
+    assert not any(d["cause"] == "payload" for d in result["detections"])
+    # the load in a window of the recording
+    estimate = json.loads(_cli("payload", str(tmp_path / "pick.npz"), "--config", str(tmp_path / "det.json"),
+                               "--from", "10", "--to", "25", "--json").stdout)
+    assert abs(estimate["mass_kg"] - 1.0) <= 0.15 and estimate["mass_std_kg"] > 0
+
+
+def test_task_states_announce_the_load(tmp_path):
+    from torquewatch.io import parse_payload_states
+
+    assert parse_payload_states("5=unknown, 4=0")[4] == 0.0 and math.isnan(parse_payload_states("5=unknown")[5])
+    for bad in ("5", "x=1", "5=-1", ""):
+        with pytest.raises(tw.InputError, match="payload-states"):
+            parse_payload_states(bad)
+
+
+# -- the velocity low-pass from the data, and fast moves ------------------------------------------------------
+def test_the_velocity_low_pass_is_chosen_on_held_out_data_and_none_by_default(robot):
+    assert tw.make_detector("momentum_observer", robot).params["velocity_filter"] == 0.0
+    assert tw.make_detector("dynamics_pf", robot).params["velocity_filter"] == 0.0
+    log = simulate_scenario(robot, "free", duration=40.0, config=SimConfig(seed=2, **ARM)).log
+    detector = tw.make_detector("momentum_observer", robot)
+    calibration = detector.calibrate(log)
+    costs = {float(k): v for k, v in calibration.velocity_filter_costs_nm.items()}
+    assert set(costs) == {0.0, 0.01, 0.02, 0.04}
+    best = min(costs, key=costs.get)
+    expected = best if costs[best] < 0.9 * costs[0.0] else 0.0
+    assert calibration.velocity_filter_s == expected == detector.params["velocity_filter"]
+    given = tw.make_detector("momentum_observer", robot, velocity_filter=0.0)
+    assert given.calibrate(log).velocity_filter_costs_nm is None and given.params["velocity_filter"] == 0.0
+
+
+@pytest.mark.xdist_group("payload_sim")
+def test_fast_moves_raise_no_false_alarm_and_every_push_is_felt(robot, shared_fixtures):
+    """Moves of up to ~1.5 rad/s (a PD servo without integral action, Baxter's gains) with a 20–40 N push in the
+    fastest part of each: the detectors calibrated with their defaults on slow and fast moves of the arm raise no
+    false alarm and feel every push (with the velocity low-pass filtering q̇ in p alone, this scene raised false
+    alarms: the issue's finding)."""
+    from torquewatch.evaluate.metrics import score_stream
+    from torquewatch.sim import ArmSimulator, pushes_during_fast_moves, random_targets, run_moves
+
+    config = SimConfig(seed=31, integral_gain=0.0, **ARM)
+    start = robot.named_poses["neutral"]
+
+    def logs():
+        slow = simulate_scenario(robot, "free", duration=60.0, config=config).log
+        fast = run_moves(ArmSimulator(robot, dataclasses.replace(config, move_speed=1.3), start=start),
+                         random_targets(robot, np.random.default_rng(12), 12, start=start, amplitude=0.5),
+                         move_time=2.5).log
+        pushed = pushes_during_fast_moves(robot, np.random.default_rng(7), dataclasses.replace(config, seed=32),
+                                          n_moves=16).log
+        return slow, fast, pushed
+
+    slow, fast, pushed = shared_fixtures.get("payload_fast_moves", logs)
+    assert np.abs(pushed.qd).max() > 1.2
+    for kind in ("momentum_observer", "dynamics_pf", "residual"):
+        detector = tw.make_detector(kind, robot)
+        detector.calibrate([slow, fast])
+        metrics = score_stream(pushed, detector.run(pushed), robot=robot)
+        assert metrics.false_alarm_onsets == 0, kind
+        assert metrics.detection_rate >= 0.9, (kind, metrics.detection_rate)

@@ -342,7 +342,8 @@ def test_cli_calibrate_then_replay(tmp_path):
     assert calibration["rms_before_nm"][1] > 1.0 and max(calibration["rms_after_nm"]) < 0.6
     result = json.loads(cli("replay", str(tmp_path / "push.npz"), "--config", str(tmp_path / "det.json"),
                             "--json").stdout)
-    assert set(result) == {"detector", "samples", "duration_s", "first_detection_stamp", "detections", "contacts"}
+    assert set(result) == {"detector", "samples", "duration_s", "first_detection_stamp", "detections", "contacts",
+                           "announcements", "payload_estimates"}
     assert result["detector"] == "momentum_observer" and result["samples"] == 2000
     # every alarm lies in a contact-level episode that reached the collision level (one may hold several)
     reached = [c for c in result["contacts"] if c["reached_collision"]]

@@ -260,7 +260,8 @@ def demo(
 
 @app.command()
 def simulate(
-    scenario: str = typer.Option("free", help="free, hold, push or obstacle."),
+    scenario: str = typer.Option("free", help="free, hold, push, obstacle, sweep or pick (the hand picks up a load "
+                                 "and puts it down, pushes before, during and after)."),
     out: Optional[Path] = typer.Option(None, help="Log file to write (.npz, with ground truth)."),
     bag: Optional[Path] = typer.Option(None, help="ROS 1 bag to write instead (Baxter's topics, no ground truth)."),
     duration: float = typer.Option(30.0, help="Simulated time (s)."),
@@ -272,6 +273,9 @@ def simulate(
     model_error: float = typer.Option(0.03, help="Relative error of link masses and centres of mass."),
     payload: float = typer.Option(0.0, help="Unmodelled payload at the hand (kg)."),
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    pick_kg: float = typer.Option(0.5, help="With --scenario pick: the load picked up (kg)."),
+    announce: str = typer.Option("none", help="With --scenario pick: what the user's program announces at the pick "
+                                 "and the place (on /torquewatch/payload in a bag): none, mass or unknown."),
     as_json: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
 ) -> None:
     """Simulate a scenario and write a sample log with ground truth (t, q, qd, tau, q_cmd, contact, link, force)."""
@@ -289,6 +293,9 @@ def simulate(
         raise InputError(f"bag: expected a .bag file, got {str(bag)!r}")
     if not duration > 0:
         raise InputError(f"duration: expected > 0 s, got {duration}")
+    modes = {"none": "unannounced", "mass": "announced", "unknown": "unknown"}
+    if announce not in modes:
+        raise InputError(f"announce: expected none, mass or unknown, got {announce!r}")
     model = load_robot(robot)
     config = SimConfig(rate_hz=rate, torque_noise=noise, model_error=model_error, payload_kg=payload, seed=seed,
                        arm_seed=arm_seed)
@@ -297,10 +304,17 @@ def simulate(
     with Progress(console=err_console, transient=True) as progress, _TerminateAsInterrupt():
         task = progress.add_task(f"simulating {scenario}", total=1.0)
         run = simulate_scenario(model, scenario, duration=duration, config=config, keep_on_interrupt=True,
-                                progress=lambda t, end: progress.update(task, completed=t / end))
+                                progress=lambda t, end: progress.update(task, completed=t / end), pick_kg=pick_kg)
+    if run.loads:
+        import dataclasses
+
+        from .evaluate.loads import announcements_for
+
+        run.log = dataclasses.replace(run.log, announcements=announcements_for(modes[announce], run.loads))
     meta = {"robot": model.name, "scenario": scenario, "seed": seed, "arm_seed": arm_seed, "rate_hz": rate,
             "torque_noise": noise,
-            "model_error": model_error, "payload_kg": payload}
+            "model_error": model_error, "payload_kg": payload,
+            **({"pick_kg": pick_kg, "announce": announce} if scenario == "pick" else {})}
     if out is not None:
         write_log(out, run.log, meta=meta)
     else:
@@ -484,7 +498,7 @@ def replay(
         step = monitor.step(sample)
         d = step.decision
         if d.payload is not None and d.payload.source == "estimated" and d.payload is not last:
-            estimates.append({"stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0]), **d.payload.as_dict()})
+            estimates.append({**d.payload.as_dict(), "stamp": float(log.t[i]), "t": float(log.t[i] - log.t[0])})
         last = d.payload
         if detections and d.collision and d.cause is not None and "cause" in detections[-1] \
                 and detections[-1].get("_open"):  # the diagnosis as the alarm goes on
@@ -533,9 +547,12 @@ def replay(
     for d in detections:
         if d["cause"] in ("payload", "model_mismatch"):
             out_console.print(f"{d['t']:.2f} s: {d['diagnosis']}", highlight=False)
-    for e in estimates:
-        out_console.print(f"{e['t']:.2f} s: estimated load {e['mass_kg']:.2f} ± {e['mass_std_kg']:.2f} kg",
-                          highlight=False)
+    shown = None
+    for e in estimates:  # the estimate, and its refinements where they move it by more than its uncertainty
+        if shown is None or abs(e["mass_kg"] - shown["mass_kg"]) > 3.0 * max(shown["mass_std_kg"], 0.01):
+            out_console.print(f"{e['t']:.2f} s: {'estimated' if shown is None else 'refined'} load "
+                              f"{e['mass_kg']:.2f} ± {e['mass_std_kg']:.2f} kg", highlight=False)
+            shown = e
     below = [c for c in contacts if not c["reached_collision"]]
     if contacts:
         out_console.print(f"{len(contacts)} contact-level episode(s), {len(below)} of them below the collision "

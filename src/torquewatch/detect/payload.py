@@ -125,7 +125,7 @@ class Payload:
         """One line: mass ± σ and the centre of mass (cm), the components the data did not fix marked."""
         com = ", ".join(f"{100 * v:.1f}" + ("" if fixed else "*") for v, fixed in zip(self.com, self.com_fixed))
         spread = f" ± {self.mass_std_kg:.2f}" if self.mass_std_kg > 0 else ""
-        note = " (*: at the tool point, not fixed by the poses seen)" if not all(self.com_fixed) else ""
+        note = " (*: not fixed by the poses seen, kept near the tool point)" if not all(self.com_fixed) else ""
         return f"{self.mass_kg:.2f}{spread} kg at ({com}) cm, last link's frame{note}"
 
 

@@ -66,8 +66,9 @@ def write_bag(path: str | Path, log: SampleLog, *, joint_names: tuple[str, ...],
               all_joints: tuple[str, ...] | None = None, chunk_bytes: int | None = None,
               compression: str | None = None) -> Path:
     """Write ``log`` as Baxter would publish it: ``/robot/joint_states`` with ``all_joints`` (default: Baxter's
-    17 joints for a Baxter arm, else the arm's joints sorted by name; joints not in the log read 0) and the
-    commands on ``/robot/limb/left/joint_command``. Header stamps are ``t0 + t`` (s). ``chunk_bytes`` (default
+    17 joints for a Baxter arm, else the arm's joints sorted by name; joints not in the log read 0), the
+    commands on ``/robot/limb/left/joint_command`` and the log's announcements of the load on ``/torquewatch/payload``.
+    Header stamps are ``t0 + t`` (s). ``chunk_bytes`` (default
     :data:`CHUNK_BYTES`) and ``compression`` (None, ``"bz2"`` or ``"lz4"``) shape its chunks."""
     from rosbags.rosbag1 import Writer
 
@@ -93,8 +94,16 @@ def write_bag(path: str | Path, log: SampleLog, *, joint_names: tuple[str, ...],
             states = writer.add_connection(JOINT_STATES, JointState.__msgtype__, typestore=store)
             commands = writer.add_connection(command_topic(joint_names), JointCommand.__msgtype__, typestore=store) \
                 if log.q_cmd is not None else None
+            Inertia = store.types[INERTIA_TYPE]
+            payloads = writer.add_connection(PAYLOAD_TOPIC, INERTIA_TYPE, typestore=store) if log.announcements else None
+            pending = list(log.announcements)
             for i in range(len(log)):
                 stamp_s = t0 + float(log.t[i])
+                while pending and pending[0].t <= float(log.t[i]):
+                    a = pending.pop(0)
+                    com = store.types["geometry_msgs/msg/Vector3"](*(a.com if a.com is not None else (np.nan,) * 3))
+                    message = Inertia(m=float(a.mass_kg), com=com, ixx=0.0, ixy=0.0, ixz=0.0, iyy=0.0, iyz=0.0, izz=0.0)
+                    writer.write(payloads, int(round((t0 + a.t) * 1e9)), store.serialize_ros1(message, INERTIA_TYPE))
                 position, velocity, effort = np.zeros(n_all), np.zeros(n_all), np.zeros(n_all)
                 for j, name in enumerate(joint_names):
                     position[index[name]] = log.q[i, j]
