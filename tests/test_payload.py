@@ -352,3 +352,34 @@ def test_fast_moves_raise_no_false_alarm_and_every_push_is_felt(robot, shared_fi
         metrics = score_stream(pushed, detector.run(pushed), robot=robot)
         assert metrics.false_alarm_onsets == 0, kind
         assert metrics.detection_rate >= 0.9, (kind, metrics.detection_rate)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("reference", [False, True])
+def test_an_announcement_carries_the_estimate_over_without_a_jump(robot, kind, reference):
+    """The arm moves at constant joint speed (``residual``: at rest, its filtered torque lags a moving arm's
+    anyway), its torque exactly the model's; at 1 s a 2 kg load comes on and is announced at that very sample (no
+    transition window): the estimate of τ_ext stays at zero through the change (p = M q̇ and β, or the filtered
+    torque, of the last sample carried over to the new model; without it: 1.3 N·m on s1)."""
+    if kind == "dynamics_pf" and reference:
+        pytest.skip("dynamics_pf has one (Python) update")
+    detector = tw.make_detector(kind, robot, payload_transition_s=0.0, bias_time=0.0) if kind != "dynamics_pf" else \
+        tw.make_detector(kind, robot, payload_transition_s=0.0)
+    detector.reference_update = reference
+    detector.reset()
+    loaded = robot.with_payload(2.0)
+    start, speed = robot.named_poses["neutral"], np.array([0.2, -0.3, 0.25, 0.3, -0.2, 0.3, 0.2])
+    if kind == "residual":
+        speed = np.zeros(7)
+    peak = 0.0
+    for k in range(200):
+        t = 0.01 * k
+        q = start + speed * t
+        model = loaded if t >= 1.0 else robot
+        if k == 100:
+            detector.set_payload(2.0)
+        tau = model.expected_torque(q, speed, np.zeros(7))
+        decision = detector.update(tw.Sample(t=t, q=q, qd=speed, tau=tau))
+        if k > 5 and decision.external_torque is not None:
+            peak = max(peak, float(np.abs(decision.external_torque).max()))
+    assert peak < 0.05, peak

@@ -80,14 +80,21 @@ class GeneralizedMomentumResidual:
         return self.residual
 
     def carry_over(self, old, new) -> None:
-        """The model changes from ``old`` to ``new`` (Robot) before the next sample: p and β of the last sample
-        under the new model, r unchanged (it then follows τ_ext under the new model at the observer's rate)."""
+        """The model changes from ``old`` to ``new`` (Robot) before the next sample, as the load it adds comes on:
+        p and β of the last sample as they would have been under the new model with that load on, r unchanged (it
+        then follows τ_ext under the new model at the observer's rate). p = M q̇ takes the new M; β = τ + Cᵀq̇ − g …
+        takes the new model's terms and the measured torque the load would have added, C q̇ + g more (its q̈ part
+        unknown, 0): together Ṁ's change times q̇, nothing at rest. (A load announced after it came on is no longer
+        in step for one sample: its torque, halved, for the observer's share of one period.)"""
         if self._q_prev is None:
             return
-        p_old, terms_old = old.momentum_terms(self._q_prev, self._qd_used)
-        p_new, terms_new = new.momentum_terms(self._q_prev, self._qd_used)
+        q, qd = self._q_prev, self._qd_used
+        p_old, terms_old = old.momentum_terms(q, qd)
+        p_new, terms_new = new.momentum_terms(q, qd)
+        still = np.zeros_like(qd)
+        torque_change = new.expected_torque(q, qd, still) - old.expected_torque(q, qd, still)
         self._momentum = self._momentum + (p_new - p_old)
-        self._beta = self._beta + (terms_new - terms_old)
+        self._beta = self._beta + (terms_new - terms_old) + torque_change
 
     def shift(self, torque: np.ndarray) -> None:
         """Take ``torque`` (nq,) N·m out of r (and of the low-passed drive it follows)."""
