@@ -278,6 +278,31 @@ class LoadFit:
         return Payload(mass, com, source, float(math.sqrt(max(covariance[0, 0], 0.0))), com_std, fixed, t), unexplained
 
 
+class _FilteredRegressor:
+    """A(q, q̇, q̈) per sample (:func:`load_regressor`, q̈ from :class:`_Derivative`) through the detector's own
+    first-order filter of τ̂_ext (``time_constant`` s; 0: none), from zero at the start, and that filter's decay
+    since the start (what τ̂_ext held then is that much of it now)."""
+
+    def __init__(self, robot: Robot, time_constant: float) -> None:
+        self.robot = robot
+        self.time_constant = float(time_constant)
+        self.value = np.zeros((robot.nq, 4))
+        self.decay = 1.0
+        self._derivative = _Derivative()
+
+    def step(self, sample, dt: float) -> np.ndarray:
+        """This sample's filtered regressor (nq, 4), ``dt`` s after the previous (NaN: the first)."""
+        qd, qdd = self._derivative.step(sample.q, sample.qd, dt)
+        regressor = load_regressor(self.robot, sample.q, qd, qdd)
+        if self.time_constant <= 0.0:
+            self.value, self.decay = regressor, 0.0
+        elif dt > 0.0:
+            keep = math.exp(-dt / self.time_constant)
+            self.value = keep * self.value + (1.0 - keep) * regressor
+            self.decay *= keep
+        return self.value
+
+
 class PayloadEstimator:
     """The estimate of a load announced as unknown, over ``duration_s`` s of samples from its start.
 
@@ -295,12 +320,10 @@ class PayloadEstimator:
         self.time_constant = float(time_constant)
         self.max_mass = float(max_mass)
         self._start_estimate = np.array(start_estimate, dtype=float)
-        self._decay = 1.0
-        self._filtered = np.zeros((robot.nq, 4))
+        self._regressor = _FilteredRegressor(robot, time_constant)
         self.fit = LoadFit(robot.tool_point, 1.0 / np.square(noise))
         self.last_t = self.start_t
         self.explained = np.zeros(robot.nq)
-        self._derivative = _Derivative()
         #: the window's clock starts when the load weighs on the hand (LOAD_ON_KG for LOAD_ON_SAMPLES samples: a
         #: program announces at the grasp, and the object may leave its support a second later), at the latest
         #: ``wait_s`` s after the announcement ...
@@ -317,24 +340,16 @@ class PayloadEstimator:
         """This sample's (:class:`torquewatch.Sample`) τ̂_ext (nq,) N·m, ``dt`` s after the previous: the torque the
         fit explains."""
         t = sample.t
-        qd, qdd = self._derivative.step(sample.q, sample.qd, dt)
-        regressor = load_regressor(self.robot, sample.q, qd, qdd)
-        if self.time_constant > 0.0:
-            keep = math.exp(-dt / self.time_constant)
-            self._filtered = keep * self._filtered + (1.0 - keep) * regressor
-            self._decay *= keep
-        else:
-            self._filtered = regressor
-            self._decay = 0.0
-        carried = self._decay * self._start_estimate
+        filtered = self._regressor.step(sample, dt)
+        carried = self._regressor.decay * self._start_estimate
         target = external - carried
         self.last_t = float(t)
         if self.load_t is None or t - self.load_t < self.settle_s:
             # before the load is in the hand and while it is lifted: any load, sample by sample (not fitted)
             single = LoadFit(self.fit.tool_point, self.fit.weights)
-            single.add(self._filtered, target)
+            single.add(filtered, target)
             theta, _, _ = single.solve(max_mass=self.max_mass)
-            self.explained = carried + self._filtered @ theta
+            self.explained = carried + filtered @ theta
             if self.load_t is None:  # the load is in the hand once it weighs for LOAD_ON_SAMPLES samples in a row
                 self._weighing = self._weighing + 1 if theta[0] >= LOAD_ON_KG else 0
                 if self._weighing >= LOAD_ON_SAMPLES or t - self.start_t >= self.wait_s:
@@ -342,15 +357,14 @@ class PayloadEstimator:
             return self.explained
         if self.forget_s > 0.0:
             self.fit.forget(math.exp(-dt / self.forget_s))
-        self.fit.add(self._filtered, target)
+        self.fit.add(filtered, target)
         theta, _, _ = self.fit.solve(max_mass=self.max_mass)
         # the load may still be settling in the hand: the fit's torque, scaled per sample by up to LOAD_SCALE_MAX (a
         # fit that finds no load explains nothing)
         if theta[0] >= LOAD_ON_KG:
-            self.explained = carried + _projection(self._filtered @ theta, target, self.fit.weights, 0.0,
-                                                   LOAD_SCALE_MAX)
+            self.explained = carried + _projection(filtered @ theta, target, self.fit.weights, 0.0, LOAD_SCALE_MAX)
         else:
-            self.explained = carried + self._filtered @ theta
+            self.explained = carried + filtered @ theta
         return self.explained
 
     @property
@@ -384,8 +398,7 @@ class PayloadRefinement:
         self.time_constant = float(time_constant)
         self.max_mass = float(max_mass)
         self.fit = LoadFit(payload.com, 1.0 / np.square(noise), prior_mass=payload.mass_kg)
-        self._filtered = np.zeros((robot.nq, 4))
-        self._derivative = _Derivative()
+        self._regressor = _FilteredRegressor(robot, time_constant)
         self.last_t = float(start_t)
         self.adopted_t = float(start_t)
 
@@ -393,16 +406,10 @@ class PayloadRefinement:
         """One sample's τ̂_ext (nq,) N·m; ``quiet``: below the contact level (only those are fitted)."""
         dt = sample.t - self.last_t
         self.last_t = float(sample.t)
-        qd, qdd = self._derivative.step(sample.q, sample.qd, dt)
-        regressor = load_regressor(self.robot, sample.q, qd, qdd)
-        if self.time_constant > 0.0 and dt > 0.0:
-            keep = math.exp(-dt / self.time_constant)
-            self._filtered = keep * self._filtered + (1.0 - keep) * regressor
-        elif self.time_constant <= 0.0:
-            self._filtered = regressor
+        filtered = self._regressor.step(sample, dt)
         if quiet and dt > 0.0:
             self.fit.forget(math.exp(-dt / REFINE_WINDOW_S))
-            self.fit.add(self._filtered, external)
+            self.fit.add(filtered, external)
 
     @property
     def due(self) -> bool:
@@ -418,7 +425,7 @@ class PayloadRefinement:
         fixed = tuple(bool(a or s < COM_FIXED_FRACTION * COM_PRIOR_M) for a, s in zip(self.payload.com_fixed, std))
         self.payload = Payload(mass, com, "estimated", self.payload.mass_std_kg, np.minimum(self.payload.com_std_m, std),
                                fixed, self.last_t)
-        explained = self._filtered @ delta
+        explained = self._regressor.value @ delta
         self.fit.shift(delta)
         self.fit.centre_prior_on(com)
         self.fit.prior_mass = mass
@@ -478,11 +485,9 @@ class AlarmDiagnosis:
         self.from_start = since_start_s <= MISMATCH_ONSET_S
         self.fit = LoadFit(robot.tool_point, weights)
         self._start_estimate = np.zeros(robot.nq) if start_estimate is None else np.array(start_estimate, dtype=float)
-        self._filtered = np.zeros((robot.nq, 4))
-        self._decay = 1.0
+        self._regressor = _FilteredRegressor(robot, time_constant)
         self.cause = "model_mismatch" if self.from_start else "contact"
         self.payload: Payload | None = None
-        self._derivative = _Derivative()
         self._t_prev: float | None = None
         self.quiet_since: float | None = None  # since when the residual has been below the contact level
         self._t_prev_fit: float | None = None
@@ -492,20 +497,13 @@ class AlarmDiagnosis:
         ``"payload"``, the load that explains it."""
         t = sample.t
         dt = math.nan if self._t_prev is None else t - self._t_prev
-        qd, qdd = self._derivative.step(sample.q, sample.qd, dt)
         self._t_prev = t
-        regressor = load_regressor(self.robot, sample.q, qd, qdd)
-        if self.time_constant > 0.0 and dt > 0.0:
-            keep = math.exp(-dt / self.time_constant)
-            self._filtered = keep * self._filtered + (1.0 - keep) * regressor
-            self._decay *= keep
-        elif self.time_constant <= 0.0:
-            self._filtered, self._decay = regressor, 0.0
+        filtered = self._regressor.step(sample, dt)
         if t - self.onset_t >= self.settle_s:
             if self._t_prev_fit is not None:  # an exponential window: what the residual looks like now
                 self.fit.forget(math.exp(-(t - self._t_prev_fit) / DIAGNOSIS_WINDOW_S))
             self._t_prev_fit = t
-            self.fit.add(self._filtered, external - self._decay * self._start_estimate)
+            self.fit.add(filtered, external - self._regressor.decay * self._start_estimate)
         if self.fit.count > 0:
             fitted, unexplained = self.fit.payload(source="diagnosed", t=float(t))
             in_hand = self._in_hand()
