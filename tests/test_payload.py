@@ -298,13 +298,79 @@ def test_the_cli_replays_announcements_diagnoses_and_estimates(tmp_path):
     assert abs(estimate["mass_kg"] - 1.0) <= 0.15 and estimate["mass_std_kg"] > 0
 
 
+REAL = __import__("pathlib").Path(__file__).resolve().parents[1].parent / "shared" / "real" / "baxter_pnp"
+
+
 def test_task_states_announce_the_load(tmp_path):
-    from torquewatch.io import parse_payload_states
+    from torquewatch.io import load_samples, parse_payload_states
 
     assert parse_payload_states("5=unknown, 4=0")[4] == 0.0 and math.isnan(parse_payload_states("5=unknown")[5])
     for bad in ("5", "x=1", "5=-1", ""):
         with pytest.raises(tw.InputError, match="payload-states"):
             parse_payload_states(bad)
+    if not REAL.is_dir():
+        pytest.skip(f"real Baxter recordings not found at {REAL} (the states topic is read from them)")
+    robot = tw.load_robot("baxter_right")
+    log = load_samples(REAL / "20170908_success_S04.bag", robot.joint_names, task_topic="/task_state",
+                       payload_states=parse_payload_states("5=unknown,4=0"))
+    # the task's states 0, 1, 2, 5, 3, 4, 0: a load of unknown mass at 5, none at 4, in that order, within the trial
+    assert [a.unknown for a in log.announcements] == [True, False] and log.announcements[1].mass_kg == 0.0
+    assert log.t[0] < log.announcements[0].t < log.announcements[1].t < log.t[-1]
+    with pytest.raises(tw.InputError, match="task-topic"):
+        load_samples(REAL / "20170908_success_S04.bag", robot.joint_names, task_topic="/no_such_state",
+                     payload_states={5: math.nan})
+
+
+def test_calibration_takes_announced_loads_out_of_the_torques(robot):
+    """A free run in which the hand carries 1 kg from 20 s to 40 s: announced (known or unknown) the calibration
+    takes it out (its record says how much) and the model is the arm's alone; unannounced, the load is learnt as
+    model error."""
+    from torquewatch.detect.calibration import take_out_announced_loads
+    from torquewatch.sim import ArmSimulator, random_targets, run_moves
+    from torquewatch.sim.scenarios import LoadSpec
+
+    start = robot.named_poses["neutral"]
+    sim = ArmSimulator(robot, SimConfig(seed=8, **ARM), start=start)
+    log = run_moves(sim, random_targets(robot, np.random.default_rng(8), 14, start=start), move_time=4.0,
+                    loads=(LoadSpec(20.0, 1.0), LoadSpec(40.0, 0.0))).log
+    plain = dataclasses.replace(log, announcements=())
+    for announced in ((PayloadAnnouncement(20.0, 1.0), PayloadAnnouncement(40.0, 0.0)),
+                      (PayloadAnnouncement(20.0, math.nan), PayloadAnnouncement(40.0, 0.0))):
+        corrected, loads = take_out_announced_loads(robot, [dataclasses.replace(log, announcements=announced)])
+        assert len(loads) == 1 and abs(loads[0]["mass_kg"] - 1.0) <= 0.1, loads
+        loaded = (corrected[0].t >= 21.0) & (corrected[0].t < 40.0)
+        # the torque taken out is the load's: with it out, the loaded stretch reads as the unloaded arm would
+        q = corrected[0].q[loaded]
+        weight = robot.with_payload(1.0).gravity(q) - robot.gravity(q)
+        original = np.isin(log.t, corrected[0].t[loaded])
+        np.testing.assert_allclose(np.median(log.tau[original] - corrected[0].tau[loaded] - weight, axis=0), 0.0,
+                                   atol=0.15)
+        detector = tw.make_detector("momentum_observer", robot)
+        calibration = detector.calibrate([dataclasses.replace(log, announcements=announced)])
+        assert calibration.loads and abs(calibration.loads[0]["mass_kg"] - 1.0) <= 0.1
+        # the identified last link did not take the load into its mass
+        assert abs(detector.robot.link_masses[-1] - robot.link_masses[-1]) < 0.3
+    unannounced = tw.make_detector("momentum_observer", robot)
+    unannounced.calibrate(plain)
+    assert unannounced.calibration.loads is None
+    with pytest.raises(tw.InputError, match="load-free"):
+        take_out_announced_loads(robot, [dataclasses.replace(log, announcements=(PayloadAnnouncement(log.t[0], math.nan),))])
+
+
+def test_a_push_up_at_the_hand_is_not_a_load(robot):
+    """The residual of a force pulling the hand up (a negative weight) fits the load model perfectly; the diagnosis
+    calls it a contact: a load pulls down."""
+    from torquewatch.detect.payload import AlarmDiagnosis
+
+    q = robot.named_poses["neutral"]
+    up = -load_regressor(robot, q) @ np.concatenate([[0.8], 0.8 * robot.tool_point])
+    down = -up
+    for torque, cause in ((up, "contact"), (down, "payload")):
+        diagnosis = AlarmDiagnosis(robot, 0.0, np.full(7, 1 / 0.1**2), since_start_s=10.0, settle_s=0.0,
+                                   time_constant=0.0, start_estimate=None)
+        for k in range(30):
+            got, _ = diagnosis.add(tw.Sample(t=0.01 * k, q=q, qd=np.zeros(7), tau=np.zeros(7)), torque)
+        assert got == cause
 
 
 # -- the velocity low-pass from the data, and fast moves ------------------------------------------------------
@@ -354,15 +420,13 @@ def test_fast_moves_raise_no_false_alarm_and_every_push_is_felt(robot, shared_fi
         assert metrics.detection_rate >= 0.9, (kind, metrics.detection_rate)
 
 
-@pytest.mark.parametrize("kind", KINDS)
-@pytest.mark.parametrize("reference", [False, True])
+@pytest.mark.parametrize("kind,reference", [(kind, False) for kind in KINDS] + [("momentum_observer", True),
+                                                                              ("residual", True)])
 def test_an_announcement_carries_the_estimate_over_without_a_jump(robot, kind, reference):
     """The arm moves at constant joint speed (``residual``: at rest, its filtered torque lags a moving arm's
     anyway), its torque exactly the model's; at 1 s a 2 kg load comes on and is announced at that very sample (no
     transition window): the estimate of τ_ext stays at zero through the change (p = M q̇ and β, or the filtered
     torque, of the last sample carried over to the new model; without it: 1.3 N·m on s1)."""
-    if kind == "dynamics_pf" and reference:
-        pytest.skip("dynamics_pf has one (Python) update")
     detector = tw.make_detector(kind, robot, payload_transition_s=0.0, bias_time=0.0) if kind != "dynamics_pf" else \
         tw.make_detector(kind, robot, payload_transition_s=0.0)
     detector.reference_update = reference

@@ -356,7 +356,8 @@ def test_cli_calibrate_then_replay(tmp_path):
     assert len(found) == len(result["detections"])  # no false alarm
     assert len(found) >= 0.8 * len(pushes)
     assert result["first_detection_stamp"] == result["detections"][0]["stamp"]
-    assert set(result["detections"][0]) == {"stamp", "t", "link", "force", "score"}
+    assert set(result["detections"][0]) == {"stamp", "t", "link", "force", "score", "cause", "payload_kg", "diagnosis"}
+    assert all(d["cause"] == "contact" for d in result["detections"])  # pushes, no load announced or found
     # on another collision-free log of the same arm: the payload alone raises alarms without calibration
     cli("simulate", "--scenario", "free", "--duration", "30", "--seed", "9", "--payload", "0.5",
         "--out", str(tmp_path / "free.npz"))
