@@ -447,3 +447,31 @@ def test_an_announcement_carries_the_estimate_over_without_a_jump(robot, kind, r
         if k > 5 and decision.external_torque is not None:
             peak = max(peak, float(np.abs(decision.external_torque).max()))
     assert peak < 0.05, peak
+
+
+def test_an_estimated_load_goes_on_learning_what_its_window_could_not_see(robot):
+    """Announced as unknown while the hand is held in one orientation: the centre of mass along gravity (in the
+    hand's frame) is not fixed, and stays at the tool point; when the wrist turns afterwards, the refinement learns
+    it from the quiet samples (exact torques of a 1 kg load 4 cm along the hand beyond the tool point)."""
+    com = robot.tool_point + np.array([0.0, 0.0, 0.04])
+    loaded = robot.with_payload(1.0, com)
+    detector = tw.make_detector("momentum_observer", robot, threshold_nm=5.0)
+    start = robot.named_poses["neutral"]
+    turn = np.array([0.0, 0.0, 0.0, 0.0, 0.25, 0.2, 0.3])
+    first = None
+    for k in range(1500):
+        t = 0.01 * k
+        if k == 50:
+            detector.set_payload(None)
+        moving = t >= 4.0
+        q = start + (turn * (t - 4.0) if moving else 0.0)
+        qd = turn if moving else np.zeros(7)
+        model = loaded if k >= 50 else robot
+        decision = detector.update(tw.Sample(t=t, q=q, qd=qd, tau=model.expected_torque(q, qd, np.zeros(7))))
+        assert not decision.collision, t
+        if first is None and detector.last_estimate is not None:
+            first = detector.last_estimate
+    assert first is not None and abs(first.mass_kg - 1.0) < 0.02 and not all(first.com_fixed)
+    final = detector.payload
+    assert final.source == "estimated" and all(final.com_fixed)
+    assert np.linalg.norm(final.com - com) < 0.3 * np.linalg.norm(first.com - com), (first.com, final.com, com)
