@@ -77,6 +77,14 @@ def load_detector(path: str | Path, robot: Robot) -> Detector:
     detector = make_detector(config["kind"], robot, **params)
     if "params_given" in config:  # what its user chose, not what its calibration chose for it
         detector._given = frozenset(config["params_given"])
+    else:  # saved before calibration chose the velocity low-pass: a recalibration chooses it
+        detector._given = frozenset(params) - {"velocity_filter"}
+        if config.get("calibration") and float(params.get("velocity_filter", 0.0) or 0.0) > 0.0:
+            import logging
+
+            logging.getLogger(__name__).warning(
+                "velocity_filter: %s was calibrated with the earlier low-pass of q̇ alone (%g s); it now low-passes "
+                "the observer's drive, with somewhat more lag: recalibrate", path, params["velocity_filter"])
     if config.get("calibration"):
         detector._apply_calibration(Calibration.from_dict(config["calibration"]))
     if config.get("payload"):

@@ -426,8 +426,10 @@ class Detector(ABC):
         from ``payload_estimate_s`` s of samples once the load weighs on the hand (see :meth:`estimate_payload`).
 
         It takes effect at the next sample, in the model every part of the detector uses (gravity, dynamics, the
-        contact filter), without a transient: the estimate of τ_ext is carried over continuously and then follows
-        the new model. It does not change the decision of a collision under way (latching is the caller's)."""
+        contact filter), without a transient: the estimate of τ_ext is carried over as if the load came on with the
+        announcement and then follows the new model. It does not change the decision of a collision under way
+        (latching is the caller's). An announcement replaces the load before it: ``None`` estimates the whole load
+        the hand now carries, the model holding none meanwhile."""
         if mass_kg is None or (isinstance(mass_kg, (float, np.floating)) and math.isnan(mass_kg)):
             if not self.can_estimate_payload:
                 raise InputError(f"payload: {self.kind} cannot estimate a load; announce its mass")

@@ -549,7 +549,7 @@ def estimate_payload_in(detector, log, start_t: float, stop_t: float) -> tuple[P
     model: the arm without that load; its payload set aside for this) runs over the log, and its estimate of τ_ext in
     the window is fitted as :class:`PayloadEstimator` fits it (the detector's filter of A from the window's start,
     what τ̂_ext held there decaying). Returns the load, the share of the residual it leaves unexplained and the number
-    of samples fitted."""
+    of samples fitted. The detector is reset (an estimate under way is dropped); its payload is as it was."""
     from ..samples import InputError
 
     if not stop_t > start_t:
@@ -582,8 +582,8 @@ def estimate_payload_in(detector, log, start_t: float, stop_t: float) -> tuple[P
             previous = decision
     finally:
         detector.reset()
-        if saved is not None:
-            detector.set_payload(saved.mass_kg, saved.com)
+        detector.set_payload(0.0 if saved is None else saved.mass_kg, None if saved is None else saved.com)
+        detector._payload = saved  # as it was: its source and uncertainty too
     if estimator is None or used < 5:
         raise InputError(f"from, to: fewer than 5 usable samples in {start_t - log.t[0]:.2f}..{stop_t - log.t[0]:.2f} s")
     payload, unexplained = estimator.result()
