@@ -447,8 +447,8 @@ def calibrate(
                           + ", ".join(f"{float(k) * 1000:g} ms" for k in (c.velocity_filter_costs_nm or {})) + ")"
                           if c.velocity_filter_costs_nm else f"velocity low-pass {c.velocity_filter_s * 1000:g} ms")
     for load in c.loads or []:
-        err_console.print(f"took out a {load['source']} load of {load['mass_kg']:.2f} kg (trial {load['trial'] + 1}, "
-                          f"{load['duration_s']:.1f} s)")
+        err_console.print(f"took a load of {load['mass_kg']:.2f} kg ({load['source']}) out of trial {load['trial'] + 1} "
+                          f"({load['duration_s']:.1f} s of it)")
     err_console.print(f"thresholds for {c.false_alarms_per_hour} false alarms/h chosen on {c.folds} held-out "
                       f"fold(s); wrote {out}")
 
