@@ -90,7 +90,5 @@ def load_detector(path: str | Path, robot: Robot) -> Detector:
     if config.get("payload"):
         from .payload import Payload
 
-        payload = Payload.from_dict(config["payload"])
-        detector.set_payload(payload.mass_kg, payload.com)
-        detector._payload = payload  # its source and uncertainty too
+        detector._put_payload(Payload.from_dict(config["payload"]))  # its source and uncertainty too
     return detector

@@ -334,9 +334,7 @@ class Detector(ABC):
         self._restart_t: float | None = None
         self._started = False
         self._max_gap = float(self._params["max_gap"])
-        if isinstance(getattr(self, "_estimator", None), PayloadEstimator):
-            self._payload_request = _ESTIMATE
-        self._estimator = None
+        self._drop_estimator()
         self._refiner = None
         self._diagnosis: AlarmDiagnosis | None = None
         self._last_external: np.ndarray | None = None
@@ -405,7 +403,12 @@ class Detector(ABC):
         self._restart(sample)
         self._restart_t = sample.t
         self._last_external = None
-        if isinstance(self._estimator, PayloadEstimator):  # its filters restart with the detector's: so does it
+        self._drop_estimator()
+
+    def _drop_estimator(self) -> None:
+        """The state restarts: an estimate under way starts again (its filters are the detector's); an announced
+        load's transition ends."""
+        if isinstance(self._estimator, PayloadEstimator):
             self._payload_request = _ESTIMATE
         self._estimator = None
 
@@ -444,11 +447,7 @@ class Detector(ABC):
             where = self._unloaded_robot.tool_point if com is None else as_joint_vector(com, "com", 3)
             request = None if mass == 0.0 else Payload(mass, where, "announced")
         if self._t_prev is None and request is not _ESTIMATE:  # no state yet: at once
-            self._payload_request = _NO_REQUEST
-            self._estimator = None
-            self._load(request)
-            self._on_payload_change()
-            self._watching = self._payload is not None
+            self._put_payload(request)
         else:
             self._payload_request = request
 
@@ -470,22 +469,37 @@ class Detector(ABC):
     can_estimate_payload: ClassVar[bool] = True
 
     def _load(self, payload: Payload | None) -> None:
-        """Set the load and the model with it (no state carried over: see :meth:`_apply_payload_request`)."""
+        """Set the load and the model with it (no state carried over: see :meth:`_switch_load`)."""
         self._payload = payload
-        self._refiner = None
         self._robot = self._unloaded_robot if payload is None else \
             self._unloaded_robot.with_payload(payload.mass_kg, payload.com, name=f"{self._unloaded_robot.name} + load")
+
+    def _put_payload(self, payload: Payload | None) -> None:
+        """The load, at once, with no state to carry over (before the first sample, or right after a reset): as
+        saved, with its source and uncertainty."""
+        self._payload_request = _NO_REQUEST
+        self._estimator = self._refiner = None
+        self._load(payload)
+        self._on_payload_change()
+        self._watching = payload is not None
+
+    def _switch_load(self, payload: Payload | None) -> None:
+        """The load and the model with it, the state carried over from the old model to the new (within
+        :meth:`_python_state`)."""
+        old = self._robot
+        self._load(payload)
+        self._on_payload_change()
+        self._carry_over(old, self._robot)
 
     def _apply_payload_request(self) -> None:
         """Before this sample: the announced load (or the start of an estimate) takes effect."""
         request, self._payload_request = self._payload_request, _NO_REQUEST
-        old, old_load = self._robot, self._payload
+        old_load = self._payload
+        self._refiner = None
         with self._python_state():
-            self._load(None if request is _ESTIMATE else request)
-            self._on_payload_change()
-            self._carry_over(old, self._robot)
+            self._switch_load(None if request is _ESTIMATE else request)
             if request is _ESTIMATE:
-                start = self._last_external if self._last_external is not None else np.zeros(old.nq)
+                start = self._last_external if self._last_external is not None else np.zeros(self._robot.nq)
                 self._estimator = PayloadEstimator(
                     self._robot, self._t_prev, start, duration_s=self._params["payload_estimate_s"],
                     time_constant=self._estimate_time_constant(), noise=self._estimate_noise(),
@@ -503,11 +517,8 @@ class Detector(ABC):
         estimator, self._estimator = self._estimator, None
         payload, _ = estimator.result()
         self.last_estimate = payload
-        old = self._robot
         with self._python_state():
-            self._load(payload if payload.mass_kg > 0.0 else None)
-            self._on_payload_change()
-            self._carry_over(old, self._robot)
+            self._switch_load(payload if payload.mass_kg > 0.0 else None)
             if payload.mass_kg > 0.0:  # no load found: the residual stays as it is
                 self._shift_estimate(estimator.explained)
         if self._payload is not None:
@@ -518,17 +529,11 @@ class Detector(ABC):
 
     def _refine_estimate(self) -> None:
         """Adopt the refinement of the estimated load (the refiner goes on from it)."""
-        refiner = self._refiner
-        payload, explained = refiner.change()
+        payload, explained = self._refiner.change()
         self.last_estimate = payload
-        old = self._robot
         with self._python_state():
-            self._load(payload)
-            self._on_payload_change()
-            self._carry_over(old, self._robot)
+            self._switch_load(payload)
             self._shift_estimate(explained)
-        refiner.robot = self._robot
-        self._refiner = refiner
 
     def _after_decision(self, sample: Sample, decision: Decision) -> Decision:
         """The load's part of a decision: the estimate under way, the current load, an alarm's cause."""
@@ -806,10 +811,7 @@ class Detector(ABC):
             decisions.append(self.update(s))
         self.reset()
         if log.announcements:
-            self._payload_request = _NO_REQUEST
-            self._load(saved)
-            self._on_payload_change()
-            self.reset()
+            self._put_payload(saved)
         return decisions
 
     def announce(self, announcement) -> None:

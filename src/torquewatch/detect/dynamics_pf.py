@@ -210,8 +210,8 @@ class DynamicsParticleFilter(Detector):
     def _shift_estimate(self, torque: np.ndarray) -> None:
         self._observer.shift(torque)
 
-    def _estimate_time_constant(self) -> float:  # the observer's and the velocity low-pass's, in series
-        return 1.0 / self._params["gain"] + self._params["velocity_filter"]
+    def _estimate_time_constant(self) -> float:
+        return self._observer.time_constant
 
     def _estimate_noise(self) -> np.ndarray:
         return self._sigma

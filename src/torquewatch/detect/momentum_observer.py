@@ -53,6 +53,11 @@ class GeneralizedMomentumResidual:
             return np.zeros_like(sample.q)
         return (sample.q - self._q_prev) / dt
 
+    @property
+    def time_constant(self) -> float:
+        """The time constant (s) r follows τ_ext with: the observer's and the drive's low-pass, in series."""
+        return 1.0 / self.gain + self.velocity_filter
+
     @staticmethod
     def _momentum_and_beta(robot, sample: Sample, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         momentum, terms = robot.momentum_terms(sample.q, qd)
@@ -163,8 +168,8 @@ class MomentumObserver(JointTorqueDetector):
         # the torque the model expects for this sample: τ = ṗ − Cᵀq̇ + g + friction − τ_ext ≈ τ − r
         return residual, sample.tau + residual
 
-    def _correlation_time(self) -> float:  # the observer's and the velocity low-pass's, in series
-        return 1.0 / self._params["gain"] + self._params["velocity_filter"]
+    def _correlation_time(self) -> float:
+        return self._observer.time_constant
 
 
 @register_benchmark("momentum_observer_update", sizes=(1,))

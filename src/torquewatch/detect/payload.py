@@ -393,9 +393,7 @@ class PayloadRefinement:
 
     def __init__(self, robot: Robot, payload: Payload, start_t: float, *, time_constant: float, noise: np.ndarray,
                  max_mass: float) -> None:
-        self.robot = robot
         self.payload = payload
-        self.time_constant = float(time_constant)
         self.max_mass = float(max_mass)
         self.fit = LoadFit(payload.com, 1.0 / np.square(noise), prior_mass=payload.mass_kg)
         self._regressor = _FilteredRegressor(robot, time_constant)
@@ -451,18 +449,16 @@ class PayloadTransition:
 
     def __init__(self, robot: Robot, start_t: float, change: np.ndarray, *, duration_s: float,
                  noise: np.ndarray) -> None:
-        self.robot = robot
         self.start_t = float(start_t)
         self.duration_s = float(duration_s)
         self.change = np.asarray(change, dtype=float)
         self.weights = 1.0 / np.square(noise)
         self.last_t = self.start_t
-        self._derivative = _Derivative()
+        self._regressor = _FilteredRegressor(robot, 0.0)  # unfiltered: this sample's A
 
     def add(self, sample, external: np.ndarray, dt: float) -> np.ndarray:
-        qd, qdd = self._derivative.step(sample.q, sample.qd, dt)
         self.last_t = float(sample.t)
-        direction = load_regressor(self.robot, sample.q, qd, qdd) @ self.change
+        direction = self._regressor.step(sample, dt) @ self.change
         return _projection(direction, external, self.weights, -1.0, 1.0)
 
     @property
@@ -481,7 +477,6 @@ class AlarmDiagnosis:
         self.robot = robot
         self.onset_t = float(onset_t)
         self.settle_s = float(settle_s)
-        self.time_constant = float(time_constant)
         self.from_start = since_start_s <= MISMATCH_ONSET_S
         self.fit = LoadFit(robot.tool_point, weights)
         self._start_estimate = np.zeros(robot.nq) if start_estimate is None else np.array(start_estimate, dtype=float)
@@ -556,7 +551,7 @@ def estimate_payload_in(detector, log, start_t: float, stop_t: float) -> tuple[P
         raise InputError(f"to: the window must end after it starts ({start_t:.3f} s .. {stop_t:.3f} s)")
     saved = detector.payload
     detector.reset()
-    detector.set_payload(0.0)
+    detector._put_payload(None)
     robot = detector.robot
     estimator = None
     used = 0
@@ -582,8 +577,7 @@ def estimate_payload_in(detector, log, start_t: float, stop_t: float) -> tuple[P
             previous = decision
     finally:
         detector.reset()
-        detector.set_payload(0.0 if saved is None else saved.mass_kg, None if saved is None else saved.com)
-        detector._payload = saved  # as it was: its source and uncertainty too
+        detector._put_payload(saved)  # as it was: its source and uncertainty too
     if estimator is None or used < 5:
         raise InputError(f"from, to: fewer than 5 usable samples in {start_t - log.t[0]:.2f}..{stop_t - log.t[0]:.2f} s")
     payload, unexplained = estimator.result()
