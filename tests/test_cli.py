@@ -190,3 +190,16 @@ def test_detector_benchmarks_time_one_sample_of_a_moving_arm():
     assert np.all(np.diff([s.t for s in samples]) > 0)
     assert max(np.abs(s.qd).max() for s in samples) > 0.1
     assert max(np.abs(a.q - b.q).max() for a, b in zip(samples, samples[1:])) < 0.05
+
+
+def test_an_interrupted_calibration_is_one_line_and_writes_nothing(tmp_path):
+    import torquewatch as tw
+    from torquewatch.io import write_log
+    from torquewatch.sim import SimConfig, simulate_scenario
+
+    log = simulate_scenario(tw.load_robot("baxter_left"), "free", duration=60.0, config=SimConfig(seed=2)).log
+    write_log(tmp_path / "free.npz", log)
+    code, _, err = _interrupt_after(["calibrate", str(tmp_path / "free.npz"), "--detector", "dynamics_pf", "--out",
+                                     str(tmp_path / "d.json")], 4.0, "SIGINT")  # within its ~10 s of calibration
+    assert code == 130 and "interrupted: the calibration did not finish" in err and "Traceback" not in err, err
+    assert not (tmp_path / "d.json").exists()

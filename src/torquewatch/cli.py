@@ -414,17 +414,22 @@ def calibrate(
     det = make_detector(detector, model)
     _log_to_stderr()
     springs = None if not spring_joint else tuple(j for j in spring_joint if j.lower() != "none")
-    with Progress(console=err_console, transient=True) as progress:
-        task = progress.add_task("reading trials", total=len(log_files))
-        trials = []
-        payload = _payload_option(payload_kg, payload_com)
-        for path in log_files:
-            trials.append(_with_announced_payload(_load_log(path, model, topic, task_topic, payload_states), payload))
-            progress.update(task, advance=1)
-        progress.update(task, description=f"calibrating {detector} on {len(trials)} trial(s)", total=None)
-        calibration = det.calibrate(trials, false_alarms_per_hour=false_alarms_per_hour,
-                                    contact_alarms_per_hour=contact_alarms_per_hour, identify=identify,
-                                    spring_joints=springs)
+    payload = _payload_option(payload_kg, payload_com)
+    try:
+        with Progress(console=err_console, transient=True) as progress, _TerminateAsInterrupt():
+            task = progress.add_task("reading trials", total=len(log_files))
+            trials = []
+            for path in log_files:
+                trials.append(_with_announced_payload(_load_log(path, model, topic, task_topic, payload_states),
+                                                      payload))
+                progress.update(task, advance=1)
+            progress.update(task, description=f"calibrating {detector} on {len(trials)} trial(s)", total=None)
+            calibration = det.calibrate(trials, false_alarms_per_hour=false_alarms_per_hour,
+                                        contact_alarms_per_hour=contact_alarms_per_hour, identify=identify,
+                                        spring_joints=springs)
+    except KeyboardInterrupt:
+        err_console.print(f"interrupted: the calibration did not finish ({out} not written)", highlight=False)
+        raise typer.Exit(130) from None
     if payload is not None:  # the load carried throughout stays announced in the configuration
         det.set_payload(*payload)
     det.save(out)
@@ -586,11 +591,16 @@ def payload(
         raise InputError("detector, config: give one of them")
     model = load_robot(robot)
     _log_to_stderr()
-    log = _load_log(log_file, model, topic)
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
-    t0 = float(log.t[0])
-    window = (t0 + (0.0 if start is None else start), t0 + (log.duration if stop is None else stop))
-    estimate, unexplained, used = estimate_payload_in(det, log, *window)
+    try:
+        with _TerminateAsInterrupt():
+            log = _load_log(log_file, model, topic)
+            t0 = float(log.t[0])
+            window = (t0 + (0.0 if start is None else start), t0 + (log.duration if stop is None else stop))
+            estimate, unexplained, used = estimate_payload_in(det, log, *window)
+    except KeyboardInterrupt:
+        err_console.print("interrupted: no estimate", highlight=False)
+        raise typer.Exit(130) from None
     result = {"detector": det.kind, "from_s": window[0] - t0, "to_s": window[1] - t0, "samples": used,
               **estimate.as_dict(), "unexplained_share": unexplained}
     if as_json:
