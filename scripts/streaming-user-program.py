@@ -25,7 +25,7 @@ def main() -> int:
     import rospy
     from sensor_msgs.msg import JointState
 
-    from torquewatch.io.ros_live import joint_command_class
+    from torquewatch.ros.ros1 import joint_command_class
     from torquewatch.model import load_robot, random_targets
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from torquewatch.io.ros_live import ros_available
+from torquewatch.ros.ros1 import ros_available
 
 PROBLEM = ros_available() or (None if shutil.which("roscore") else "ros: roscore not found (install ros-core)")
 if PROBLEM and os.environ.get("CI", "").lower() == "true":

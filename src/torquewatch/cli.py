@@ -861,7 +861,7 @@ def ros_node(
 ) -> None:
     """The live ROS 1 monitor: detect on every joint state, publish the decision, react on an alarm."""
     from .detect import DEFAULT_DETECTOR, load_detector, make_detector
-    from .io.ros_live import run_monitor_node
+    from .ros.ros1 import run_monitor_node
     from .model import load_robot
     from .reaction import Reaction
 
@@ -914,7 +914,7 @@ def ros_sim(
 ) -> None:
     """The simulated Baxter behind its ROS topics, in real time, until SIGINT/SIGTERM; it obeys joint commands as
     Baxter's controller does (last command wins, 0.2 s command timeout, torque mode, /robot/set_super_stop)."""
-    from .io.ros_live import run_sim_node
+    from .ros.sim_node import run_sim_node
     from .model import load_robot
 
     if arm not in ("left", "right"):
@@ -925,6 +925,130 @@ def ros_sim(
     err_console.print(f"ros-sim {scenario}: {result['targets_reached']} targets reached, "
                       f"{result['timeouts']} command timeouts"
                       + (f"; wrote {summary}" if summary else ""))
+
+
+@app.command("ros2")
+def ros2_node(
+    robot: str = typer.Option("panda", help="Robot model: a known name (panda, ur5, …) or a URDF path; its joints "
+                              "are matched by name in the joint states."),
+    detector: Optional[str] = typer.Option(None, help="Detector with default parameters (default: momentum_observer)."),
+    config: Optional[Path] = typer.Option(None, help="Calibrated detector configuration (from `calibrate`)."),
+    joint_states: str = typer.Option("/joint_states", help="sensor_msgs/JointState topic; effort must be the "
+                                     "measured joint torque (N·m)."),
+    controller: str = typer.Option("joint_trajectory_controller", help="The JointTrajectoryController to halt: "
+                                   "the node sends its trajectories to /<controller>/joint_trajectory."),
+    no_halt: bool = typer.Option(False, "--no-halt", help="Only monitor: never command the arm."),
+    reaction: str = typer.Option("halt", help="After an alarm: halt (a one-point trajectory at the measured "
+                                 "position) or retract (the travelled path in reverse, --retract-s back)."),
+    retract_s: float = typer.Option(0.3, help="With --reaction retract: how far back along the path (s)."),
+    gate: bool = typer.Option(False, "--gate", help="Be the controller's gate: forward the user's trajectories "
+                              "from /torquewatch/<controller>/joint_trajectory while no alarm is latched, drop them "
+                              "after, until /torquewatch/reset."),
+    escalate: bool = typer.Option(False, "--escalate", help="When the halt is overridden, say so as an error "
+                                  "diagnostic (ROS 2 has no common robot stop to call: see the README)."),
+    domain_id: Optional[int] = typer.Option(None, help="DDS domain (default: ROS_DOMAIN_ID, else 0)."),
+    distro: str = typer.Option("jazzy", help="jazzy (from Iron on) or humble: the discovery GID's length and the "
+                               "type hashes."),
+    record: Optional[Path] = typer.Option(None, help="ROS 2 bag (a folder, MCAP storage) to write every topic the "
+                                          "node reads and writes; `torquewatch replay` reads it."),
+    duration: Optional[float] = typer.Option(None, help="Stop after this many seconds."),
+    wait: Optional[float] = typer.Option(None, "--wait-s", help="Exit (1) when no joint state carrying the arm's "
+                                         "joints came within this many seconds (default: wait as long as it runs)."),
+    payload_kg: Optional[float] = typer.Option(None, help=PAYLOAD_KG_HELP + " The user's program announces "
+                                               "changes on /torquewatch/payload (geometry_msgs/Inertia)."),
+    payload_com: Optional[tuple[float, float, float]] = typer.Option(None, help=PAYLOAD_COM_HELP),
+    summary_file: Optional[Path] = typer.Option(None, "--summary", help="JSON summary written when the node stops."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout when the node stops."),
+) -> None:
+    """The live ROS 2 monitor (DDS, no rclpy needed): detect on every joint state of a ros2_control arm, publish
+    the decision, halt its JointTrajectoryController on an alarm."""
+    from .detect import DEFAULT_DETECTOR, load_detector, make_detector
+    from .model import load_robot
+    from .reaction import Reaction
+    from .ros.ros2 import DISTROS, run_ros2_node
+
+    if reaction not in ("halt", "retract"):
+        raise InputError(f"reaction: expected halt or retract on ROS 2 (a JointTrajectoryController takes "
+                         f"positions), got {reaction!r}")
+    policy = Reaction(reaction, retract_s=retract_s)
+    if wait is not None and not wait > 0:
+        raise InputError(f"wait_s: expected > 0 s, got {wait}")
+    if duration is not None and not duration > 0:
+        raise InputError(f"duration: expected > 0 s, got {duration}")
+    if detector is not None and config is not None:
+        raise InputError("detector, config: give one of them")
+    if distro not in DISTROS:
+        raise InputError(f"distro: expected one of {', '.join(DISTROS)}, got {distro!r}")
+    if not joint_states.startswith("/"):
+        raise InputError(f"joint_states: expected an absolute topic name (/…), got {joint_states!r}")
+    model = load_robot(robot)
+    det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
+    payload = _payload_option(payload_kg, payload_com)
+    if payload is not None:
+        det.set_payload(*payload)
+    _log_to_stderr()
+    summary, node = run_ros2_node(model, det, joint_states=joint_states, controller=controller,
+                                  domain_id=domain_id, distro=distro, record=record, halt=not no_halt,
+                                  reaction=policy, gate=gate, escalate=escalate, duration=duration, wait_s=wait)
+    interrupted = node.stop_reason in ("SIGINT", "SIGTERM")
+    if summary_file is not None:
+        summary_file.write_text(json.dumps(summary, indent=2) + "\n")
+    if as_json:
+        _print_json(summary)
+    else:
+        err_console.print(f"{summary['samples']} samples ({_number(summary['rate_hz'], 0)} Hz, "
+                          f"{summary['dropped_samples']} dropped); collision: {summary['collision_detected']}; "
+                          f"latency median {_number(summary['latency_ms']['median'], 2)} ms, "
+                          f"p99 {_number(summary['latency_ms']['p99'], 2)} ms (from the header stamp: "
+                          f"{_number(summary['stamp_latency_ms']['median'], 2)} / "
+                          f"{_number(summary['stamp_latency_ms']['p99'], 2)} ms)"
+                          + (f"; {summary['gated_commands']} user trajectories dropped by the gate" if gate else "")
+                          + ("; the halt was OVERRIDDEN" if summary["halt_overridden"] else ""))
+    if record is not None:
+        err_console.print(f"recorded {summary.get('record', record)}")
+    if interrupted:
+        err_console.print(f"interrupted ({node.stop_reason})")
+        raise typer.Exit(130)
+
+
+@app.command("ros2-sim")
+def ros2_sim(
+    robot: str = typer.Option("panda", help="The simulated arm: panda (1 kHz joint states) or ur5 (500 Hz), or any "
+                              "known robot or URDF."),
+    scenario: str = typer.Option("free", help="free, hold (a hand grips once the arm reached its third target) or "
+                                 "push (pushes on random links every --push-every s)."),
+    seed: int = typer.Option(0, help="Random seed (noise, pushes)."),
+    arm_seed: int = typer.Option(0, help="Random seed of the simulated arm itself (as `simulate`)."),
+    controller: str = typer.Option("joint_trajectory_controller", help="The controller whose "
+                                   "/<controller>/joint_trajectory it follows."),
+    joint_states: str = typer.Option("/joint_states", help="Where it publishes its joint states."),
+    rate: Optional[float] = typer.Option(None, help="Joint-state rate (Hz; default the robot's: panda 1000, UR 500)."),
+    push_every: float = typer.Option(3.0, help="With --scenario push: seconds between pushes."),
+    push_start: float = typer.Option(2.0, help="With --scenario push: the first push (s after the start)."),
+    domain_id: Optional[int] = typer.Option(None, help="DDS domain (default: ROS_DOMAIN_ID, else 0)."),
+    distro: str = typer.Option("jazzy", help="jazzy or humble (discovery GIDs, type hashes)."),
+    summary: Optional[Path] = typer.Option(None, help="JSON summary written on exit (SIGINT/SIGTERM)."),
+) -> None:
+    """A simulated ros2_control arm behind its ROS 2 topics, in real time, until SIGINT/SIGTERM: /joint_states
+    with efforts, and a JointTrajectoryController's way with trajectories (the last one wins, it holds at its
+    end)."""
+    from .model import load_robot
+    from .ros.ros2 import DISTROS
+    from .ros.sim_node import run_ros2_sim_node
+
+    if distro not in DISTROS:
+        raise InputError(f"distro: expected one of {', '.join(DISTROS)}, got {distro!r}")
+    if rate is not None and not rate > 0:
+        raise InputError(f"rate: expected > 0 Hz, got {rate}")
+    model = load_robot(robot)
+    _log_to_stderr()
+    options = {} if rate is None else {"rate_hz": rate}
+    result = run_ros2_sim_node(model, summary_path=summary, scenario=scenario, seed=seed, arm_seed=arm_seed,
+                               controller=controller, joint_states=joint_states, domain_id=domain_id,
+                               distro=distro, push_every=push_every, push_start=push_start, **options)
+    err_console.print(f"ros2-sim {model.name} {scenario}: {result['targets_reached']} targets reached, "
+                      f"{result['commands']['position']} trajectories taken, {result['commands']['ignored']} "
+                      "rejected" + (f"; wrote {summary}" if summary else ""))
 
 
 def _log_to_stderr() -> None:

@@ -31,15 +31,20 @@ from .samples import InputError
 __all__ = ["REACTIONS", "Reaction", "ReactionCommand", "ReactionState", "PathHistory"]
 
 REACTIONS = ("halt", "retract", "comply")
+#: the spacing (s) of the points of a retract's path handed to a trajectory controller (ReactionCommand.ahead)
+RETRACT_STEP_S = 0.02
 
 
 @dataclass(frozen=True)
 class ReactionCommand:
     """One command to the arm: ``mode`` ``"position"`` (``values``: joint angles, rad, (nq,)) or ``"torque"``
-    (``values``: joint torques, N·m, (nq,), on top of the controller's own gravity compensation)."""
+    (``values``: joint torques, N·m, (nq,), on top of the controller's own gravity compensation). ``ahead``: for
+    controllers that take whole trajectories, where the same reaction goes next: (s from now, (k,); rad, (k, nq)),
+    ending where it holds (None: it holds at ``values``)."""
 
     mode: str
     values: np.ndarray
+    ahead: tuple[np.ndarray, np.ndarray] | None = None
 
 
 class PathHistory:
@@ -156,7 +161,11 @@ class ReactionState:
         since = t - self.t_alarm
         if policy.kind == "retract":  # the path in reverse, at the speed it was travelled, to retract_target
             back = min(max(since, 0.0), policy.retract_s)
-            return ReactionCommand("position", self._path_at(self.t_alarm - back))
+            ahead = None
+            if back < policy.retract_s:
+                steps = np.append(np.arange(back, policy.retract_s, RETRACT_STEP_S)[1:], policy.retract_s)
+                ahead = (steps - back, np.array([self._path_at(self.t_alarm - s) for s in steps]))
+            return ReactionCommand("position", self._path_at(self.t_alarm - back), ahead)
         if self._hold is None and policy.comply_s is not None and since >= policy.comply_s:
             self._hold = np.array(q, dtype=float)
         if self._hold is not None:

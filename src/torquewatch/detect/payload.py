@@ -256,12 +256,13 @@ class LoadFit:
         covariance = np.linalg.inv(precision) * self.correlation * max(1.0, left / dof)
         return t @ phi, covariance, unexplained
 
-    def payload(self, *, source: str, t: float | None, max_mass: float = math.inf) -> tuple[Payload, float]:
+    def payload(self, *, source: str, t: float | None, max_mass: float = math.inf,
+                solved: tuple[np.ndarray, np.ndarray, float] | None = None) -> tuple[Payload, float]:
         """The fitted load as a :class:`Payload` (with its uncertainty) and the share left unexplained. Along the
         directions of the centre of mass the data leave uncertain (a posterior spread of more than
         :data:`COM_FIXED_FRACTION` of the prior's) it stays at the prior's centre (the tool point): a load seen in
         one orientation of the hand says nothing of its centre of mass along gravity."""
-        theta, covariance, unexplained = self.solve(max_mass=max_mass)
+        theta, covariance, unexplained = self.solve(max_mass=max_mass) if solved is None else solved
         mass = float(theta[0])
         safe = mass if abs(mass) > 1e-6 else 1e-6
         if abs(mass) <= 1e-6:
@@ -278,6 +279,11 @@ class LoadFit:
         return Payload(mass, com, source, float(math.sqrt(max(covariance[0, 0], 0.0))), com_std, fixed, t), unexplained
 
 
+#: the load regressor is computed at most this often (s): every sample up to 100 Hz, every tenth at Franka's 1 kHz
+#: (a load's torque changes with the arm's pose, slowly next to a sample; the fits take 100 samples a second)
+REGRESSOR_PERIOD_S = 0.0099
+
+
 class _FilteredRegressor:
     """A(q, q̇, q̈) per sample (:func:`load_regressor`, q̈ from :class:`_Derivative`) through the detector's own
     first-order filter of τ̂_ext (``time_constant`` s; 0: none), from zero at the start, and that filter's decay
@@ -289,11 +295,23 @@ class _FilteredRegressor:
         self.value = np.zeros((robot.nq, 4))
         self.decay = 1.0
         self._derivative = _Derivative()
+        self._held: np.ndarray | None = None  # A of the last sample it was computed at
+        self._since = 0.0                     # s since then
+        #: whether this step computed A anew (at most every REGRESSOR_PERIOD_S: the fits take only those samples)
+        self.fresh = False
 
     def step(self, sample, dt: float) -> np.ndarray:
-        """This sample's filtered regressor (nq, 4), ``dt`` s after the previous (NaN: the first)."""
-        qd, qdd = self._derivative.step(sample.q, sample.qd, dt)
-        regressor = load_regressor(self.robot, sample.q, qd, qdd)
+        """This sample's filtered regressor (nq, 4), ``dt`` s after the previous (NaN: the first). A itself is
+        computed at most every :data:`REGRESSOR_PERIOD_S` (every sample up to 100 Hz) and held in between."""
+        if self._held is None or not dt > 0.0 or self._since + dt >= REGRESSOR_PERIOD_S:
+            step = dt if self._held is None or not dt > 0.0 else self._since + dt
+            qd, qdd = self._derivative.step(sample.q, sample.qd, step)
+            self._held = load_regressor(self.robot, sample.q, qd, qdd)
+            self._since, self.fresh = 0.0, True
+        else:
+            self._since += dt
+            self.fresh = False
+        regressor = self._held
         if self.time_constant <= 0.0:
             self.value, self.decay = regressor, 0.0
         elif dt > 0.0:
@@ -335,6 +353,7 @@ class PayloadEstimator:
         self.settle_s = min(DIAGNOSIS_SETTLE_S + 0.1, 0.5 * self.duration_s)
         #: ... and forgets with this time constant (s) (0: never)
         self.forget_s = 0.0
+        self._theta: np.ndarray | None = None  # the fit of the last sample whose regressor was computed
 
     def add(self, sample, external: np.ndarray, dt: float) -> np.ndarray:
         """This sample's (:class:`torquewatch.Sample`) τ̂_ext (nq,) N·m, ``dt`` s after the previous: the torque the
@@ -344,21 +363,27 @@ class PayloadEstimator:
         carried = self._regressor.decay * self._start_estimate
         target = external - carried
         self.last_t = float(t)
+        fresh = self._regressor.fresh
         if self.load_t is None or t - self.load_t < self.settle_s:
             # before the load is in the hand and while it is lifted: any load, sample by sample (not fitted)
-            single = LoadFit(self.fit.tool_point, self.fit.weights)
-            single.add(filtered, target)
-            theta, _, _ = single.solve(max_mass=self.max_mass)
+            if fresh or self._theta is None:
+                single = LoadFit(self.fit.tool_point, self.fit.weights)
+                single.add(filtered, target)
+                self._theta, _, _ = single.solve(max_mass=self.max_mass)
+            theta = self._theta
             self.explained = carried + filtered @ theta
-            if self.load_t is None:  # the load is in the hand once it weighs for LOAD_ON_SAMPLES samples in a row
+            if self.load_t is None and fresh:  # in the hand once it weighs for LOAD_ON_SAMPLES samples in a row
                 self._weighing = self._weighing + 1 if theta[0] >= LOAD_ON_KG else 0
-                if self._weighing >= LOAD_ON_SAMPLES or t - self.start_t >= self.wait_s:
-                    self.load_t = float(t)
+            if self.load_t is None and (self._weighing >= LOAD_ON_SAMPLES or t - self.start_t >= self.wait_s):
+                self.load_t = float(t)
+                self._theta = None
             return self.explained
         if self.forget_s > 0.0:
             self.fit.forget(math.exp(-dt / self.forget_s))
-        self.fit.add(filtered, target)
-        theta, _, _ = self.fit.solve(max_mass=self.max_mass)
+        if fresh or self._theta is None:
+            self.fit.add(filtered, target)
+            self._theta, _, _ = self.fit.solve(max_mass=self.max_mass)
+        theta = self._theta
         # the load may still be settling in the hand: the fit's torque, scaled per sample by up to LOAD_SCALE_MAX (a
         # fit that finds no load explains nothing)
         if theta[0] >= LOAD_ON_KG:
@@ -399,14 +424,17 @@ class PayloadRefinement:
         self._regressor = _FilteredRegressor(robot, time_constant)
         self.last_t = float(start_t)
         self.adopted_t = float(start_t)
+        self._last_fit_t: float | None = None
 
     def add(self, sample, external: np.ndarray, *, quiet: bool) -> None:
         """One sample's τ̂_ext (nq,) N·m; ``quiet``: below the contact level (only those are fitted)."""
         dt = sample.t - self.last_t
         self.last_t = float(sample.t)
         filtered = self._regressor.step(sample, dt)
-        if quiet and dt > 0.0:
-            self.fit.forget(math.exp(-dt / REFINE_WINDOW_S))
+        if quiet and dt > 0.0 and self._regressor.fresh:
+            since = sample.t - (self._last_fit_t if self._last_fit_t is not None else sample.t - dt)
+            self._last_fit_t = float(sample.t)
+            self.fit.forget(math.exp(-since / REFINE_WINDOW_S))
             self.fit.add(filtered, external)
 
     @property
@@ -494,14 +522,17 @@ class AlarmDiagnosis:
         dt = math.nan if self._t_prev is None else t - self._t_prev
         self._t_prev = t
         filtered = self._regressor.step(sample, dt)
+        if not self._regressor.fresh and self._t_prev_fit is not None:  # between the regressor's samples
+            return self.cause, self.payload
         if t - self.onset_t >= self.settle_s:
             if self._t_prev_fit is not None:  # an exponential window: what the residual looks like now
                 self.fit.forget(math.exp(-(t - self._t_prev_fit) / DIAGNOSIS_WINDOW_S))
             self._t_prev_fit = t
             self.fit.add(filtered, external - self._regressor.decay * self._start_estimate)
         if self.fit.count > 0:
-            fitted, unexplained = self.fit.payload(source="diagnosed", t=float(t))
-            in_hand = self._in_hand()
+            solved = self.fit.solve()
+            fitted, unexplained = self.fit.payload(source="diagnosed", t=float(t), solved=solved)
+            in_hand = self._in_hand(solved)
             # explained: all but PAYLOAD_UNEXPLAINED_MAX of the residual, or (a weak one) all but about the noise
             per_dof = unexplained * self.fit.energy / max(self.fit.count * len(self.fit.weights) - 4.0, 1.0)
             explained = unexplained <= PAYLOAD_UNEXPLAINED_MAX or (
@@ -513,11 +544,11 @@ class AlarmDiagnosis:
                 self.payload = None
         return self.cause, self.payload
 
-    def _in_hand(self) -> bool:
+    def _in_hand(self, solved: tuple[np.ndarray, np.ndarray, float]) -> bool:
         """Whether the centre of mass the data ask for can be in the hand: within PAYLOAD_COM_MAX_M of the tool
         point along every direction, give or take twice the fit's spread along it (what the data fix must be near
         the hand; what they leave loose may be anywhere near it)."""
-        theta, covariance, _ = self.fit.solve()
+        theta, covariance, _ = solved
         if abs(theta[0]) <= 1e-6:
             return False
         offset = theta[1:] / theta[0] - self.robot.tool_point

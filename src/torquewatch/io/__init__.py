@@ -1,4 +1,4 @@
-"""Input/output at the edges: sample logs (.npz), ROS 1 and ROS 2 bags, the live ROS 1 node."""
+"""Input/output at the edges: sample logs (.npz), ROS 1 and ROS 2 bags, the live nodes are in torquewatch.ros."""
 
 from pathlib import Path
 

@@ -378,6 +378,23 @@ class ArmSimulator:
         self._setpoint_index = 0
         self.q_cmd = q_target.copy()
 
+    def follow_path(self, times: np.ndarray, points: np.ndarray) -> None:
+        """A trajectory controller's way (ros2_control's JointTrajectoryController): the setpoint goes from where
+        it is now through ``points`` (rad, (k, nq)) at ``times`` (s from now, increasing, (k,)), linear in
+        between, and holds the last point (the last command wins)."""
+        times = np.asarray(times, dtype=float)
+        points = np.array([self._position_target(p) for p in np.asarray(points, dtype=float)])
+        if times.ndim != 1 or len(times) != len(points) or len(times) == 0 or np.any(np.diff(times) <= 0):
+            raise InputError("times: expected increasing times (s), one per point")
+        start = self.setpoint
+        if times[0] > 0:
+            times, points = np.append(0.0, times), np.vstack([start, points])
+        n = max(1, int(math.ceil(times[-1] / self._dt)))
+        steps = self._dt * np.arange(1, n + 1)
+        self._setpoints = np.column_stack([np.interp(steps, times, points[:, j]) for j in range(points.shape[1])])
+        self._setpoint_index = 0
+        self.q_cmd = points[-1].copy()
+
     def torque_mode(self, torque: np.ndarray) -> None:
         """Baxter's torque mode: ``torque`` (N·m, (nq,)) on top of the controller's gravity compensation, the
         position servo off (zero torque: zero-g, the arm floats)."""
