@@ -16,7 +16,7 @@ import numpy as np
 from .model import Robot
 
 __all__ = ["BenchResult", "run_benchmarks", "benchmark_sizes", "cpu_description", "register_benchmark",
-           "detector_stream", "physics_fractions"]
+           "detector_stream", "physics_fractions", "LIVE_BENCHMARKS", "run_live_benchmark"]
 
 SIZES = (100, 1000, 10000)
 
@@ -191,6 +191,19 @@ def run_benchmarks(robot: Robot, *, kernels: Iterable[str] | None = None, sizes:
             t_ours, t_ref = _compare(ours, reference, repeats, budget)
             results.append(BenchResult(name, n, t_ours * 1e6, t_ref * 1e6, t_ref / t_ours))
     return results
+
+
+#: benchmarks that run the live system rather than a kernel: name -> "module:function" (declared here, run by
+#: ``torquewatch bench --ros2-live S``; they need their middleware, imported only when run)
+LIVE_BENCHMARKS = {"ros2_live": "torquewatch.ros.live_bench:run_live_benchmark"}
+
+
+def run_live_benchmark(name: str, **options) -> dict:
+    """Run the live benchmark ``name`` of :data:`LIVE_BENCHMARKS` with its ``options``."""
+    import importlib
+
+    module, function = LIVE_BENCHMARKS[name].split(":")
+    return getattr(importlib.import_module(module), function)(**options)
 
 
 def cpu_description() -> str:

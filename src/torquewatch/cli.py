@@ -111,12 +111,19 @@ def bench(
     quick: bool = typer.Option(False, "--quick", help="Short repeats (a smoke test; noisier ratios)."),
     robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
     kernel: Optional[list[str]] = typer.Option(None, help="Benchmark only these kernels (repeatable)."),
+    ros2_live: Optional[float] = typer.Option(None, "--ros2-live", help="Instead: the live ROS 2 benchmark for this "
+                                              "many seconds (ros2-sim's Panda at 1 kHz, the node with the default "
+                                              "detector, and the transport's floor beside it)."),
 ) -> None:
     """Time the kernels at n = 100, 1000, 10000 against a Pinocchio loop timed in the same run."""
     from rich.progress import Progress
 
     from . import _kernels, bench as bench_module
     from .model import load_robot
+
+    if ros2_live is not None:
+        _bench_ros2_live(ros2_live, "panda" if robot == "baxter_left" else robot, as_json)
+        return
 
     model = load_robot(robot)
     known = bench_module.available_benchmarks()  # imports the modules that register theirs (and their sizes)
@@ -925,6 +932,29 @@ def ros_sim(
     err_console.print(f"ros-sim {scenario}: {result['targets_reached']} targets reached, "
                       f"{result['timeouts']} command timeouts"
                       + (f"; wrote {summary}" if summary else ""))
+
+
+def _bench_ros2_live(seconds: float, robot: str, as_json: bool) -> None:
+    from . import bench as bench_module
+
+    if not seconds > 0:
+        raise InputError(f"ros2_live: expected > 0 s, got {seconds}")
+    err_console.print(f"live ROS 2 benchmark: {seconds:g} s of ros2-sim's {robot} …")
+    result = bench_module.run_live_benchmark("ros2_live", seconds=seconds, robot=robot)
+    result["cpu"] = bench_module.cpu_description()
+    if as_json:
+        _print_json(result)
+        return
+    table = Table(title=f"live ROS 2 at {_number(result['node']['rate_hz'], 0)} Hz, {seconds:g} s ({result['cpu']})")
+    for column in ("", "samples", "dropped", "receipt → publish median / p99 (ms)",
+                   "stamp → publish median / p99 (ms)"):
+        table.add_column(column, justify="left" if not column else "right")
+    for name, row in (("node", result["node"]), ("floor", result["floor"])):
+        table.add_row(name, str(row["samples"]), str(row["dropped_samples"]),
+                      f"{_number(row['latency_ms']['median'], 3)} / {_number(row['latency_ms']['p99'], 3)}",
+                      f"{_number(row['stamp_latency_ms']['median'], 3)} / {_number(row['stamp_latency_ms']['p99'], 3)}")
+    out_console.print(table)
+    out_console.print(f"stamp → publish p99, node over floor: {_number(result['stamp_p99_over_floor'], 2)}")
 
 
 @app.command("ros2")

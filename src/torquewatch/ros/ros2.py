@@ -144,8 +144,11 @@ class Ros2Context:
         self._graph: dict[bytes, str] = {}  # endpoint GID (16 bytes) -> "namespace/node" from others' discovery info
         info = msg.ParticipantEntitiesInfo if distro == "jazzy" else msg.ParticipantEntitiesInfoHumble
         self._Info = info
-        self._info_writer = self._writer_raw(DISCOVERY_INFO, info, self.qos("latched"), track=False)
-        self.reader(DISCOVERY_INFO, info, self._on_discovery_info, qos="latched", raw_name=True, track=False)
+        self._info_writer = self._writer_raw(DISCOVERY_INFO, info, self.qos("latched", depth=1), track=False)
+        # every participant's info is one keyless instance: a deep history keeps each until it is taken, and the
+        # node's own are not read back
+        self.reader(DISCOVERY_INFO, info, self._on_discovery_info, qos="latched", depth=100, raw_name=True,
+                    track=False, ignore_local=True)
         from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsParticipant, BuiltinTopicDcpsPublication
 
         self._publications = BuiltinDataReader(self.participant, BuiltinTopicDcpsPublication)
@@ -159,7 +162,7 @@ class Ros2Context:
     # -- QoS and entities ---------------------------------------------------------------------------------------
     def qos(self, profile: str, depth: int = 10, type_hash: str | None = None, ignore_local: bool = False):
         """``sensor`` (best-effort, volatile, keep-last ``depth``), ``default`` (reliable, volatile, keep-last
-        ``depth``) or ``latched`` (reliable, transient-local, keep-last 1); all XCDR1; ``ignore_local``: a reader
+        ``depth``) or ``latched`` (reliable, transient-local, keep-last ``depth``: 1 for writers); all XCDR1; ``ignore_local``: a reader
         that does not see this participant's own writers."""
         from cyclonedds.util import duration
 
@@ -172,7 +175,7 @@ class Ros2Context:
                          Policy.History.KeepLast(depth)]
         elif profile == "latched":
             policies += [Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.Durability.TransientLocal,
-                         Policy.History.KeepLast(1)]
+                         Policy.History.KeepLast(depth)]
         else:
             raise ValueError(profile)
         if type_hash is not None:
@@ -206,14 +209,14 @@ class Ros2Context:
         return writer
 
     def reader(self, name: str, cls, callback: Callable, qos: str = "default", depth: int = 10, *,
-               raw_name: bool = False, track: bool = True):
+               raw_name: bool = False, track: bool = True, ignore_local: bool = True):
         """A reader on ROS 2 topic ``name``; ``callback(message)`` is called from the context's thread for every
         sample taken (:meth:`start`)."""
         from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState
         from cyclonedds.sub import DataReader
 
         reader = DataReader(self.participant, self._topic(name, cls, raw_name),
-                            qos=self.qos(qos, depth, _type_hash(cls, self.distro), ignore_local=track))
+                            qos=self.qos(qos, depth, _type_hash(cls, self.distro), ignore_local=ignore_local))
         condition = ReadCondition(reader, SampleState.NotRead | ViewState.Any | InstanceState.Alive)
         self._waitset.attach(condition)
         self._readers.append((reader, condition, callback))
@@ -391,7 +394,7 @@ class Ros2Transport:
         self._contact = context.writer(CONTACT, msg.WrenchStamped)
         self._marker = context.writer(MARKER, msg.Marker)
         self._diagnostics = context.writer(DIAGNOSTICS, msg.DiagnosticArray)
-        self._payload_estimate = context.writer(PAYLOAD_ESTIMATE, msg.Inertia, qos="latched")
+        self._payload_estimate = context.writer(PAYLOAD_ESTIMATE, msg.Inertia, qos="latched", depth=1)
         self._command = context.writer(self.topic_command, msg.JointTrajectory)
         self._own_writer = self._command.guid.bytes
         self._playback = TrajectoryPlayback(node.names)
@@ -521,8 +524,15 @@ class Ros2Transport:
         return None
 
     def other_commanders(self) -> list[str]:
-        return sorted({name or f"writer {guid.hex()}" for guid, name in self.context.writers_of(self.topic_command)
-                       if guid != self._own_writer})
+        """Other writers of the controller's topic, by node name (from their ros_discovery_info; a writer whose
+        node has not announced itself within 2 s is named by its GUID)."""
+        deadline = time.monotonic() + 2.0
+        while True:
+            writers = [(guid, name) for guid, name in self.context.writers_of(self.topic_command)
+                       if guid != self._own_writer]
+            if all(name is not None for _, name in writers) or time.monotonic() >= deadline:
+                return sorted({name or f"writer {guid.hex()}" for guid, name in writers})
+            time.sleep(0.1)
 
 
 def run_ros2_node(robot, detector, *, joint_states: str = "/joint_states",
