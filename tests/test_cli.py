@@ -203,3 +203,49 @@ def test_an_interrupted_calibration_is_one_line_and_writes_nothing(tmp_path):
                                      str(tmp_path / "d.json")], 4.0, "SIGINT")  # within its ~10 s of calibration
     assert code == 130 and "interrupted: the calibration did not finish" in err and "Traceback" not in err, err
     assert not (tmp_path / "d.json").exists()
+
+
+def _simulated_log(tmp_path, robot: str, fmt: str = "npz") -> str:
+    out = tmp_path / (f"{robot}.npz" if fmt == "npz" else f"{robot}.bag")
+    args = ("--out", str(out)) if fmt == "npz" else ("--bag", str(out))
+    result = run("simulate", "--robot", robot, "--scenario", "free", "--duration", "3", "--rate", "100", *args)
+    assert result.returncode == 0, result.stderr
+    return str(out)
+
+
+def test_info_on_a_recording_summarizes_it(tmp_path):
+    """`info FILE` on a bag or an .npz log: topics, the joint-state topic, joints, samples, rate, gaps and the known
+    robots it matches; a file that is neither a URDF nor a recording is one line (no C++ parser's error)."""
+    bag = _simulated_log(tmp_path, "baxter_left", "bag")
+    result = run("info", bag, "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["kind"] == "ROS 1 bag" and summary["joint_states_topic"] == "/robot/joint_states"
+    topics = {t["topic"]: t for t in summary["topics"]}
+    assert topics["/robot/joint_states"]["type"] == "sensor_msgs/msg/JointState"
+    assert topics["/robot/joint_states"]["messages"] == summary["samples"] == 300
+    assert abs(summary["rate_hz"] - 100.0) < 0.5 and abs(summary["duration_s"] - 2.99) < 0.02
+    assert summary["robots"] == ["baxter_left", "baxter_right"] and "left_s1" in summary["joints"]
+    npz = _simulated_log(tmp_path, "ur5")
+    table = subprocess.run([sys.executable, "-m", "torquewatch", "info", npz], capture_output=True, text=True,
+                           timeout=120, env={**os.environ, "COLUMNS": "80"})
+    assert table.returncode == 0, table.stderr
+    assert "shoulder_pan_joint" in table.stdout and "known robots it matches: ur3, ur5, ur10" in table.stdout
+    other = tmp_path / "notes.txt"
+    other.write_text("not a robot\n")
+    refused = run("info", str(other))
+    assert refused.returncode == 1 and "neither a URDF nor a recording" in refused.stderr
+    assert "XML" not in refused.stderr and "Traceback" not in refused.stderr
+
+
+def test_replay_without_robot_takes_it_from_the_joint_names(tmp_path):
+    """A Panda log replays without --robot (one known robot matches) and says so; a UR log, whose joints three UR
+    models share, names them and asks for --robot."""
+    panda = _simulated_log(tmp_path, "panda")
+    result = run("replay", panda, "--json")
+    assert result.returncode == 0, result.stderr
+    assert "robot: panda" in result.stderr and json.loads(result.stdout)["samples"] == 300
+    ur = _simulated_log(tmp_path, "ur5")
+    ambiguous = run("replay", ur)
+    assert ambiguous.returncode == 1 and "ur3, ur5, ur10" in ambiguous.stderr and "--robot" in ambiguous.stderr
+    assert run("replay", ur, "--robot", "ur5", "--json").returncode == 0

@@ -60,15 +60,24 @@ def _print_json(payload: dict) -> None:
 
 @app.command()
 def info(
-    robot: str = typer.Argument("baxter_left", help="Known robot name or URDF path."),
+    robot: str = typer.Argument("baxter_left", help="Known robot name or URDF path; or a recording (ROS 1 .bag, "
+                                "ROS 2 bag folder, .npz log) to summarize."),
     base: Optional[str] = typer.Option(None, help="Base link of the chain."),
     tip: Optional[str] = typer.Option(None, help="Tip link of the chain."),
-    as_json: bool = typer.Option(False, "--json", help="Print the model as JSON on stdout."),
+    as_json: bool = typer.Option(False, "--json", help="Print the model (or the recording's summary) as JSON."),
 ) -> None:
-    """Show a robot model: joints, limits, link masses and gravity torques at reference poses."""
+    """Show a robot model (joints, limits, link masses, gravity torques at reference poses) or summarize a
+    recording (topics, joints, duration, rate, gaps, the known robots it matches)."""
     from . import _kernels
-    from .model import load_robot
+    from .io.summary import is_recording
+    from .model import known_robots, load_robot
 
+    path = Path(robot)
+    if robot not in known_robots() and is_recording(path):
+        _info_recording(path, as_json)
+        return
+    if robot not in known_robots() and path.exists() and (path.is_dir() or path.suffix.lower() not in (".urdf", ".xml")):
+        raise InputError(f"info: {robot!r} is neither a URDF nor a recording (.bag, ROS 2 bag folder, .npz)")
     model = load_robot(robot, base=base, tip=tip)
     poses = model.named_poses
     gravity = {name: model.gravity(q) for name, q in poses.items()}
@@ -103,6 +112,34 @@ def info(
         gtable.add_row(model.joint_names[j], *(f"{gravity[name][j]:+.3f}" for name in poses))
     out_console.print(gtable)
     out_console.print(kernels_line)
+
+
+def _info_recording(path: Path, as_json: bool) -> None:
+    from .io.summary import describe_recording
+
+    summary = describe_recording(path)
+    if as_json:
+        _print_json(summary)
+        return
+    if summary["topics"] is not None:
+        table = Table(title=f"{summary['kind']} {path.name}: {len(summary['topics'])} topics")
+        table.add_column("topic", overflow="fold")
+        table.add_column("type", overflow="fold")
+        table.add_column("messages", justify="right")
+        for topic in summary["topics"]:
+            table.add_row(topic["topic"], topic["type"], str(topic["messages"]))
+        out_console.print(table)
+    rate = summary["rate_hz"]
+    gaps = ", ".join(f"{1000 * g:.1f}" for g in summary["largest_gaps_s"]) or "—"
+    lines = [f"{summary['kind']} {path}" if summary["topics"] is None else None,
+             f"joint states: {summary['joint_states_topic']}" if summary["joint_states_topic"] else None,
+             f"joints ({len(summary['joints'])}): {', '.join(summary['joints']) or 'none'}",
+             f"{summary['samples']} samples over {summary['duration_s']:.3f} s"
+             + (f", median rate {rate:.1f} Hz" if rate else "") + f"; largest gaps (ms): {gaps}",
+             "known robots it matches: " + (", ".join(summary["robots"]) or "none (give --robot with a URDF)")]
+    for line in lines:
+        if line:
+            out_console.print(line, highlight=False, soft_wrap=True)
 
 
 @app.command()
@@ -395,7 +432,8 @@ def calibrate(
                                   "before setting thresholds."),
     spring_joint: Optional[list[str]] = typer.Option(None, help="A joint with a parallel spring (repeatable; "
                                                      "default: the robot's, Baxter's s1; 'none' for none)."),
-    robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    robot: Optional[str] = typer.Option(None, help="Known robot name or URDF path (default: the known robot whose "
+                                        "joints the log carries; Baxter's left arm when both arms are there)."),
     topic: Optional[str] = typer.Option(None, help="Joint-state topic of the bags (default: the first "
                                         "sensor_msgs/JointState topic carrying all the robot's joints)."),
     payload_kg: Optional[float] = typer.Option(None, help=PAYLOAD_KG_HELP),
@@ -415,11 +453,10 @@ def calibrate(
     from rich.progress import Progress
 
     from .detect import make_detector
-    from .model import load_robot
 
-    model = load_robot(robot)
-    det = make_detector(detector, model)
     _log_to_stderr()
+    model = _robot_for_logs(robot, log_files)
+    det = make_detector(detector, model)
     springs = None if not spring_joint else tuple(j for j in spring_joint if j.lower() != "none")
     payload = _payload_option(payload_kg, payload_com)
     try:
@@ -470,7 +507,8 @@ def replay(
     log_file: Path = typer.Argument(..., help="Log to replay: .npz, a ROS 1 .bag or a ROS 2 bag folder."),
     detector: Optional[str] = typer.Option(None, help="Detector with default parameters (default: momentum_observer)."),
     config: Optional[Path] = typer.Option(None, help="Calibrated detector configuration (from `calibrate`)."),
-    robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    robot: Optional[str] = typer.Option(None, help="Known robot name or URDF path (default: the known robot whose "
+                                        "joints the log carries; Baxter's left arm when both arms are there)."),
     topic: Optional[str] = typer.Option(None, help="Joint-state topic of a bag (default: the first "
                                         "sensor_msgs/JointState topic carrying all the robot's joints)."),
     payload_kg: Optional[float] = typer.Option(None, help=PAYLOAD_KG_HELP),
@@ -487,12 +525,11 @@ def replay(
     import numpy as np
 
     from .detect import DEFAULT_DETECTOR, load_detector, make_detector
-    from .model import load_robot
 
     if detector is not None and config is not None:
         raise InputError("detector, config: give one of them")
-    model = load_robot(robot)
     _log_to_stderr()
+    model = _robot_for_logs(robot, [log_file], config)
     log = _with_announced_payload(_load_log(log_file, model, topic, task_topic, payload_states),
                                   _payload_option(payload_kg, payload_com))
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
@@ -579,7 +616,8 @@ def payload(
                                           "model is the arm without the load."),
     detector: Optional[str] = typer.Option(None, help="Detector with default parameters, without --config "
                                            "(default: momentum_observer)."),
-    robot: str = typer.Option("baxter_left", help="Known robot name or URDF path."),
+    robot: Optional[str] = typer.Option(None, help="Known robot name or URDF path (default: the known robot whose "
+                                        "joints the log carries; Baxter's left arm when both arms are there)."),
     topic: Optional[str] = typer.Option(None, help="Joint-state topic of a bag."),
     start: Optional[float] = typer.Option(None, "--from", help="Window start (s from the log's first sample; "
                                           "default: its start)."),
@@ -592,12 +630,11 @@ def payload(
     does live, with its load model empty)."""
     from .detect import DEFAULT_DETECTOR, load_detector, make_detector
     from .detect.payload import estimate_payload_in
-    from .model import load_robot
 
     if detector is not None and config is not None:
         raise InputError("detector, config: give one of them")
-    model = load_robot(robot)
     _log_to_stderr()
+    model = _robot_for_logs(robot, [log_file], config)
     det = load_detector(config, model) if config is not None else make_detector(detector or DEFAULT_DETECTOR, model)
     try:
         with _TerminateAsInterrupt():
@@ -1079,6 +1116,35 @@ def ros2_sim(
     err_console.print(f"ros2-sim {model.name} {scenario}: {result['targets_reached']} targets reached, "
                       f"{result['commands']['position']} trajectories taken, {result['commands']['ignored']} "
                       "rejected" + (f"; wrote {summary}" if summary else ""))
+
+
+def _robot_for_logs(robot: str | None, log_files, config: Path | None = None):
+    """``--robot``; without it, the robot of ``config`` (a known name), else the known robot whose joints the first
+    log carries (said on stderr): Baxter's left arm when both of Baxter's arms are there, as before."""
+    import logging
+
+    from .io.summary import recording_joint_names
+    from .model import known_robots, load_robot, robots_matching, robot_for_joints
+
+    if robot is not None:
+        return load_robot(robot)
+    if config is not None and config.exists():
+        try:
+            named = json.loads(config.read_text()).get("robot")
+        except (ValueError, OSError, AttributeError):
+            named = None
+        if named in known_robots():
+            return load_robot(named)
+    names = recording_joint_names(log_files[0])
+    matches = robots_matching(names)
+    if len(matches) > 1 and "baxter_left" in matches:
+        others = [m for m in matches if m != "baxter_left"]
+        logging.getLogger("torquewatch").info("robot: baxter_left (the log also carries %s: --robot chooses)",
+                                              ", ".join(others))
+        return load_robot("baxter_left")
+    name = robot_for_joints(names)
+    logging.getLogger("torquewatch").info("robot: %s (from the log's joint names)", name)
+    return load_robot(name)
 
 
 def _log_to_stderr() -> None:

@@ -103,6 +103,46 @@ def known_robots() -> dict[str, str]:
     return {name: entry.description for name, entry in _KNOWN.items()}
 
 
+def robots_matching(joint_names) -> list[str]:
+    """The known robots (:func:`known_robots`) whose joints all appear in ``joint_names`` (e.g. a recording's),
+    in the order of :func:`known_robots`; a robot whose model cannot be loaded here is left out."""
+    present = set(joint_names)
+    if not present:
+        return []
+    matches = []
+    for name in _KNOWN:
+        try:
+            joints = _known_joint_names(name)
+        except InputError:
+            continue
+        if set(joints) <= present:
+            matches.append(name)
+    return matches
+
+
+_JOINT_NAMES_CACHE: dict[str, tuple[str, ...]] = {}
+
+
+def _known_joint_names(name: str) -> tuple[str, ...]:
+    if name not in _JOINT_NAMES_CACHE:
+        _JOINT_NAMES_CACHE[name] = tuple(load_robot(name).joint_names)
+    return _JOINT_NAMES_CACHE[name]
+
+
+def robot_for_joints(joint_names, *, what: str = "log") -> str:
+    """The one known robot whose joints ``joint_names`` carries (``--robot`` left out); an :class:`InputError`
+    naming the candidates when several match, or the joints found when none does."""
+    matches = robots_matching(joint_names)
+    if len(matches) == 1:
+        return matches[0]
+    if len(matches) > 1:
+        raise InputError(f"robot: the {what}'s joints match several known robots ({', '.join(matches)}): "
+                         "give --robot")
+    shown = ", ".join(list(joint_names)[:8]) + (" …" if len(joint_names) > 8 else "")
+    raise InputError(f"robot: the {what}'s joints ({shown or 'none'}) match no known robot "
+                     f"({', '.join(_KNOWN)}): give --robot with its URDF")
+
+
 def _example_robot_data_dir() -> Path:
     candidates = [Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "share" / "example-robot-data"]
     candidates += [Path(p) / "share" / "example-robot-data" for p in os.environ.get("CMAKE_PREFIX_PATH", "").split(":") if p]
