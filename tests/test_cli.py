@@ -12,7 +12,8 @@ def run(*args: str) -> subprocess.CompletedProcess:
 def test_info_table():
     result = run("info", "baxter_left")
     assert result.returncode == 0, result.stderr
-    assert "left_s1" in result.stdout and "19.71082" in result.stdout and "neutral" in result.stdout
+    assert "without 'left_'" in result.stdout and "│ s1 " in result.stdout and "19.711" in result.stdout
+    assert "neutral" in result.stdout
 
 
 def test_info_json():
@@ -249,3 +250,43 @@ def test_replay_without_robot_takes_it_from_the_joint_names(tmp_path):
     ambiguous = run("replay", ur)
     assert ambiguous.returncode == 1 and "ur3, ur5, ur10" in ambiguous.stderr and "--robot" in ambiguous.stderr
     assert run("replay", ur, "--robot", "ur5", "--json").returncode == 0
+
+
+def _run80(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "torquewatch", *args], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "COLUMNS": "80"})
+
+
+def _no_cut_names(text: str, names) -> None:
+    assert "…" not in text, text
+    for name in names:
+        assert name in text, (name, text)
+
+
+def test_tables_keep_whole_names_at_80_columns(tmp_path):
+    """At COLUMNS=80 no table cuts a joint or link name: the prefix all rows share is said in the title and dropped,
+    what is left is never cut (info, replay, calibrate, sensitivity)."""
+    from torquewatch.model import load_robot
+
+    baxter, ur5 = load_robot("baxter_left"), load_robot("ur5")
+    short = [n.removeprefix("left_") for n in baxter.link_names]
+    result = _run80("info", "baxter_left")
+    assert result.returncode == 0 and "without 'left_'" in result.stdout
+    _no_cut_names(result.stdout, short + [n.removeprefix("left_") for n in baxter.joint_names])
+    result = _run80("info", "ur5")
+    assert result.returncode == 0
+    _no_cut_names(result.stdout, ur5.joint_names + ur5.link_names)
+    free = _simulated_log(tmp_path, "baxter_left")
+    config = tmp_path / "c.json"
+    calibrated = _run80("calibrate", free, "--out", str(config), "--no-identify")
+    assert calibrated.returncode == 0, calibrated.stderr
+    _no_cut_names(calibrated.stderr, [n.removeprefix("left_") for n in baxter.joint_names])
+    push = tmp_path / "push.npz"
+    assert run("simulate", "--scenario", "push", "--duration", "8", "--out", str(push)).returncode == 0
+    replayed = _run80("replay", str(push))
+    assert replayed.returncode == 0 and "without 'left_'" in replayed.stdout
+    assert "…" not in replayed.stdout
+    mapped = _run80("sensitivity", "--detector", "momentum_observer", "--no-calibrate", "--pose", "neutral", "--out",
+                    str(tmp_path / "map"))
+    assert mapped.returncode == 0, mapped.stderr
+    _no_cut_names(mapped.stdout, short)

@@ -4,13 +4,48 @@ to stdout (``--json``) or ``--out``, logs to stderr, and library errors exit 1 w
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 from rich.console import Console
-from rich.table import Table
+from rich.table import Table as _RichTable
+
+
+class Table(_RichTable):
+    """rich's Table with cells that wrap instead of ending in an ellipsis: every name stays whole at 80 columns."""
+
+    def add_column(self, *args, **kwargs) -> None:
+        kwargs.setdefault("overflow", "fold")
+        super().add_column(*args, **kwargs)
+
+
+def _common_prefix(names) -> str:
+    """The prefix all ``names`` share, up to and including its last ``_`` (``left_`` for Baxter's left arm's joints
+    and links); "" when there is none or a name would be left empty."""
+    names = list(names)
+    if len(names) < 2:
+        return ""
+    prefix = os.path.commonprefix(names)
+    prefix = prefix[: prefix.rfind("_") + 1]
+    return prefix if prefix and all(len(n) > len(prefix) for n in names) else ""
+
+
+def _drop_prefix(name: str, prefix: str) -> str:
+    return name[len(prefix):] if prefix and name.startswith(prefix) else name
+
+
+def _number_column(table: "Table", header: str, values) -> None:
+    """A right-aligned column whose numbers are never cut nor wrapped (its header may wrap)."""
+    table.add_column(header, justify="right", min_width=max(len(v) for v in values), overflow="fold")
+
+
+def _name_column(table: "Table", header: str, names) -> None:
+    """A column of names that is never cut nor wrapped: as wide as its longest name (the others give way)."""
+    width = max([len(header), *(len(n) for n in names)])
+    table.add_column(header, no_wrap=True, min_width=width, overflow="fold")
 
 from .samples import InputError
 
@@ -95,22 +130,40 @@ def info(
             "gravity": {name: g.tolist() for name, g in gravity.items()},
         })
         return
-    table = Table(title=f"{model.name}: {model.nq} joints, moving mass {model.link_masses.sum():.5f} kg")
-    for column in ("#", "joint", "link", "lower (rad)", "upper (rad)", "vel (rad/s)", "effort (N·m)",
-                   "damping (N·m·s/rad)", "link mass (kg)"):
-        table.add_column(column, justify="left" if column in ("joint", "link") else "right")
+    joint_prefix, link_prefix = _common_prefix(model.joint_names), _common_prefix(model.link_names)
+    joints = [_drop_prefix(n, joint_prefix) for n in model.joint_names]
+    links = [_drop_prefix(n, link_prefix) for n in model.link_names]
+    dropped = sorted({p for p in (joint_prefix, link_prefix) if p})
+    table = Table(title=f"{model.name}: {model.nq} joints, moving mass {model.link_masses.sum():.3f} kg"
+                  + (f" (names without {', '.join(repr(p) for p in dropped)})" if dropped else ""))
+    table.add_column("#", justify="right", no_wrap=True)
+    _name_column(table, "joint", joints)
+    _name_column(table, "link", links)
+    table.add_column("mass (kg)", justify="right", no_wrap=True)
     for j in range(model.nq):
-        table.add_row(str(j + 1), model.joint_names[j], model.link_names[j], f"{model.position_lower[j]:.4f}",
-                      f"{model.position_upper[j]:.4f}", f"{model.velocity_limit[j]:.2f}",
-                      f"{model.effort_limit[j]:.1f}", f"{model.damping[j]:.2f}", f"{model.link_masses[j]:.5f}")
+        table.add_row(str(j + 1), joints[j], links[j], f"{model.link_masses[j]:.3f}")
     out_console.print(table)
-    gtable = Table(title="Gravity torque g(q) (N·m) at reference poses")
-    gtable.add_column("joint")
-    for name, q in poses.items():
-        gtable.add_column(f"{name}\nq = [{', '.join(f'{v:.2f}' for v in q)}]", justify="right")
+    limits = Table(title="Joint limits and damping")
+    _name_column(limits, "joint", joints)
+    cells = {"lower (rad)": [f"{v:.3f}" for v in model.position_lower],
+             "upper (rad)": [f"{v:.3f}" for v in model.position_upper],
+             "velocity (rad/s)": [f"{v:.2f}" for v in model.velocity_limit],
+             "effort (N·m)": [f"{v:.1f}" for v in model.effort_limit],
+             "damping (N·m·s/rad)": [f"{v:.2f}" for v in model.damping]}
+    for header, values in cells.items():
+        _number_column(limits, header, values)
     for j in range(model.nq):
-        gtable.add_row(model.joint_names[j], *(f"{gravity[name][j]:+.3f}" for name in poses))
+        limits.add_row(joints[j], *(values[j] for values in cells.values()))
+    out_console.print(limits)
+    gtable = Table(title="Gravity torque g(q) (N·m) at reference poses (q: below)")
+    _name_column(gtable, "joint", joints)
+    for name in poses:
+        gtable.add_column(name, justify="right")
+    for j in range(model.nq):
+        gtable.add_row(joints[j], *(f"{gravity[name][j]:+.3f}" for name in poses))
     out_console.print(gtable)
+    for name, q in poses.items():
+        out_console.print(f"{name}: q = [{', '.join(f'{v:.2f}' for v in q)}] rad", highlight=False)
     out_console.print(kernels_line)
 
 
@@ -482,10 +535,15 @@ def calibrate(
         return
     table = Table(title=f"{detector} calibrated on {calibration.trials} trial(s), {calibration.samples} samples "
                         f"({calibration.duration_s / 60:.1f} min)")
-    for column in ("joint", "noise", "nominal RMS", "fit RMS", "held-out RMS", "offset"):
-        table.add_column(column + ("" if column == "joint" else " (N·m)"), justify="left" if column == "joint" else "right")
     c = calibration
-    for j, name in enumerate(model.joint_names):
+    prefix = _common_prefix(model.joint_names)
+    joints = [_drop_prefix(n, prefix) for n in model.joint_names]
+    if prefix:
+        table.title += f"; joints without {prefix!r}"
+    _name_column(table, "joint", joints)
+    for column in ("noise", "nominal RMS", "fit RMS", "held-out RMS", "offset"):
+        table.add_column(column + " (N·m)", justify="right", min_width=6)
+    for j, name in enumerate(joints):
         table.add_row(name, f"{c.noise_nm[j]:.3f}", f"{c.rms_before_nm[j]:.2f}", f"{c.rms_in_sample_nm[j]:.3f}",
                       f"{c.rms_after_nm[j]:.3f}", f"{c.torque_offset[j]:+.2f}")
     err_console.print(table)
@@ -583,14 +641,19 @@ def replay(
         _print_json(result)
         return
     table = Table(title=f"{det.kind} over {log_file} ({len(log)} samples, {log.duration:.1f} s)")
-    for column in ("t (s)", "link", "|F| (N)", "score", "cause"):
+    shown_links = [d["link"] or (d.get("fault") or "—") for d in detections]
+    link_prefix = _common_prefix(model.link_names)
+    table.add_column("t (s)", justify="right", no_wrap=True)
+    _name_column(table, "link" + (f" (without {link_prefix!r})" if link_prefix else ""),
+                 [_drop_prefix(n, link_prefix) for n in shown_links] or ["—"])
+    for column in ("|F| (N)", "score", "cause"):
         table.add_column(column, justify="right")
     for d in detections:
         force = "—" if d["force"] is None else f"{np.linalg.norm(d['force']):.1f}"
         cause = d["cause"] or "—"
         if d["cause"] == "payload" and d["payload_kg"] is not None:
             cause = f"payload {d['payload_kg']:.2f} kg"
-        table.add_row(f"{d['t']:.2f}", d["link"] or (d.get("fault") or "—"), force,
+        table.add_row(f"{d['t']:.2f}", _drop_prefix(d["link"] or (d.get("fault") or "—"), link_prefix), force,
                       "—" if d["score"] is None else f"{d['score']:.3g}", cause)
     out_console.print(table if detections else f"no detection in {log_file}")
     for d in detections:
@@ -863,10 +926,14 @@ def sensitivity(
         return
     table = Table(title=f"{det.kind}: minimum detectable force (N) over each link's surface "
                   f"({'calibrated' if summary['calibrated'] else 'uncalibrated'}, {len(poses)} pose(s))")
-    for column in ("link", "normal median", "normal p90", "worst median", "worst p90", f"> {summary['unfelt_n']:g} N"):
-        table.add_column(column, justify="left" if column == "link" else "right")
+    prefix = _common_prefix(summary["links"])
+    if prefix:
+        table.title += f"; links without {prefix!r}"
+    _name_column(table, "link", [_drop_prefix(link, prefix) for link in summary["links"]])
+    for column in ("normal median", "normal p90", "worst median", "worst p90", f"> {summary['unfelt_n']:g} N"):
+        table.add_column(column, justify="right", min_width=5)
     for link, entry in summary["links"].items():
-        table.add_row(link, *(_number(entry[d][q]) for d in ("normal", "worst") for q in ("median_n", "p90_n")),
+        table.add_row(_drop_prefix(link, prefix), *(_number(entry[d][q]) for d in ("normal", "worst") for q in ("median_n", "p90_n")),
                       f"{100 * entry['unfelt_share']:.0f} %")
     out_console.print(table)
     out_console.print(f"method: {summary['method']}", highlight=False)

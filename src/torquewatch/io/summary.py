@@ -61,7 +61,7 @@ def recording_joint_names(path: str | Path) -> tuple[str, ...]:
     """The joints a recording carries (a bag: those of its joint-state topic with the most joints)."""
     path = Path(path)
     if not path.exists():
-        raise InputError(f"log: no such file {str(path)!r}")
+        raise InputError(f"{'log' if path.suffix == '.npz' else 'bag'}: no such file {str(path)!r}")
     if path.suffix == ".npz":
         from .logs import read_log
 
@@ -78,7 +78,7 @@ def describe_recording(path: str | Path) -> dict:
 
     path = Path(path)
     if not path.exists():
-        raise InputError(f"log: no such file {str(path)!r}")
+        raise InputError(f"{'log' if path.suffix == '.npz' else 'bag'}: no such file {str(path)!r}")
     if path.suffix == ".npz":
         from .logs import read_log
 
