@@ -149,19 +149,191 @@ def _compare(ours: Callable[[], object], reference: Callable[[], object], repeat
     return best_ours, best_ref
 
 
+# -- the benchmarks, all declared here: kernels above, detector updates and the simulator below ------------------
+from .detect.dynamics_pf import ContactLocator, reference_update  # noqa: E402  (bench sits above detect and sim)
+from .detect.filters import lowpass_gain  # noqa: E402
+from .detect.momentum_observer import MomentumObserver  # noqa: E402
+from .detect.residual import TorqueResidual  # noqa: E402
+from .detect.seed_pf import SeedParticleFilter, reference_step  # noqa: E402
+from .samples import Sample  # noqa: E402
+
+
+# -- seed_pf
+@register_benchmark("seed_pf_update")
+def _bench_seed_pf(robot, n: int, rng: np.random.Generator):
+    q = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    tau = robot.gravity(q) + rng.normal(scale=0.5, size=robot.nq)
+    detector = SeedParticleFilter(robot, n_particles=n, settle_time=0.0)
+    t = [0.0]
+
+    def ours() -> None:
+        t[0] += 0.01
+        detector.update(Sample(t=t[0], q=q, qd=np.zeros(robot.nq), tau=tau))
+
+    model = robot.pin_model
+    data = model.createData()
+    step = [0]
+
+    def reference() -> None:
+        step[0] += 1
+        reference_step(model, data, q, tau, sigma_q=0.0087, sigma_tau=0.5, n_particles=n, seed=0, step=step[0])
+
+    ours()
+    return ours, reference
+
+
+# -- momentum_observer
+@register_benchmark("momentum_observer_update", sizes=(1,))
+def _bench_momentum_observer(robot, n: int, rng: np.random.Generator):
+    """One sample of a moving arm (``update``: checks, observer, thresholds, the decision); reference: the
+    observer's own arithmetic on Pinocchio (CRBA, Coriolis matrix, gravity) in a Python loop."""
+    import pinocchio as pin
+
+    next_sample = detector_stream(robot, rng)
+    detector = MomentumObserver(robot, threshold_nm=5.0)  # above this stream's unmodelled friction: no alarm
+    model = robot.pin_model
+    data = model.createData()
+    state = {"p": np.zeros(robot.nq), "beta": np.zeros(robot.nq), "r": np.zeros(robot.nq)}
+    gain, dt = detector.params["gain"], 0.01
+
+    def reference() -> None:
+        sample = next_sample()
+        q, qd = sample.q, sample.qd
+        mass = pin.crba(model, data, q)
+        mass = np.triu(mass) + np.triu(mass, 1).T
+        momentum = mass @ qd
+        beta = sample.tau + pin.computeCoriolisMatrix(model, data, q, qd).T @ qd \
+            - pin.computeGeneralizedGravity(model, data, q) - robot.damping * qd
+        a = 1.0 - np.exp(-gain * dt)
+        state["r"] += a * ((momentum - state["p"]) / dt - 0.5 * (beta + state["beta"]) - state["r"])
+        state["p"], state["beta"] = momentum, beta
+        bool(np.any(np.abs(state["r"]) > 2.5))
+
+    return (lambda: detector.update(next_sample())), reference
+
+
+# -- dynamics_pf
+@register_benchmark("dynamics_pf_update")
+def _bench_dynamics_pf(robot, n: int, rng: np.random.Generator):
+    from .detect.contact import ContactFitSettings
+
+    q = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    measured = rng.normal(scale=2.0, size=robot.nq)
+    sigma = np.full(robot.nq, 0.5)
+    locator = ContactLocator(robot, n_particles=n)
+    locator.update(q, measured, sigma)
+
+    def ours() -> None:  # the update and its estimate
+        locator.update(q, measured, sigma)
+
+    link, point = locator.particles
+    settings = ContactFitSettings()
+    step = [0]
+
+    def reference() -> None:
+        step[0] += 1
+        reference_update(robot, q, measured, sigma, link, point, diffusion=0.01, birth_fraction=0.1,
+                         settings=settings, seed=0, step=step[0])
+
+    return ours, reference
+
+
+# -- residual
+@register_benchmark("residual_update", sizes=(1,))
+def _bench_residual(robot, n: int, rng: np.random.Generator):
+    """One sample of a moving arm (``update``: checks, filters, inverse dynamics, thresholds, the decision);
+    reference: the same filters and Pinocchio's RNEA in a Python loop."""
+    import pinocchio as pin
+
+    next_sample = detector_stream(robot, rng)
+    detector = TorqueResidual(robot, threshold_nm=5.0)  # above this stream's unmodelled friction: no alarm
+    model = robot.pin_model
+    data = model.createData()
+    first = next_sample()
+    state = {"qd": first.qd.copy(), "qdd": np.zeros(robot.nq), "tau": first.tau.copy()}
+    a, dt = lowpass_gain(detector.params["cutoff_hz"], 0.01), 0.01
+
+    def reference() -> None:
+        sample = next_sample()
+        qd_prev = state["qd"]
+        state["qd"] = qd_prev + a * (sample.qd - qd_prev)
+        state["qdd"] += a * ((state["qd"] - qd_prev) / dt - state["qdd"])
+        state["tau"] += a * (sample.tau - state["tau"])
+        predicted = pin.rnea(model, data, sample.q, state["qd"], state["qdd"]) + robot.damping * state["qd"]
+        bool(np.any(np.abs(predicted - state["tau"]) > 2.5))
+
+    return (lambda: detector.update(next_sample())), reference
+
+
+def moving_simulator(robot: Robot, rng: np.random.Generator):
+    from .sim import ArmSimulator, SimConfig, random_targets
+
+    start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    target = random_targets(robot, rng, 1, start=start)[0]
+    config = SimConfig(seed=int(rng.integers(1 << 30)))
+    return ArmSimulator(robot, config, start=start), start, target
+
+@register_benchmark("mujoco_step")
+def _bench_mujoco_step(robot: Robot, n: int, rng: np.random.Generator):
+    """MuJoCo's own ``mj_step``, n steps in one call on the simulator's mjModel/mjData during a move (the servo's
+    actuators, the joints' friction loss): the physics' limit for ``simulate``; reference as for simulate."""
+    import mujoco
+
+    sim, start, target = moving_simulator(robot, rng)
+    sim.command(target)
+    sim.advance()
+    state = np.empty(mujoco.mj_stateSize(sim.model, mujoco.mjtState.mjSTATE_INTEGRATION))
+    mujoco.mj_getState(sim.model, sim.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+
+    def ours() -> None:  # every call from the same state (a move in progress), n steps in one call
+        mujoco.mj_setState(sim.model, sim.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_step(sim.model, sim.data, nstep=n)
+
+    return ours, _aba_reference(robot, sim, start, target, n)
+
+@register_benchmark("simulate")
+def _bench_simulate(robot: Robot, n: int, rng: np.random.Generator):
+    """n physics steps (1 kHz, Baxter-like servo, a move in progress, samples at 100 Hz); reference: the
+    same servo loop integrated with Pinocchio's ABA (semi-implicit Euler) in Python."""
+    sim, start, target = moving_simulator(robot, rng)
+    targets = [target, start]
+
+    def ours() -> None:  # the simulator is built once; every call commands the next move
+        sim.command(targets[0])
+        targets.reverse()
+        for _ in range(n // sim._steps_per_sample):
+            sim.advance()
+
+    return ours, _aba_reference(robot, sim, start, target, n)
+
+def _aba_reference(robot: Robot, sim, start: np.ndarray, target: np.ndarray, n: int):
+    import pinocchio as pin
+
+    config = sim.config
+    model = robot.pin_model
+    data = model.createData()
+    gains = sim.gains
+    dt = 1.0 / config.physics_hz
+
+    def reference() -> None:
+        q, v = start.copy(), np.zeros(robot.nq)
+        for k in range(n):
+            setpoint = start + (target - start) * min(1.0, k * dt / 3.0)
+            tau = (gains.kp * (setpoint - q) - gains.kv * v + pin.computeGeneralizedGravity(model, data, q))
+            a = pin.aba(model, data, q, v, tau - robot.damping * v)
+            v = v + dt * a
+            q = q + dt * v
+
+    return reference
+
+
 def benchmark_sizes(name: str, sizes: Iterable[int] = SIZES) -> tuple[int, ...]:
     """The sizes ``name`` runs at when ``sizes`` are asked (a per-sample benchmark has its own: ``(1,)``)."""
     return _FIXED_SIZES.get(name, tuple(sizes))
 
 
 def available_benchmarks() -> list[str]:
-    """Names of the registered benchmarks (importing the detectors registers theirs)."""
-    import importlib
-    import importlib.util
-
-    for module in ("torquewatch.detect", "torquewatch.sim"):  # each registers its own benchmarks
-        if importlib.util.find_spec(module) is not None:
-            importlib.import_module(module)
+    """Names of the benchmarks (all declared in this module)."""
     return list(_BENCHMARKS)
 
 

@@ -32,7 +32,6 @@ import math
 
 import numpy as np
 
-from ..bench import register_benchmark
 from ..samples import InputError, Sample, SampleLog
 from .base import CONTACT_FRACTION, Decision, DetectionRule, Detector, Parameter, level_of
 from .calibration import threshold_for_rate
@@ -331,28 +330,3 @@ def _surface_point(surface, k: int, u1: float, u2: float) -> np.ndarray:
     rho = math.sqrt(max(0.0, 1.0 - z * z))
     direction = axis / length if length > 1e-9 else np.zeros(3)
     return start + axis + radius * (rho * ring + z * direction)
-
-
-@register_benchmark("dynamics_pf_update")
-def _bench_dynamics_pf(robot, n: int, rng: np.random.Generator):
-    from .contact import ContactFitSettings
-
-    q = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
-    measured = rng.normal(scale=2.0, size=robot.nq)
-    sigma = np.full(robot.nq, 0.5)
-    locator = ContactLocator(robot, n_particles=n)
-    locator.update(q, measured, sigma)
-
-    def ours() -> None:  # the update and its estimate
-        locator.update(q, measured, sigma)
-
-    link, point = locator.particles
-    settings = ContactFitSettings()
-    step = [0]
-
-    def reference() -> None:
-        step[0] += 1
-        reference_update(robot, q, measured, sigma, link, point, diffusion=0.01, birth_fraction=0.1,
-                         settings=settings, seed=0, step=step[0])
-
-    return ours, reference

@@ -24,7 +24,6 @@ import math
 
 import numpy as np
 
-from ..bench import detector_stream, register_benchmark
 from ..samples import Sample
 from .base import Parameter
 from .joint_torque import JOINT_PARAMETERS, JointTorqueDetector
@@ -170,32 +169,3 @@ class MomentumObserver(JointTorqueDetector):
 
     def _correlation_time(self) -> float:
         return self._observer.time_constant
-
-
-@register_benchmark("momentum_observer_update", sizes=(1,))
-def _bench_momentum_observer(robot, n: int, rng: np.random.Generator):
-    """One sample of a moving arm (``update``: checks, observer, thresholds, the decision); reference: the
-    observer's own arithmetic on Pinocchio (CRBA, Coriolis matrix, gravity) in a Python loop."""
-    import pinocchio as pin
-
-    next_sample = detector_stream(robot, rng)
-    detector = MomentumObserver(robot, threshold_nm=5.0)  # above this stream's unmodelled friction: no alarm
-    model = robot.pin_model
-    data = model.createData()
-    state = {"p": np.zeros(robot.nq), "beta": np.zeros(robot.nq), "r": np.zeros(robot.nq)}
-    gain, dt = detector.params["gain"], 0.01
-
-    def reference() -> None:
-        sample = next_sample()
-        q, qd = sample.q, sample.qd
-        mass = pin.crba(model, data, q)
-        mass = np.triu(mass) + np.triu(mass, 1).T
-        momentum = mass @ qd
-        beta = sample.tau + pin.computeCoriolisMatrix(model, data, q, qd).T @ qd \
-            - pin.computeGeneralizedGravity(model, data, q) - robot.damping * qd
-        a = 1.0 - np.exp(-gain * dt)
-        state["r"] += a * ((momentum - state["p"]) / dt - 0.5 * (beta + state["beta"]) - state["r"])
-        state["p"], state["beta"] = momentum, beta
-        bool(np.any(np.abs(state["r"]) > 2.5))
-
-    return (lambda: detector.update(next_sample())), reference

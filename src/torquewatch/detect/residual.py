@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..bench import detector_stream, register_benchmark
 from ..samples import Sample
 from .base import Parameter
 from .filters import DerivativeFilter, lowpass_gain
@@ -76,29 +75,3 @@ class TorqueResidual(JointTorqueDetector):
 
     def _correlation_time(self) -> float:
         return 1.0 / (2.0 * np.pi * self._params["cutoff_hz"])
-
-
-@register_benchmark("residual_update", sizes=(1,))
-def _bench_residual(robot, n: int, rng: np.random.Generator):
-    """One sample of a moving arm (``update``: checks, filters, inverse dynamics, thresholds, the decision);
-    reference: the same filters and Pinocchio's RNEA in a Python loop."""
-    import pinocchio as pin
-
-    next_sample = detector_stream(robot, rng)
-    detector = TorqueResidual(robot, threshold_nm=5.0)  # above this stream's unmodelled friction: no alarm
-    model = robot.pin_model
-    data = model.createData()
-    first = next_sample()
-    state = {"qd": first.qd.copy(), "qdd": np.zeros(robot.nq), "tau": first.tau.copy()}
-    a, dt = lowpass_gain(detector.params["cutoff_hz"], 0.01), 0.01
-
-    def reference() -> None:
-        sample = next_sample()
-        qd_prev = state["qd"]
-        state["qd"] = qd_prev + a * (sample.qd - qd_prev)
-        state["qdd"] += a * ((state["qd"] - qd_prev) / dt - state["qdd"])
-        state["tau"] += a * (sample.tau - state["tau"])
-        predicted = pin.rnea(model, data, sample.q, state["qd"], state["qdd"]) + robot.damping * state["qd"]
-        bool(np.any(np.abs(predicted - state["tau"]) > 2.5))
-
-    return (lambda: detector.update(next_sample())), reference

@@ -18,7 +18,6 @@ import math
 
 import numpy as np
 
-from ..bench import register_benchmark
 from ..model import spring_torque_at
 from ..samples import InputError, Sample, SampleLog
 from .base import CONTACT_FRACTION, Decision, DetectionRule, Detector, Parameter, level_of
@@ -228,26 +227,3 @@ def reference_step(model, data, q_ref: np.ndarray, tau: np.ndarray, *, sigma_q: 
     w = weights / total
     return {"log_eta": log_eta, "prior": prior, "loglik": loglik, "particles": prior[index],
             "mean": w @ prior, "predicted": w @ predicted}
-
-
-@register_benchmark("seed_pf_update")
-def _bench_seed_pf(robot, n: int, rng: np.random.Generator):
-    q = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
-    tau = robot.gravity(q) + rng.normal(scale=0.5, size=robot.nq)
-    detector = SeedParticleFilter(robot, n_particles=n, settle_time=0.0)
-    t = [0.0]
-
-    def ours() -> None:
-        t[0] += 0.01
-        detector.update(Sample(t=t[0], q=q, qd=np.zeros(robot.nq), tau=tau))
-
-    model = robot.pin_model
-    data = model.createData()
-    step = [0]
-
-    def reference() -> None:
-        step[0] += 1
-        reference_step(model, data, q, tau, sigma_q=0.0087, sigma_tau=0.5, n_particles=n, seed=0, step=step[0])
-
-    ours()
-    return ours, reference

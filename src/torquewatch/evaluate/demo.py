@@ -23,6 +23,7 @@ from ..detect import DEFAULT_DETECTOR, Calibration, Detector, make_detector
 from ..model import load_robot
 from ..reaction import Reaction
 from ..sim import ArmSimulator, HoldSpec, MoveRun, SimConfig, default_hold, random_targets, run_moves
+from .closed_loop import monitor_in_loop
 
 __all__ = ["DemoResult", "run_demo", "expected_outcome", "calibrate_on_simulated_arm", "short_link"]
 
@@ -162,8 +163,8 @@ def run_demo(*, detector: str = DEFAULT_DETECTOR, seed: int = 0, calibrate: bool
     for name, hold in (("free", None), ("hold_after_move_3", HoldSpec(hold_spec.link, hold_spec.point,
                                                                       after_move=HOLD_AFTER))):
         sim = ArmSimulator(model, config, start=start)
-        runs[name] = run_moves(sim, targets, move_time=MOVE_TIME, detector=det, halt_on_alarm=True, hold=hold,
-                               reaction=reaction, after_halt=AFTER_ALARM_S, progress=stage(f"run {name}"))
+        runs[name] = run_moves(sim, targets, move_time=MOVE_TIME, in_loop=monitor_in_loop(det, reaction), hold=hold,
+                               after_halt=AFTER_ALARM_S, progress=stage(f"run {name}"))
     summary = {"detector": detector, "seed": seed, "payload_kg": config.payload_kg, "model_error": config.model_error,
                "reaction": reaction.kind,
                "runs": [_run_summary(n, r, model, reaction) for n, r in runs.items()]}

@@ -193,11 +193,12 @@ def _reaction_outcome(robot, config, scenario: Scenario, saved: dict, reaction: 
     alarm and after it (``force_after_alarm``), or None when the first alarm is not inside a contact."""
     from ..reaction import Reaction
     from ..sim import simulate_scenario
+    from .closed_loop import monitor_in_loop
     from .metrics import force_after_alarm
 
     run = simulate_scenario(robot, scenario.kind, duration=scenario.duration, config=config,
-                            push_magnitude=PUSH_MAGNITUDE_N, detector=_configured(robot, saved),
-                            reaction=Reaction(reaction))
+                            push_magnitude=PUSH_MAGNITUDE_N,
+                            in_loop=monitor_in_loop(_configured(robot, saved), Reaction(reaction)))
     if run.detection_t is None:
         return None
     index = int(np.searchsorted(run.log.t, run.detection_t - 1e-9))

@@ -4,14 +4,11 @@ with an optional detector in the loop whose alarm starts a reaction (halt, retra
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Protocol
 
 import numpy as np
 
-from ..detect import Decision, Detector
-from ..monitor import Monitor
 from ..model import Robot, random_surface_push, random_targets
-from ..reaction import Reaction
 from ..samples import InputError, SampleLog
 from .mjcf import Obstacle
 from .simulator import ArmSimulator, SimConfig
@@ -82,28 +79,38 @@ class MoveRun:
     move_index: np.ndarray
     moves_commanded: int
     moves_completed: int
-    decisions: list[Decision] | None = None
+    decisions: list | None = None
     detection_t: float | None = None
     detected_during_move: int | None = None
     halted: bool = False
     contact_onset_t: float | None = None
     alarm_qpos: np.ndarray | None = None
-    alarm_decision: Decision | None = None
+    alarm_decision: object | None = None
     move_start_t: list[float] = field(default_factory=list)
     interrupted: bool = False
     loads: tuple[LoadSpec, ...] = ()
 
 
+class InLoop(Protocol):
+    """What runs in the loop with the simulated arm (the evaluation's :class:`torquewatch.monitor.Monitor`: the
+    simulator knows no detector): ``step(sample)`` for every sample returns an object with ``new_alarm`` (bool),
+    ``command`` (a command for :meth:`ArmSimulator.apply`, or None) and ``decision``; ``decisions``: what it
+    kept."""
+
+    decisions: list | None
+
+    def step(self, sample): ...
+
+
 def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0, rest_before: float = 1.0,
-              detector: Detector | None = None, halt_on_alarm: bool = False, reaction: Reaction | None = None,
-              hold: HoldSpec | None = None, pushes: tuple[PushSpec, ...] = (), after_halt: float = 1.0,
+              in_loop: "Callable[[ArmSimulator], InLoop] | None" = None, hold: HoldSpec | None = None, pushes: tuple[PushSpec, ...] = (), after_halt: float = 1.0,
               arrival_tolerance: float = 0.02, duration: float | None = None,
               progress: Callable[[float, float], None] | None = None, keep_on_interrupt: bool = False,
               loads: tuple[LoadSpec, ...] = ()) -> MoveRun:
     """Command ``targets`` one every ``move_time`` s after ``rest_before`` s of rest, then rest one more
-    ``move_time``; run ``detector`` on every sample (through a :class:`torquewatch.monitor.Monitor`) and, with
-    ``halt_on_alarm``, react to its first alarm with ``reaction`` (default: halt), its command sent at every
-    sample (no further moves; the run ends ``after_halt`` s after the alarm). ``loads``: the hand picks up and puts
+    ``move_time``; ``in_loop(sim)`` builds what runs on every sample (:class:`InLoop`, e.g. a detector's
+    monitor): from its first alarm with a command, that command is sent at every sample (no further moves; the
+    run ends ``after_halt`` s after the alarm). ``loads``: the hand picks up and puts
     down loads (:meth:`ArmSimulator.set_load`); the log's ``payload_kg`` records the load in the hand."""
     targets = np.atleast_2d(np.asarray(targets, dtype=float))
     n_moves = targets.shape[0]
@@ -122,9 +129,7 @@ def run_moves(sim: ArmSimulator, targets: np.ndarray, *, move_time: float = 4.0,
     ramp = None  # (spec, mass before) while a load comes on or off
     rows = {name: [] for name in ("t", "q", "qd", "tau", "q_cmd", "contact", "link", "force", "point", "move",
                                   "payload")}
-    # the controller's gravity model is known here as on Baxter (/robot/limb/<arm>/gravity_compensation_torques)
-    monitor = Monitor(detector, halt=halt_on_alarm, reaction=reaction, keep_decisions=True,
-                      controller_gravity=sim.feedforward_torque) if detector is not None else None
+    monitor = in_loop(sim) if in_loop is not None else None
     next_move = 0
     completed = 0
     was_moving = False
@@ -296,18 +301,18 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
                       move_time: float = 4.0, amplitude: float = 0.3,
                       push_magnitude: tuple[float, float] = (15.0, 40.0),
                       progress: Callable[[float, float], None] | None = None,
-                      keep_on_interrupt: bool = False, detector: Detector | None = None,
-                      reaction: Reaction | None = None, after_alarm_s: float = 2.5, pick_kg: float = 0.5) -> MoveRun:
+                      keep_on_interrupt: bool = False, in_loop: "Callable[[ArmSimulator], InLoop] | None" = None,
+                      after_alarm_s: float = 2.5, pick_kg: float = 0.5) -> MoveRun:
     """Run ``scenario`` (free, hold, push, obstacle, sweep) for ``duration`` s of random moves (±``amplitude`` rad,
     one every ``move_time`` s). ``push``: a 0.3 s push of ``push_magnitude`` N every 3 s on a random link;
     ``sweep``: a 0.3 s push every 2 s, link after link and force level after level (:data:`SWEEP_FORCES_N`).
-    With ``reaction``, ``detector`` runs in the loop and its first alarm starts the reaction; the run then ends
-    ``after_alarm_s`` later. ``pick``: :func:`pick_scenario` with a load of ``pick_kg`` kg (no detector in the loop)."""
+    ``in_loop`` (see :func:`run_moves`) runs in the loop; its first alarm's command starts the reaction and the
+    run then ends ``after_alarm_s`` later. ``pick``: :func:`pick_scenario` with a load of ``pick_kg`` kg (no detector in the loop)."""
     if scenario not in SCENARIOS:
         raise InputError(f"scenario: expected one of {', '.join(SCENARIOS)}, got {scenario!r}")
     config = config or SimConfig()
     if scenario == "pick":
-        if detector is not None:
+        if in_loop is not None:
             raise InputError("detector: the pick scenario runs without a detector in the loop (replay its log)")
         return pick_scenario(robot, config, mass_kg=pick_kg, duration=duration, move_time=move_time,
                              amplitude=amplitude)
@@ -342,71 +347,5 @@ def simulate_scenario(robot: Robot, scenario: str, *, duration: float = 30.0, co
         obstacles = (placed[0],)
     sim = ArmSimulator(robot, config, obstacles=obstacles, start=start)
     return run_moves(sim, targets, move_time=move_time, hold=hold, pushes=pushes, duration=duration,
-                     progress=progress, keep_on_interrupt=keep_on_interrupt, detector=detector,
-                     halt_on_alarm=reaction is not None, reaction=reaction, after_halt=after_alarm_s)
-
-
-def _register_benchmark() -> None:
-    from ..bench import register_benchmark
-
-    def moving_simulator(robot: Robot, rng: np.random.Generator):
-        start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
-        target = random_targets(robot, rng, 1, start=start)[0]
-        config = SimConfig(seed=int(rng.integers(1 << 30)))
-        return ArmSimulator(robot, config, start=start), start, target
-
-    @register_benchmark("mujoco_step")
-    def _bench_mujoco_step(robot: Robot, n: int, rng: np.random.Generator):
-        """MuJoCo's own ``mj_step``, n steps in one call on the simulator's mjModel/mjData during a move (the servo's
-        actuators, the joints' friction loss): the physics' limit for ``simulate``; reference as for simulate."""
-        import mujoco
-
-        sim, start, target = moving_simulator(robot, rng)
-        sim.command(target)
-        sim.advance()
-        state = np.empty(mujoco.mj_stateSize(sim.model, mujoco.mjtState.mjSTATE_INTEGRATION))
-        mujoco.mj_getState(sim.model, sim.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-
-        def ours() -> None:  # every call from the same state (a move in progress), n steps in one call
-            mujoco.mj_setState(sim.model, sim.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-            mujoco.mj_step(sim.model, sim.data, nstep=n)
-
-        return ours, _aba_reference(robot, sim, start, target, n)
-
-    @register_benchmark("simulate")
-    def _bench_simulate(robot: Robot, n: int, rng: np.random.Generator):
-        """n physics steps (1 kHz, Baxter-like servo, a move in progress, samples at 100 Hz); reference: the
-        same servo loop integrated with Pinocchio's ABA (semi-implicit Euler) in Python."""
-        sim, start, target = moving_simulator(robot, rng)
-        targets = [target, start]
-
-        def ours() -> None:  # the simulator is built once; every call commands the next move
-            sim.command(targets[0])
-            targets.reverse()
-            for _ in range(n // sim._steps_per_sample):
-                sim.advance()
-
-        return ours, _aba_reference(robot, sim, start, target, n)
-
-    def _aba_reference(robot: Robot, sim: ArmSimulator, start: np.ndarray, target: np.ndarray, n: int):
-        import pinocchio as pin
-
-        config = sim.config
-        model = robot.pin_model
-        data = model.createData()
-        gains = sim.gains
-        dt = 1.0 / config.physics_hz
-
-        def reference() -> None:
-            q, v = start.copy(), np.zeros(robot.nq)
-            for k in range(n):
-                setpoint = start + (target - start) * min(1.0, k * dt / 3.0)
-                tau = (gains.kp * (setpoint - q) - gains.kv * v + pin.computeGeneralizedGravity(model, data, q))
-                a = pin.aba(model, data, q, v, tau - robot.damping * v)
-                v = v + dt * a
-                q = q + dt * v
-
-        return reference
-
-
-_register_benchmark()
+                     progress=progress, keep_on_interrupt=keep_on_interrupt, in_loop=in_loop,
+                     after_halt=after_alarm_s)
