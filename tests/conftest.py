@@ -65,9 +65,11 @@ class SharedFixtures:
 
 
 @pytest.fixture(scope="session")
-def shared_fixtures(tmp_path_factory, worker_id) -> SharedFixtures:
+def shared_fixtures(tmp_path_factory, request) -> SharedFixtures:
+    """Shared across xdist's workers; without xdist (``pytest -p no:xdist``, or no -n) the session's own."""
+    worker = getattr(request.config, "workerinput", {}).get("workerid", "master")
     base = tmp_path_factory.getbasetemp()
-    return SharedFixtures((base if worker_id == "master" else base.parent) / "shared-fixtures")
+    return SharedFixtures((base if worker == "master" else base.parent) / "shared-fixtures")
 
 
 def calibrated_detectors(shared_fixtures: SharedFixtures, key: str, robot, kinds, log_factory) -> dict:

@@ -360,7 +360,7 @@ def test_started_before_the_robot_it_waits_records_everything_and_replays_as_it_
     assert replay.returncode == 0, replay.stderr
     replayed = [d["stamp"] for d in json.loads(replay.stdout)["detections"]]
     assert summary["alarms"] == 1 and len(live) >= 1
-    np.testing.assert_allclose(replayed, live, atol=1e-6)
+    np.testing.assert_allclose(replayed, live, rtol=0, atol=1e-6)  # (epoch stamps: no relative tolerance)
 
 
 def _rss_mb(pid: int) -> float:
