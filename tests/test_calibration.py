@@ -475,3 +475,22 @@ def test_the_compiled_update_is_used_by_default_and_the_reference_on_request(rob
         assert detector._compiled_step is None
     for kind in ("seed_pf", "dynamics_pf"):
         assert tw.make_detector(kind, robot)._compiled_step is None
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_the_contact_level_is_strictly_below_the_collision_level(calibrated, push_run, kind):
+    """Calibrated on the same arm, each detector's contact level differs from its collision level (the more
+    sensitive one, each in its detector's own sense) on the joints the calibration set (a contact threshold clamped to the collision one, or a level_of that never says
+    "contact", would let both levels coincide), and the pushes bring samples at the contact level alone."""
+    det = calibrated[kind]
+    thresholds = det.calibration.thresholds
+    pairs = [(key, "contact_" + key) for key in thresholds if "contact_" + key in thresholds]
+    assert pairs, thresholds
+    for key, contact_key in pairs:
+        collision, contact = np.atleast_1d(thresholds[key]), np.atleast_1d(thresholds[contact_key])
+        assert np.any(np.abs(contact - collision) > 1e-9), (key, collision, contact)
+    if kind == "seed_pf":  # it evaluates the arm at rest only; these pushes come in motion
+        return
+    det.reset()
+    levels = [det.update(sample).level for sample in push_run.samples()]
+    assert "collision" in levels and "contact" in levels

@@ -1,6 +1,7 @@
 """The monitor's bookkeeping of the live path: latency statistics in constant memory."""
 
 import numpy as np
+import pytest
 
 from torquewatch.monitor import LatencyStats
 
@@ -23,3 +24,22 @@ def test_latency_quantiles_in_constant_memory_match_the_exact_ones():
     assert beyond.quantile(1.0) == 500.0 and beyond.quantile(0.5) == 2.005
     beyond.add(float("nan"))
     assert beyond.count == 3
+
+
+def test_latency_quantiles_are_within_half_a_bin_of_the_samples():
+    """Nearest-rank quantiles from the histogram: within 0.005 ms (half a 0.01 ms bin) of the exact sample, for
+    values anywhere in their bins (a ceil for the bin index, or the bin's edge reported, is off by more)."""
+    from torquewatch.monitor import LatencyStats
+
+    rng = np.random.default_rng(3)
+    values = rng.uniform(0.0, 5.0, 5001)
+    stats = LatencyStats()
+    for v in values:
+        stats.add(float(v))
+    ordered = np.sort(values)
+    for p in (0.01, 0.25, 0.5, 0.9, 0.99):
+        exact = ordered[max(1, int(np.ceil(p * len(values)))) - 1]
+        assert abs(stats.quantile(p) - exact) <= 0.005 + 1e-12, p
+    edge = LatencyStats()
+    edge.add(0.0199)  # in the bin [0.01, 0.02): its centre is 0.015
+    assert edge.quantile(0.5) == pytest.approx(0.015)
