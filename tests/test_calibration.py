@@ -494,3 +494,30 @@ def test_the_contact_level_is_strictly_below_the_collision_level(calibrated, pus
     det.reset()
     levels = [det.update(sample).level for sample in push_run.samples()]
     assert "collision" in levels and "contact" in levels
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+@pytest.mark.parametrize("error", [tw.InputError, KeyboardInterrupt])
+def test_an_interrupted_calibration_leaves_the_detector_as_it_was(robot, calibration_log, kind, error, monkeypatch):
+    """All or nothing also when the thresholds were already written and when the user presses Ctrl-C
+    (KeyboardInterrupt is no Exception: a restore in an `except Exception` would miss it)."""
+    import json
+
+    detector = tw.make_detector(kind, robot)
+    detector.calibrate(calibration_log.select(slice(0, 3000)))
+    config = json.dumps(detector.config())
+    short = calibration_log.select(slice(0, 600)) if kind != "seed_pf" else calibration_log.select(slice(0, 150))
+    original = type(detector)._set_thresholds
+    calls = []
+
+    def set_then_fail(self, thresholds):
+        original(self, thresholds)
+        calls.append(1)
+        raise error("interrupted")
+
+    monkeypatch.setattr(type(detector), "_set_thresholds", set_then_fail)
+    with pytest.raises(error):
+        detector.calibrate(short)
+    monkeypatch.undo()
+    assert calls  # the thresholds had been changed when it failed
+    assert json.dumps(detector.config()) == config
