@@ -272,3 +272,19 @@ def test_a_scenario_pauses_the_cyclic_gc_and_restores_it_even_on_error():
         assert not gc.isenabled()
     finally:
         gc.enable()
+
+
+def test_the_90_percent_force_compares_forces_at_10_significant_digits():
+    """A 3 N push whose norm comes out as 3.0000000000000004 is a 3 N push: the smallest force above which 90 % of
+    contacts are detected does not make it a level of its own (compared exactly, it would be the answer here)."""
+    def outcome(force, detected):
+        return {"onset_t": 0.0, "end_t": 0.3, "link_true": 3, "force_true_n": force, "detected": detected,
+                "delay_s": 0.02 if detected else None, "link_estimated": 3 if detected else None,
+                "force_rel_err": 0.1 if detected else None, "force_level_n": None}
+
+    outcomes = [outcome(3.0, False) for _ in range(3)] + [outcome(3.0000000000000004, True)]
+    outcomes += [outcome(5.0, True) for _ in range(20)]
+    results = [{"sim_s": 60.0, "detectors": {"d": {"contact_free_s": 30.0, "false_alarm_onsets": 0,
+                                                   "outcomes": outcomes, "positives": [1.0], "negatives": [0.1]}}}]
+    # at 3 N: 21 of 24 detected (87.5 %, < 90 %); above it, every 5 N push
+    assert detector_metrics(results, "d")["min_detectable_force_n"] == 5.0

@@ -213,3 +213,22 @@ def test_simulated_pushes_press_on_the_arm_as_the_map_assumes(robot, neutral):
         decision = drifting.update(Sample(t=0.01 * i, q=neutral, qd=np.zeros(robot.nq), tau=tau))
     assert np.max(np.abs(decision.external_torque - 5.0 * per_newton)) > 0.05
     np.testing.assert_allclose(decision.predicted_tau - tau, decision.external_torque, atol=1e-9)
+
+
+def test_the_friction_cone_has_the_coefficient_it_is_given():
+    """The worst-direction search samples the cone of half-angle atan(μ): its axis, a ring at half the slope and
+    the edge at slope μ exactly (slopes μ/4 or μ/2 at the edge would under-state the worst direction)."""
+    from torquewatch.sensitivity import _cone
+
+    rng = np.random.default_rng(0)
+    inward = rng.normal(size=(5, 3))
+    inward /= np.linalg.norm(inward, axis=1, keepdims=True)
+    for mu in (0.3, 0.5, 1.0):
+        directions = _cone(inward, mu, 8)
+        assert directions.shape == (5, 17, 3)
+        np.testing.assert_allclose(np.linalg.norm(directions, axis=2), 1.0)
+        cosines = np.einsum("pk,pdk->pd", inward, directions)
+        slopes = np.tan(np.arccos(np.clip(cosines, -1, 1)))
+        np.testing.assert_allclose(slopes[:, 0], 0.0, atol=1e-7)
+        np.testing.assert_allclose(slopes[:, 1:9], 0.5 * mu, rtol=1e-9)
+        np.testing.assert_allclose(slopes[:, 9:], mu, rtol=1e-9)
