@@ -265,7 +265,8 @@ def _no_cut_names(text: str, names) -> None:
 
 def test_tables_keep_whole_names_at_80_columns(tmp_path):
     """At COLUMNS=80 no table cuts a joint or link name: the prefix all rows share is said in the title and dropped,
-    what is left is never cut (info, replay, calibrate, sensitivity)."""
+    what is left is never cut (info, replay, calibrate, bench, sensitivity; demo and evaluate print their names
+    outside tables)."""
     from torquewatch.model import load_robot
 
     baxter, ur5 = load_robot("baxter_left"), load_robot("ur5")
@@ -286,6 +287,9 @@ def test_tables_keep_whole_names_at_80_columns(tmp_path):
     replayed = _run80("replay", str(push))
     assert replayed.returncode == 0 and "without 'left_'" in replayed.stdout
     assert "…" not in replayed.stdout
+    bench = _run80("bench", "--quick", "--kernel", "momentum_observer_update", "--kernel", "dynamics_pf_update")
+    assert bench.returncode == 0, bench.stderr
+    _no_cut_names(bench.stdout, ["momentum_observer_update", "dynamics_pf_update"])
     mapped = _run80("sensitivity", "--detector", "momentum_observer", "--no-calibrate", "--pose", "neutral", "--out",
                     str(tmp_path / "map"))
     assert mapped.returncode == 0, mapped.stderr

@@ -242,13 +242,17 @@ def bench(
     real_time = any("real_time_factor" in row for row in payload["results"])  # simulate: n steps of 1 ms
     if real_time:
         columns.append("real time")
-    for column in columns:
-        table.add_column(column, justify="left" if column == "kernel" else "right")
+    rows = []
     for row in payload["results"]:
-        cells = [row["kernel"], str(row["n"]), f"{row['us']:.1f}", f"{row['pinocchio_loop_us']:.1f}",
+        cells = [row["kernel"], str(row["n"]), f"{row['us']:.1f}", f"{row['pinocchio_loop_us']:.0f}",
                  f"{row['speedup_vs_pinocchio_loop']:.1f}×"]
         if real_time:
             cells.append(f"{row['real_time_factor']:.0f}×" if "real_time_factor" in row else "")
+        rows.append(cells)
+    _name_column(table, "kernel", [cells[0] for cells in rows])
+    for k, column in enumerate(columns[1:], 1):
+        _number_column(table, column, [cells[k] for cells in rows] or [""])
+    for cells in rows:
         table.add_row(*cells)
     out_console.print(table)
     for n, fraction in sorted(fractions.items()):

@@ -173,17 +173,29 @@ def force_colours(force_n: np.ndarray, *, low_n: float = 1.0, high_n: float = 15
 
 
 def save_sensitivity_image(images: dict[str, np.ndarray], path: Path, *, title: str, low_n: float = 1.0,
-                           high_n: float = 150.0) -> Path:
+                           high_n: float = 150.0, links: dict[str, tuple[float, float]] | None = None) -> Path:
     """The rendered sensitivity maps (one panel per entry of ``images``: caption -> RGB image) side by side, with
-    their colour scale in N (:func:`force_colours`) and the unfelt points' marker explained."""
+    their colour scale in N (:func:`force_colours`) and the unfelt points' marker explained; ``links``: link name
+    -> (median normal, median worst-direction minimum, N), tabulated under the maps, every link by its name."""
     import matplotlib
     from matplotlib.colors import LogNorm
 
     plt = _pyplot()
     panels = list(images.items())
     height, width = panels[0][1].shape[:2]
-    fig, axes = plt.subplots(1, len(panels), figsize=(len(panels) * width / 100 + 1.2, height / 100 + 0.9), dpi=100,
-                             squeeze=False)
+    table_height = 0.0 if not links else 0.22 * (len(links) + 1) + 0.3
+    fig, axes = plt.subplots(1, len(panels), figsize=(len(panels) * width / 100 + 1.2,
+                                                      height / 100 + 0.9 + table_height), dpi=100, squeeze=False)
+    if links:
+        fig.subplots_adjust(bottom=table_height / (height / 100 + 0.9 + table_height))
+        cells = [[name, "inf" if not np.isfinite(a) else f"{a:.1f}", "inf" if not np.isfinite(b) else f"{b:.1f}"]
+                 for name, (a, b) in links.items()]
+        table = fig.add_axes([0.08, 0.01, 0.84, table_height / (height / 100 + 0.9 + table_height) - 0.02])
+        table.axis("off")
+        drawn = table.table(cellText=cells, colLabels=["link", "median, normal (N)", "median, worst direction (N)"],
+                            loc="center", cellLoc="left")
+        drawn.auto_set_font_size(False)
+        drawn.set_fontsize(8)
     for ax, (caption, image) in zip(axes[0], panels):
         ax.imshow(image)
         ax.set_title(caption, fontsize=10)

@@ -73,4 +73,6 @@ def _render(path: Path, result: SensitivityMap, robot) -> Path:
     poses = result.q.shape[0]
     title = (f"{result.detector}: the smallest push each point feels"
              + (f" (median over {poses} poses, drawn at the first)" if poses > 1 else ""))
-    return save_sensitivity_image(images, path, title=title, high_n=UNFELT_N)
+    links = {name: (entry["normal"]["median_n"], entry["worst"]["median_n"])
+             for name, entry in result.link_summary().items()}
+    return save_sensitivity_image(images, path, title=title, high_n=UNFELT_N, links=links)
