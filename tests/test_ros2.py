@@ -221,6 +221,22 @@ def panda_sim_config(tmp_path_factory) -> Path:
     return config
 
 
+def _play(peer: Path, csv: Path, config: Path, *, node_s: float, linger_s: float) -> tuple[dict, dict]:
+    """The node (``ros2 --config``, for ``node_s`` s) and the peer playing ``csv`` on a domain of their own:
+    (what the peer heard, the node's summary)."""
+    env = _domain_env()
+    node = subprocess.Popen(_torquewatch("ros2", "--robot", "panda", "--config", str(config), "--duration",
+                                         str(node_s), "--json"), env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    played = subprocess.run([str(peer), "--input", str(csv), "--linger", str(linger_s)], env=env,
+                            capture_output=True, text=True, timeout=120)
+    out, err = node.communicate(timeout=60)
+    assert played.returncode == 0, played.stderr
+    assert node.returncode == 0, err
+    return json.loads(played.stdout), json.loads(out)
+
+
 def test_the_node_catches_a_push_in_the_peers_stream_and_the_peer_gets_the_halt(peer, panda_sim_config, tmp_path):
     """The peer (ros2-client) is the robot: it streams a simulated Panda's joint states at 1 kHz, pushed at 2 s
     (a seed the calibration never saw); the node detects the push, and the peer receives the collision, the
@@ -237,18 +253,7 @@ def test_the_node_catches_a_push_in_the_peers_stream_and_the_peer_gets_the_halt(
     _write_csv(csv, log, robot.joint_names, start_t=1.0)  # (the simulated arm settles in its first second)
     onsets = log.t[np.flatnonzero(np.diff(log.contact.astype(int)) == 1) + 1]
     assert onsets[0] == pytest.approx(2.0, abs=0.01)
-    env = _domain_env()
-    node = subprocess.Popen(_torquewatch("ros2", "--robot", "panda", "--config", str(panda_sim_config),
-                                         "--duration", "14", "--json"), env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
-    played = subprocess.run([str(peer), "--input", str(csv), "--linger", "1.0"], env=env, capture_output=True,
-                            text=True, timeout=120)
-    out, err = node.communicate(timeout=60)
-    assert played.returncode == 0, played.stderr
-    assert node.returncode == 0, err
-    heard = json.loads(played.stdout)
-    summary = json.loads(out)
+    heard, summary = _play(peer, csv, panda_sim_config, node_s=14, linger_s=1.0)
     assert heard["sent"] == int(np.sum(log.t >= 1.0)) and summary["samples"] == heard["sent"]
     # (the 1 kHz target, none dropped, is the benchmark's on a quiet machine: here other tests share the 2 cores)
     assert summary["dropped_samples"] <= 0.01 * summary["samples"]
@@ -288,17 +293,8 @@ def test_without_a_push_the_peers_stream_raises_no_alarm(peer, panda_sim_config,
     log = simulate_scenario(robot, "free", duration=8.0, config=SimConfig(seed=9, arm_seed=2, rate_hz=1000.0)).log
     csv = tmp_path / "free.csv"
     _write_csv(csv, log, robot.joint_names, start_t=1.0)
-    env = _domain_env()
-    node = subprocess.Popen(_torquewatch("ros2", "--robot", "panda", "--config", str(panda_sim_config),
-                                         "--duration", "12", "--json"), env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
     # (the peer stops listening 0.1 s after its last sample: before the node's stall watchdog, 0.2 s, speaks)
-    played = subprocess.run([str(peer), "--input", str(csv), "--linger", "0.1"], env=env, capture_output=True,
-                            text=True, timeout=120)
-    out, err = node.communicate(timeout=60)
-    assert played.returncode == 0 and node.returncode == 0, played.stderr + err
-    heard, summary = json.loads(played.stdout), json.loads(out)
+    heard, summary = _play(peer, csv, panda_sim_config, node_s=12, linger_s=0.1)
     assert summary["samples"] == heard["sent"] > 6000
     # no alarm while the stream lasted (after it, the stall's fail-safe: collision_detected with a stall fault)
     assert summary["alarms"] == 0 and summary["alarm_stamps"] == [] and heard["collision_true"] == 0

@@ -25,19 +25,23 @@ def _dds(ros_name: str) -> str:
     return f"{package}::{kind}::dds_::{name}_"
 
 
+def _from_sec(cls, seconds: float):
+    """``sec`` + ``nanosec`` of ``seconds`` (s, float)."""
+    sec = int(seconds // 1)
+    return cls(sec=sec, nanosec=min(int(round((seconds - sec) * 1e9)), 999_999_999))
+
+
+def _to_sec(self) -> float:
+    return self.sec + 1e-9 * self.nanosec
+
+
 @final
 @dataclass
 class Time(IdlStruct, typename=_dds("builtin_interfaces/msg/Time")):
     sec: t.int32 = 0
     nanosec: t.uint32 = 0
-
-    @classmethod
-    def from_sec(cls, seconds: float) -> "Time":
-        sec = int(seconds // 1)
-        return cls(sec=sec, nanosec=min(int(round((seconds - sec) * 1e9)), 999_999_999))
-
-    def to_sec(self) -> float:
-        return self.sec + 1e-9 * self.nanosec
+    from_sec = classmethod(_from_sec)
+    to_sec = _to_sec
 
 
 @final
@@ -45,14 +49,8 @@ class Time(IdlStruct, typename=_dds("builtin_interfaces/msg/Time")):
 class Duration(IdlStruct, typename=_dds("builtin_interfaces/msg/Duration")):
     sec: t.int32 = 0
     nanosec: t.uint32 = 0
-
-    @classmethod
-    def from_sec(cls, seconds: float) -> "Duration":
-        sec = int(seconds // 1)
-        return cls(sec=sec, nanosec=min(int(round((seconds - sec) * 1e9)), 999_999_999))
-
-    def to_sec(self) -> float:
-        return self.sec + 1e-9 * self.nanosec
+    from_sec = classmethod(_from_sec)
+    to_sec = _to_sec
 
 
 @final

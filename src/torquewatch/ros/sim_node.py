@@ -162,6 +162,20 @@ class SimNode:
             self._command = None
             sim.halt(sim.data.qpos.copy())  # Baxter holds where the arm is
 
+    def _tick_and_wait(self, due: float):
+        """One control tick and one sample of the simulator, then wait until ``due`` (time.monotonic()): (sample,
+        truth, (position, velocity, effort) of every published joint, the arm's filled in, the others 0)."""
+        self._control_tick(time.monotonic())
+        sample, truth = self.sim.advance()
+        n_all = len(self.all_joints)
+        position, velocity, effort = [0.0] * n_all, [0.0] * n_all, [0.0] * n_all
+        for j, i in enumerate(self._arm_index):
+            position[i], velocity[i], effort[i] = float(sample.q[j]), float(sample.qd[j]), float(sample.tau[j])
+        delay = due - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        return sample, truth, (position, velocity, effort)
+
     def _scenario_step(self, stamp: float) -> None:
         sim = self.sim
         if self.scenario in ("hold_after_move_3", "hold") and not self._held and self.targets_reached >= 3:
@@ -195,20 +209,12 @@ class SimNode:
         rospy.Subscriber(_command_topic(arm), JointCommand, self._on_command, queue_size=10, tcp_nodelay=True)
         rospy.Subscriber(SUPER_STOP, Empty, self._on_super_stop, queue_size=1)
         period = 1.0 / self.sim.config.rate_hz
-        n_all = len(self.all_joints)
         message = JointState(name=list(self.all_joints))
         start = time.monotonic()
         k = 0
         while not self._stop.is_set() and not rospy.is_shutdown():
-            self._control_tick(time.monotonic())
-            sample, truth = self.sim.advance()
+            sample, truth, (position, velocity, effort) = self._tick_and_wait(start + (k + 1) * period)
             k += 1
-            position, velocity, effort = [0.0] * n_all, [0.0] * n_all, [0.0] * n_all
-            for j, i in enumerate(self._arm_index):
-                position[i], velocity[i], effort[i] = float(sample.q[j]), float(sample.qd[j]), float(sample.tau[j])
-            delay = start + k * period - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
             stamp = rospy.Time.now()
             message.header.seq = k
             message.header.stamp = stamp
@@ -395,22 +401,14 @@ class Ros2SimNode(SimNode):
         context.reader(trajectory_topic(self.controller), msg.JointTrajectory, self._on_trajectory)
         context.start()
         period = 1.0 / self.sim.config.rate_hz
-        n_all = len(self.all_joints)
         names = list(self.all_joints)
         start = time.monotonic()
         epoch = time.time()  # stamps at the nominal sample times, as a robot stamps its measurements
         k = 0
         try:
             while not self._stop.is_set():
-                self._control_tick(time.monotonic())
-                sample, truth = self.sim.advance()
+                sample, truth, (position, velocity, effort) = self._tick_and_wait(start + (k + 1) * period)
                 k += 1
-                position, velocity, effort = [0.0] * n_all, [0.0] * n_all, [0.0] * n_all
-                for j, i in enumerate(self._arm_index):
-                    position[i], velocity[i], effort[i] = float(sample.q[j]), float(sample.qd[j]), float(sample.tau[j])
-                delay = start + k * period - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
                 stamp = epoch + k * period
                 writer.write(msg.JointState(header=msg.Header(stamp=msg.Time.from_sec(stamp)), name=names,
                                             position=position, velocity=velocity, effort=effort))
