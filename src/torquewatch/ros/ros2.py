@@ -142,6 +142,7 @@ class Ros2Context:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._graph: dict[bytes, str] = {}  # endpoint GID (16 bytes) -> "namespace/node" from others' discovery info
+        self._logged: set = set()          # the kinds of callback failure logged once
         info = msg.ParticipantEntitiesInfo if distro == "jazzy" else msg.ParticipantEntitiesInfoHumble
         self._Info = info
         self._info_writer = self._writer_raw(DISCOVERY_INFO, info, self.qos("latched", depth=1), track=False)
@@ -258,7 +259,13 @@ class Ros2Context:
 
         dds_name = "rt" + name
         try:
+            from cyclonedds.core import InstanceState
+
             for publication in self._publications.take(N=256):
+                info = getattr(publication, "sample_info", None)
+                if info is not None and info.instance_state != InstanceState.Alive:
+                    self._known_writers.pop(publication.key.bytes, None)  # the writer is gone
+                    continue
                 self._known_writers[publication.key.bytes] = (publication.topic_name,
                                                               publication.participant_key.bytes)
         except DDSException:  # pragma: no cover - the participant is closing
@@ -289,10 +296,12 @@ class Ros2Context:
                 for sample in reader.take(N=64, condition=condition):
                     try:
                         callback(sample)
-                    except Exception:  # one bad message must not end the node: counted, logged once per kind
+                    except Exception as err:  # one bad message must not end the node: counted, logged once per kind
                         self.errors += 1
-                        log.exception("ros2: a callback of %s failed", reader.topic.name if hasattr(reader, "topic")
-                                      else "a reader")
+                        kind = (id(reader), type(err).__name__)
+                        if kind not in self._logged:
+                            self._logged.add(kind)
+                            log.exception("ros2: a callback failed (%s; further ones of this kind only counted)", err)
 
     def _greet_newcomers(self) -> None:
         from cyclonedds.core import DDSException
@@ -421,10 +430,11 @@ class Ros2Transport:
         if self.node.stopping:
             return
         stamp = message.header.stamp.to_sec() or time.time()
-        self._record(self.topic_joint_states, message, stamp)
-        if self._playback.active:
-            self.node.on_command(self._playback.at(stamp))
-        self.node.on_joint_state(message.name, message.position, message.velocity, message.effort, stamp, received)
+        if self._playback.active:  # the trajectory's clock is this machine's (it was taken at its receipt)
+            self.node.on_command(self._playback.at(time.time()))
+        if self.node.on_joint_state(message.name, message.position, message.velocity, message.effort, stamp,
+                                    received) or not self.node.stopping:
+            self._record(self.topic_joint_states, message, stamp)  # the bag holds what the node counted
 
     def _on_command(self, message) -> None:
         """Another writer's trajectories on the controller's topic (the node's own reader ignores its own writer):
