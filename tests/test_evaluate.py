@@ -141,6 +141,23 @@ def test_cli_evaluate_writes_the_report(tmp_path):
     assert result.returncode == 0, result.stderr
     metrics = json.loads(result.stdout)
     assert metrics == json.loads((tmp_path / "metrics.json").read_text())
+    # its table at 80 columns, with every detector's name whole (the metrics copied under each name)
+    import io
+
+    from rich.console import Console
+
+    import torquewatch.cli as cli
+
+    every = {**metrics, "detectors": {kind: metrics["detectors"]["residual"]
+                                      for kind in ("seed_pf", "residual", "momentum_observer", "dynamics_pf")}}
+    buffer = io.StringIO()
+    saved, cli.out_console = cli.out_console, Console(file=buffer, width=80)
+    try:
+        cli._print_evaluation_table(every, "smoke", tmp_path)
+    finally:
+        cli.out_console = saved
+    text = buffer.getvalue()
+    assert "…" not in text and all(kind in text for kind in every["detectors"]), text
     assert list(metrics["detectors"]) == ["residual"] and metrics["reaction"] == "retract"
     # the hold, rerun with the detector in the loop: retract lets go of the hand, halt keeps pressing
     by_reaction = metrics["detectors"]["residual"]["force_after_alarm_by_reaction_n"]

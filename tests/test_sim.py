@@ -304,8 +304,24 @@ def test_cli_demo_and_simulate(tmp_path):
                              "--detector", "residual", "--seed", "1"], capture_output=True, text=True, env=env,
                             timeout=600)
     assert result.returncode == 0, result.stderr
-    assert json.loads(result.stdout)["detector"] == "residual"
+    summary = json.loads(result.stdout)
+    assert summary["detector"] == "residual"
     assert "calibrating residual" in result.stderr
+    # the same summary as the table prints it at 80 columns: whole names, no cell cut
+    import io
+
+    from rich.console import Console
+
+    import torquewatch.cli as cli
+
+    buffer = io.StringIO()
+    saved, cli.out_console = cli.out_console, Console(file=buffer, width=80)
+    try:
+        cli._print_demo(summary, "residual", 1)
+    finally:
+        cli.out_console = saved
+    text = buffer.getvalue()
+    assert "…" not in text and "hold after 3" in text and "upper_forearm" in text, text
     result = subprocess.run([sys.executable, "-m", "torquewatch", "simulate", "--scenario", "push", "--duration", "8",
                              "--out", str(tmp_path / "push.npz"), "--json"], capture_output=True, text=True, env=env,
                             timeout=600)

@@ -279,7 +279,7 @@ def demo(
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .detect import detector_class
-    from .evaluate.demo import expected_outcome, run_demo, short_link
+    from .evaluate.demo import expected_outcome, run_demo
     from .reaction import Reaction
 
     detector_class(detector)  # unknown names fail before any simulation
@@ -319,37 +319,7 @@ def demo(
     if as_json:
         _print_json(summary)
     else:
-        from rich import box
-
-        table = Table(title=f"torquewatch demo: {detector}, seed {seed} (times in s, forces in N)",
-                      box=box.SIMPLE_HEAD, pad_edge=False)
-        for column in ("run", "moves", "alarm", "halt", "onset", "alarm t", "delay", "F true", "F est"):
-            table.add_column(column, justify="left" if column == "run" else "right", no_wrap=True,
-                             min_width=len(column))
-        for run in summary["runs"]:
-            onset, found = run["contact_onset_t"], run["detection_t"]
-            delay = f"{found - onset:.2f}" if onset is not None and found is not None else "—"
-            alarm = (f"move {run['detected_during_move']}" if run["detected_during_move"] else "yes") \
-                if run["collision_detected"] else "no"
-            table.add_row(run["name"].replace("_after_move_", " after "),
-                          f"{run['moves_completed']}/{run['moves_commanded']}", alarm,
-                          "yes" if run["halted"] else "no", _number(onset, 2), _number(found, 2), delay,
-                          _number(run["true_force_n"]), _number(run["estimated_force_n"]))
-        out_console.print(table)
-        for run in summary["runs"]:
-            if run["detection_t"] is not None:
-                later = run["estimate_after_100ms"]
-                out_console.print(
-                    f"{run['name']}: estimate at the alarm {short_link(run['estimated_link'])} "
-                    f"{_number(run['estimated_force_n'])} N (true {short_link(run['true_link'])} "
-                    f"{_number(run['true_force_n'])} N); +100 ms {short_link(later['estimated_link'])} "
-                    f"{_number(later['estimated_force_n'])} N (true {short_link(later['true_link'])} "
-                    f"{_number(later['true_force_n'])} N)", highlight=False)
-            after = run["force_after_alarm_n"]
-            if after["alarm"] is not None:
-                out_console.print(f"{run['name']}: reaction {run['reaction']}; true |F| at the alarm "
-                                  f"{_number(after['alarm'])} N, +0.5 s {_number(after['0.5'])} N, "
-                                  f"+2 s {_number(after['2.0'])} N", highlight=False)
+        _print_demo(summary, detector, seed)
         out_console.print(f"wrote {len(result.files)} files to {out}/ (summary.json, plots, logs, detector.json)")
     if problems:
         for problem in problems:
@@ -800,6 +770,43 @@ def evaluate(
         err_console.print(f"interrupted: the report covers the {metrics['scenarios']} of "
                           f"{metrics['scenarios_planned']} scenarios that finished")
         raise typer.Exit(130)
+
+
+def _print_demo(summary: dict, detector: str, seed: int) -> None:
+    """The demo's table and the lines under it (the estimates, the reaction) on stdout."""
+    from rich import box
+
+    from .evaluate.demo import short_link
+
+    table = Table(title=f"torquewatch demo: {detector}, seed {seed} (times in s, forces in N)",
+                  box=box.SIMPLE_HEAD, pad_edge=False)
+    for column in ("run", "moves", "alarm", "halt", "onset", "alarm t", "delay", "F true", "F est"):
+        table.add_column(column, justify="left" if column == "run" else "right", no_wrap=True,
+                         min_width=len(column))
+    for run in summary["runs"]:
+        onset, found = run["contact_onset_t"], run["detection_t"]
+        delay = f"{found - onset:.2f}" if onset is not None and found is not None else "—"
+        alarm = (f"move {run['detected_during_move']}" if run["detected_during_move"] else "yes") \
+            if run["collision_detected"] else "no"
+        table.add_row(run["name"].replace("_after_move_", " after "),
+                      f"{run['moves_completed']}/{run['moves_commanded']}", alarm,
+                      "yes" if run["halted"] else "no", _number(onset, 2), _number(found, 2), delay,
+                      _number(run["true_force_n"]), _number(run["estimated_force_n"]))
+    out_console.print(table)
+    for run in summary["runs"]:
+        if run["detection_t"] is not None:
+            later = run["estimate_after_100ms"]
+            out_console.print(
+                f"{run['name']}: estimate at the alarm {short_link(run['estimated_link'])} "
+                f"{_number(run['estimated_force_n'])} N (true {short_link(run['true_link'])} "
+                f"{_number(run['true_force_n'])} N); +100 ms {short_link(later['estimated_link'])} "
+                f"{_number(later['estimated_force_n'])} N (true {short_link(later['true_link'])} "
+                f"{_number(later['true_force_n'])} N)", highlight=False)
+        after = run["force_after_alarm_n"]
+        if after["alarm"] is not None:
+            out_console.print(f"{run['name']}: reaction {run['reaction']}; true |F| at the alarm "
+                              f"{_number(after['alarm'])} N, +0.5 s {_number(after['0.5'])} N, "
+                              f"+2 s {_number(after['2.0'])} N", highlight=False)
 
 
 def _print_evaluation_table(metrics: dict, suite: str, out: Path) -> None:
