@@ -28,6 +28,7 @@ class _Scripted(tw.Detector):
         from torquewatch.detect.base import level_of
 
         collision = self._params["on"] <= sample.t < self._params["off"]
+        self.last_q_cmd = sample.q_cmd
         return tw.Decision(t=sample.t, collision=collision, score=float(collision), threshold=1.0, evaluated=True,
                            level=level_of(collision, collision))
 
@@ -205,3 +206,16 @@ def test_stamp_gaps_count_dropped_samples():
         gaps.add(stamp)
     assert gaps.period == pytest.approx(0.001)
     assert gaps.dropped == 3 and gaps.gaps == 1  # 30, 31, 32 missing; 1.4 periods of jitter is not a gap
+
+
+def test_the_commanded_angles_reach_the_detector_behind_the_gate_too(baxter):
+    """What the controller follows (ROS 2: the trajectory played back) is the detector's q_cmd, gate or not; the
+    commands of other nodes on the arm's topic are not, behind the gate (there, only the forwarded ones are)."""
+    node, transport = _node(baxter, gate=True, on=1e9)
+    q = baxter.named_poses["neutral"]
+    node.on_command(q + 0.2)          # another node on the arm's topic: ignored behind the gate
+    _feed(node, transport, 0.0, q)
+    assert getattr(node.detector, "last_q_cmd", None) is None
+    node.set_commanded(q + 0.1)
+    _feed(node, transport, 0.01, q)
+    np.testing.assert_allclose(node.detector.last_q_cmd, q + 0.1)

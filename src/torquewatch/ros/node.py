@@ -300,6 +300,13 @@ class MonitorNode:
             with self.lock:
                 self._q_cmd = position
 
+    def set_commanded(self, position: np.ndarray | None) -> None:
+        """The commanded joint angles now (rad, (nq,)), from what the arm's controller follows (ROS 2: the
+        trajectory it took, played back), gate or not."""
+        if position is not None:
+            with self.lock:
+                self._q_cmd = position
+
     def on_gated_command(self, position: np.ndarray | None, forward: Callable[[], None]) -> bool:
         """The user's program behind the gate: ``forward()`` is called (under the node's lock: no user command
         after the reaction's first) while no alarm is latched; dropped from the alarm until reset. Returns whether

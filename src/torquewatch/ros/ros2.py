@@ -431,7 +431,7 @@ class Ros2Transport:
             return
         stamp = message.header.stamp.to_sec() or time.time()
         if self._playback.active:  # the trajectory's clock is this machine's (it was taken at its receipt)
-            self.node.on_command(self._playback.at(time.time()))
+            self.node.set_commanded(self._playback.at(time.time()))
         if self.node.on_joint_state(message.name, message.position, message.velocity, message.effort, stamp,
                                     received) or not self.node.stopping:
             self._record(self.topic_joint_states, message, stamp)  # the bag holds what the node counted
