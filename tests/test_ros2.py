@@ -367,24 +367,28 @@ def test_a_free_run_is_recorded_as_an_mcap_bag_and_calibrates(live2):
     assert json.loads(config.read_text())["calibration"]["thresholds"]
 
 
+def _gated_hold(config: Path, folder: Path, *node_args: str) -> tuple[dict, dict]:
+    """ros2-sim's hold scenario, a user's program streaming behind the gate, and the node (``--gate`` and
+    ``node_args``) on a domain of their own: (the node's summary, ros2-sim's)."""
+    env = _domain_env()
+    sim = _sim(env, "hold", folder / "sim.json")
+    program = _program(env, "--targets", "8", "--move-s", "2.5", "--duration", "30", "--topic", GATED)
+    node = subprocess.run(_torquewatch("ros2", "--robot", "panda", "--config", str(config), "--gate", *node_args,
+                                       "--json"), env=env, capture_output=True, text=True, timeout=120)
+    program.stop()
+    sim.stop()
+    assert node.returncode == 0, node.stderr
+    return json.loads(node.stdout), json.loads((folder / "sim.json").read_text())
+
+
 def test_the_hold_is_caught_behind_the_gate_and_the_arm_halted(live2, tmp_path):
     """ros2-sim's hand grips the forearm once the arm reached its third target; the user's program streams its
     trajectories behind the gate all along. The node catches the hold, halts the controller (one-point
     trajectory), drops the program's trajectories from then on, and 1 s later the arm is within 0.02 rad of the
     hold. The recording replays to the same alarm."""
     _, _, config = live2
-    env = _domain_env()
-    sim = _sim(env, "hold", tmp_path / "sim.json")
-    program = _program(env, "--targets", "8", "--move-s", "2.5", "--duration", "30", "--topic", GATED)
     bag = tmp_path / "hold"
-    node = subprocess.run(_torquewatch("ros2", "--robot", "panda", "--config", str(config), "--gate", "--duration",
-                                       "18", "--record", str(bag), "--json"), env=env, capture_output=True,
-                          text=True, timeout=120)
-    program.stop()
-    sim.stop()
-    assert node.returncode == 0, node.stderr
-    summary = json.loads(node.stdout)
-    simulated = json.loads((tmp_path / "sim.json").read_text())
+    summary, simulated = _gated_hold(config, tmp_path, "--duration", "18", "--record", str(bag))
     assert simulated["grip_stamp"] is not None and summary["collision_detected"]
     delay = summary["detection_stamp"] - simulated["contact_onset_stamp"]
     assert 0.0 <= delay <= 0.3, delay
@@ -410,17 +414,7 @@ def test_retract_lets_go_of_the_hand(live2, tmp_path):
     """The same hold with --reaction retract: the node sends the travelled path in reverse as one trajectory;
     the arm backs away along it and what the hand feels falls to a fraction of the force at the alarm."""
     _, _, config = live2
-    env = _domain_env()
-    sim = _sim(env, "hold", tmp_path / "sim.json")
-    program = _program(env, "--targets", "8", "--move-s", "2.5", "--duration", "30", "--topic", GATED)
-    node = subprocess.run(_torquewatch("ros2", "--robot", "panda", "--config", str(config), "--gate", "--reaction",
-                                       "retract", "--duration", "16", "--json"), env=env, capture_output=True,
-                          text=True, timeout=120)
-    program.stop()
-    sim.stop()
-    assert node.returncode == 0, node.stderr
-    summary = json.loads(node.stdout)
-    simulated = json.loads((tmp_path / "sim.json").read_text())
+    summary, simulated = _gated_hold(config, tmp_path, "--reaction", "retract", "--duration", "16")
     assert summary["collision_detected"] and summary["reaction"] == "retract"
     first = simulated["last_trajectory"]
     assert first is not None

@@ -33,8 +33,10 @@ def _timing(t: np.ndarray) -> dict:
             "largest_gaps_s": [float(g) for g in largest]}
 
 
-def _bag_joint_states(path: Path) -> tuple[list[dict], str | None, tuple[str, ...], np.ndarray]:
-    """(topics, the joint-state topic carrying the most joints, its joint names, its receive times s)."""
+def _bag_joint_states(path: Path, *, names_only: bool = False) -> tuple[list[dict], str | None, tuple[str, ...],
+                                                                       np.ndarray]:
+    """(topics, the joint-state topic carrying the most joints, its joint names, its receive times s);
+    ``names_only``: stop reading once every joint-state topic has shown its names (counts and times partial)."""
     from .bags import JOINT_STATE_TYPE, _messages, typestore
 
     store = typestore()
@@ -50,9 +52,14 @@ def _bag_joint_states(path: Path) -> tuple[list[dict], str | None, tuple[str, ..
             times.setdefault(message.topic, []).append(message.timestamp * 1e-9)
             if message.topic not in names_by_topic:
                 names_by_topic[message.topic] = tuple(deserialize(message.raw, message.msgtype).name)
+                if names_only and len(names_by_topic) == len(states):
+                    break
     topics = [{"topic": topic, "type": types[topic], "messages": counts.get(topic, 0)} for topic in sorted(types)]
     if not names_by_topic:
         return topics, None, (), np.zeros(0)
+    widest = max(len(names) for names in names_by_topic.values())
+    if names_only and sum(len(names) == widest for names in names_by_topic.values()) > 1:
+        return _bag_joint_states(path)  # a tie is broken by the message counts: read them all
     chosen = max(names_by_topic, key=lambda topic: (len(names_by_topic[topic]), counts.get(topic, 0)))
     return topics, chosen, names_by_topic[chosen], np.array(times[chosen])
 
@@ -67,7 +74,7 @@ def recording_joint_names(path: str | Path) -> tuple[str, ...]:
 
         log, _ = read_log(path)
         return tuple(log.joint_names)
-    _, _, names, _ = _bag_joint_states(path)
+    _, _, names, _ = _bag_joint_states(path, names_only=True)  # (the caller reads the bag itself next)
     return names
 
 

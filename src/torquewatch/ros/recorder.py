@@ -18,7 +18,19 @@ def _serialize_ros1(message) -> bytes:
     return buffer.getvalue()
 
 
-class Ros1BagRecorder:
+class _Recorder:
+    """A bag writer used from several callback threads: one lock; :meth:`close` writes the index once."""
+
+    _writer = None
+
+    def close(self) -> None:
+        with self._lock:
+            if self._writer is not None:
+                self._writer.close()
+                self._writer = None
+
+
+class Ros1BagRecorder(_Recorder):
     """Writes raw ROS 1 messages to a bag as they come, in small chunks flushed to disk (an interrupted
     recording keeps what was written; the index is written on close)."""
 
@@ -51,14 +63,8 @@ class Ros1BagRecorder:
                 self._writer.bio.flush()
             self.messages += 1
 
-    def close(self) -> None:
-        with self._lock:
-            if self._writer is not None:
-                self._writer.close()
-                self._writer = None
 
-
-class Ros2BagRecorder:
+class Ros2BagRecorder(_Recorder):
     """Writes CDR messages (with their 4-byte encapsulation, as on the wire) to a ROS 2 bag: a folder with
     ``metadata.yaml`` and one MCAP file (rosbags' writer; the message definitions of ``distro``'s type store
     are embedded, so any MCAP or ROS 2 tool reads it). The metadata is written on close: a recording that was
@@ -95,9 +101,3 @@ class Ros2BagRecorder:
                 self._connections[topic] = connection
             self._writer.write(connection, int(round(stamp_s * 1e9)), bytes(cdr))
             self.messages += 1
-
-    def close(self) -> None:
-        with self._lock:
-            if self._writer is not None:
-                self._writer.close()
-                self._writer = None
