@@ -227,6 +227,11 @@ def test_info_on_a_recording_summarizes_it(tmp_path):
     assert topics["/robot/joint_states"]["messages"] == summary["samples"] == 300
     assert abs(summary["rate_hz"] - 100.0) < 0.5 and abs(summary["duration_s"] - 2.99) < 0.02
     assert summary["robots"] == ["baxter_left", "baxter_right"] and "left_s1" in summary["joints"]
+    shown = subprocess.run([sys.executable, "-m", "torquewatch", "info", bag], capture_output=True, text=True,
+                           timeout=120, env={**os.environ, "COLUMNS": "80"})
+    # at 80 columns a message type is a name kept whole on its line, written as ROS 1 writes it
+    assert "baxter_core_msgs/JointCommand " in shown.stdout and "sensor_msgs/JointState " in shown.stdout
+    assert all(len(line) <= 80 for line in shown.stdout.splitlines())
     npz = _simulated_log(tmp_path, "ur5")
     table = subprocess.run([sys.executable, "-m", "torquewatch", "info", npz], capture_output=True, text=True,
                            timeout=120, env={**os.environ, "COLUMNS": "80"})

@@ -87,3 +87,31 @@ def test_the_readme_is_short_and_links_pages_that_exist():
     for link in re.findall(r"\]\(((?:docs/)?[A-Za-z0-9_./-]+\.md)\)", text):
         assert (ROOT / link).exists(), link
     assert (ROOT / "CHANGELOG.md").exists()
+
+
+def _reference_rows() -> dict[str, str]:
+    """docs/api.md's command table: the row of each `torquewatch <command>`."""
+    rows = {}
+    for line in (ROOT / "docs" / "api.md").read_text().splitlines():
+        found = re.match(r"\| `torquewatch ([a-z0-9-]+)(.*?)` \|", line)
+        if found:
+            rows[found.group(1)] = found.group(2)
+    return rows
+
+
+def test_the_cli_reference_lists_every_command_with_every_option():
+    """docs/api.md's table is the command line's whole reference: a command or an option added to the CLI and
+    not to the table fails here (and one the table names that the CLI lacks)."""
+    group = _cli()
+    rows = _reference_rows()
+    assert set(rows) == set(group.commands), (set(group.commands) ^ set(rows))
+    for name, command in group.commands.items():
+        shown = set(re.findall(r"--[a-z0-9-]+", rows[name]))
+        options = {o for p in command.params for o in (*getattr(p, "opts", []), *getattr(p, "secondary_opts", []))
+                   if o.startswith("--") and o != "--help"}
+        # an option with a negative form is complete when either form is shown
+        missing = {o for o in options - shown
+                   if not any(o in (*p.opts, *p.secondary_opts) and set(p.opts + p.secondary_opts) & shown
+                              for p in command.params if getattr(p, "opts", None))}
+        assert not missing, f"docs/api.md: torquewatch {name} lacks {sorted(missing)}"
+        assert shown <= options, f"docs/api.md: torquewatch {name} shows {sorted(shown - options)}, which it lacks"

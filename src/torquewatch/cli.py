@@ -15,7 +15,14 @@ from rich.table import Table as _RichTable
 
 
 class Table(_RichTable):
-    """rich's Table with cells that wrap instead of ending in an ellipsis: every name stays whole at 80 columns."""
+    """rich's Table with cells that wrap instead of ending in an ellipsis: every name stays whole at 80 columns,
+    and the table is at least as wide as its title (up to the terminal's width), so the title is not broken."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        title = kwargs.get("title")
+        if isinstance(title, str) and "min_width" not in kwargs:
+            kwargs["min_width"] = len(title) + 4
+        super().__init__(*args, **kwargs)
 
     def add_column(self, *args, **kwargs) -> None:
         kwargs.setdefault("overflow", "fold")
@@ -116,7 +123,7 @@ def info(
     model = load_robot(robot, base=base, tip=tip)
     poses = model.named_poses
     gravity = {name: model.gravity(q) for name, q in poses.items()}
-    kernels_line = (f"compiled kernels: {_kernels.ISA} (this CPU supports {', '.join(_kernels.supported_isas())}; "
+    kernels_line = (f"compiled kernels: {_kernels.ISA} (this CPU: {', '.join(_kernels.supported_isas())}; "
                     f"TORQUEWATCH_ISA chooses)")
     if as_json:
         _print_json({
@@ -176,11 +183,14 @@ def _info_recording(path: Path, as_json: bool) -> None:
         return
     if summary["topics"] is not None:
         table = Table(title=f"{summary['kind']} {path.name}: {len(summary['topics'])} topics")
+        ros1 = summary["kind"].startswith("ROS 1")
+        # a ROS 1 bag's types as ROS 1 writes them (pkg/Name); a type is a name: never folded
+        types = [t["type"].replace("/msg/", "/") if ros1 else t["type"] for t in summary["topics"]]
         table.add_column("topic", overflow="fold")
-        table.add_column("type", overflow="fold")
+        _name_column(table, "type", types)
         table.add_column("messages", justify="right")
-        for topic in summary["topics"]:
-            table.add_row(topic["topic"], topic["type"], str(topic["messages"]))
+        for topic, msgtype in zip(summary["topics"], types):
+            table.add_row(topic["topic"], msgtype, str(topic["messages"]))
         out_console.print(table)
     rate = summary["rate_hz"]
     gaps = ", ".join(f"{1000 * g:.1f}" for g in summary["largest_gaps_s"]) or "—"
@@ -192,7 +202,7 @@ def _info_recording(path: Path, as_json: bool) -> None:
              "known robots it matches: " + (", ".join(summary["robots"]) or "none (give --robot with a URDF)")]
     for line in lines:
         if line:
-            out_console.print(line, highlight=False, soft_wrap=True)
+            out_console.print(line, highlight=False)
 
 
 @app.command()
@@ -507,7 +517,7 @@ def calibrate(
     if as_json:
         _print_json({"detector": detector, "config": str(out), **calibration.as_dict()})
         return
-    table = Table(title=f"{detector} calibrated on {calibration.trials} trial(s), {calibration.samples} samples "
+    table = Table(title=f"{detector}: {calibration.trials} trial(s), {calibration.samples} samples "
                         f"({calibration.duration_s / 60:.1f} min)")
     c = calibration
     prefix = _common_prefix(model.joint_names)
@@ -620,15 +630,16 @@ def replay(
     table.add_column("t (s)", justify="right", no_wrap=True)
     _name_column(table, "link" + (f" (without {link_prefix!r})" if link_prefix else ""),
                  [_drop_prefix(n, link_prefix) for n in shown_links] or ["—"])
-    for column in ("|F| (N)", "score", "cause"):
-        table.add_column(column, justify="right")
+    table.add_column("|F| (N)", justify="right")
+    table.add_column("score", justify="right")
+    table.add_column("cause")
     for d in detections:
         force = "—" if d["force"] is None else f"{np.linalg.norm(d['force']):.1f}"
         cause = d["cause"] or "—"
         if d["cause"] == "payload" and d["payload_kg"] is not None:
             cause = f"payload {d['payload_kg']:.2f} kg"
         table.add_row(f"{d['t']:.2f}", _drop_prefix(d["link"] or (d.get("fault") or "—"), link_prefix), force,
-                      "—" if d["score"] is None else f"{d['score']:.3g}", cause)
+                      "—" if d["score"] is None else f"{d['score']:.2f}", cause)
     out_console.print(table if detections else f"no detection in {log_file}")
     for d in detections:
         if d["cause"] in ("payload", "model_mismatch"):
@@ -640,7 +651,10 @@ def replay(
                               f"{e['mass_kg']:.2f} ± {e['mass_std_kg']:.2f} kg", highlight=False)
             shown = e
     below = [c for c in contacts if not c["reached_collision"]]
-    if contacts:
+    if contacts and not below:
+        out_console.print(f"{len(contacts)} contact-level episode(s), every one of them reaching the collision level",
+                          highlight=False)
+    elif contacts:
         out_console.print(f"{len(contacts)} contact-level episode(s), {len(below)} of them below the collision "
                           "level: " + ", ".join(f"{c['t']:.2f} s ({c['duration_s']:.2f} s)" for c in below[:10])
                           + (" …" if len(below) > 10 else ""), highlight=False)
