@@ -254,8 +254,12 @@ def test_the_node_catches_a_push_in_the_peers_stream_and_the_peer_gets_the_halt(
     onsets = log.t[np.flatnonzero(np.diff(log.contact.astype(int)) == 1) + 1]
     assert onsets[0] == pytest.approx(2.0, abs=0.01)
     heard, summary = _play(peer, csv, panda_sim_config, node_s=14, linger_s=1.0)
-    assert heard["sent"] == int(np.sum(log.t >= 1.0)) and summary["samples"] == heard["sent"]
-    # (the 1 kHz target, none dropped, is the benchmark's on a quiet machine: here other tests share the 2 cores)
+    assert heard["sent"] == int(np.sum(log.t >= 1.0))
+    # the joint states are read best effort, as ROS 2 publishes them: with other tests on the 2 cores a message may
+    # be lost on the way, and every one lost but a last is a gap in the stamps (the 1 kHz target, none dropped, is
+    # the benchmark's on a quiet machine)
+    assert summary["samples"] >= 0.99 * heard["sent"]
+    assert summary["samples"] + summary["dropped_samples"] >= heard["sent"] - 1
     assert summary["dropped_samples"] <= 0.01 * summary["samples"]
     # the first alarm: the push at 2 s, within 100 ms, nothing before it
     first_t = summary["detection_stamp"] - heard["epoch"] + heard["t0"]
