@@ -278,6 +278,8 @@ def test_tables_keep_whole_names_at_80_columns(tmp_path):
     short = [n.removeprefix("left_") for n in baxter.link_names]
     result = _run80("info", "baxter_left")
     assert result.returncode == 0 and "without 'left_'" in result.stdout
+    # a title that fits the terminal stays on one line (the table grows to it, not the title broken in two)
+    assert "baxter_left: 7 joints, moving mass 19.711 kg (names without 'left_')" in result.stdout
     _no_cut_names(result.stdout, short + [n.removeprefix("left_") for n in baxter.joint_names])
     result = _run80("info", "ur5")
     assert result.returncode == 0

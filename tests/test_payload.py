@@ -213,6 +213,46 @@ def test_an_unannounced_load_is_diagnosed_and_a_side_push_is_not(robot, calibrat
         assert side and not any(p["cause"] == "payload" for p in side), side
 
 
+def test_a_pick_is_diagnosed_by_the_first_alarm_while_the_load_is_held(robot, pick_runs):
+    """score_pick: the alarm an unannounced load raises may come seconds after the pick, wherever the arm's poses
+    first bring its torque over the collision level; it counts while the load is held, not after the place, and
+    not inside a push. Decisions made up around the real run's truth."""
+    from types import SimpleNamespace
+
+    from torquewatch.detect.payload import Payload
+    from torquewatch.evaluate.loads import load_metrics
+
+    run = pick_runs[0.5]
+    log, (pick, place) = run.log, run.loads
+    t = log.t
+    in_push = np.zeros(len(log), bool)
+    for start, stop in episodes(log):
+        in_push[start:int(np.searchsorted(t, t[stop - 1] + 0.3, side="right"))] = True
+
+    def decisions_with_alarm_at(at_s):
+        """No alarm but one of 0.5 s from the first push-free sample at or after ``at_s``, diagnosed payload."""
+        quiet = SimpleNamespace(collision=False, cause=None, payload=None, force=None, link=None)
+        made = [quiet] * len(log)
+        first = next(i for i in range(int(np.searchsorted(t, at_s)), len(log)) if not in_push[i])
+        load = Payload(0.5, robot.tool_point, "diagnosed")
+        for i in range(first, int(np.searchsorted(t, t[first] + 0.5))):
+            made[i] = SimpleNamespace(collision=True, cause="payload", payload=load, force=None, link=None)
+        return made
+
+    held = (pick.t + place.t) / 2
+    late = score_pick(log, run.loads, decisions_with_alarm_at(held), robot=robot, signatures=[1.0] * 99)["picks"][0]
+    assert late["alarm"] and late["cause"] == "payload" and late["alarm_after_s"] > 2.0, late
+    after = score_pick(log, run.loads, decisions_with_alarm_at(place.t + 1.0), robot=robot,
+                       signatures=[1.0] * 99)["picks"][0]
+    assert not after["alarm"] and after["cause"] is None, after
+    # a pick without an alarm is not counted as a missed diagnosis: there was no alarm to diagnose
+    results = [{"detectors": {"residual": {"unannounced": {"false_alarm_onsets": 0, "picks": [p], "pushes": []}}}}
+               for p in (late, after)]
+    diagnosis = load_metrics(results, "residual")["unannounced"]["diagnosis"]
+    assert diagnosis["picks_0.3kg_and_more"] == 2 and diagnosis["picks_0.3kg_and_more_alarmed"] == 1
+    assert diagnosis["picks_diagnosed_payload"] == 1.0 and diagnosis["picks_alarmed"] == 0.5
+
+
 @pytest.mark.xdist_group("payload_sim")
 def test_a_detector_calibrated_on_another_arm_is_diagnosed_model_mismatch(robot, calibrated):
     log = simulate_scenario(robot, "free", duration=10.0, config=SimConfig(seed=4, model_error=0.10, payload_kg=1.5,

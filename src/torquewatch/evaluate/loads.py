@@ -26,8 +26,9 @@ __all__ = ["LOAD_MODES", "announcements_for", "score_pick", "load_metrics", "PIC
 LOAD_MODES = ("announced", "unknown", "unannounced")
 #: The masses of the pick scenarios of the full suite (kg).
 PICK_MASSES_KG = (0.2, 0.3, 0.5, 1.0, 2.0)
-#: A pick is diagnosed by the first alarm that starts this soon (s) after it, outside the pushes ...
-PICK_ALARM_WINDOW_S = 2.0
+#: A pick is diagnosed by the first alarm that starts while the load is in the hand (from the pick to the place),
+#: outside the pushes: the alarm the load raised, wherever the arm's poses first bring its torque over the collision
+#: level (a pick that raises none was never taken for a collision: there is nothing to diagnose) ...
 #: ... by the cause of the last decision of alarm up to this long (s) after its onset (what a latched alarm shows).
 DIAGNOSIS_AFTER_S = 0.5
 #: Pushes of at least this force (N) on the last link, more than this angle (deg) from gravity, are the ones a
@@ -87,8 +88,9 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         if spec.mass_kg <= 0:
             continue
         start = int(np.searchsorted(t, spec.t))
-        stop = int(np.searchsorted(t, spec.t + PICK_ALARM_WINDOW_S))
-        # the diagnosis of the first alarm that starts in the window, DIAGNOSIS_AFTER_S after its onset
+        place = next((other.t for other in loads if other.t > spec.t and other.mass_kg == 0.0), math.inf)
+        stop = int(np.searchsorted(t, place))
+        # the diagnosis of the first alarm that starts while the load is held, DIAGNOSIS_AFTER_S after its onset
         alarm = next(((a, b) for a, b in _alarm_episodes(collision) if start <= a < stop and not in_push[a]), None)
         cause = mass = None
         if alarm is not None:
@@ -102,7 +104,8 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         # the estimate adopted after the pick (an announcement of unknown mass)
         estimate = next((d.payload for d in decisions[start:] if d.payload is not None
                          and d.payload.source == "estimated"), None)
-        entry = {"t": spec.t, "mass_kg": spec.mass_kg, "alarm": alarm is not None, "cause": cause,
+        entry = {"t": spec.t, "mass_kg": spec.mass_kg, "alarm": alarm is not None,
+                 "alarm_after_s": None if alarm is None else float(t[alarm[0]] - spec.t), "cause": cause,
                  "diagnosed_mass_kg": mass, "estimate": None}
         if estimate is not None:
             com_error = estimate.com - np.asarray(spec.com if spec.com is not None else robot.tool_point)
@@ -161,13 +164,17 @@ def load_metrics(results: list[dict], kind: str) -> dict:
                 for mass in masses}
         if mode == "unannounced":
             heavy = [p for p in picks if p["mass_kg"] >= 0.3 - 1e-9]
+            alarmed = [p for p in heavy if p["alarm"]]  # a pick without an alarm has nothing to diagnose
             right = [p["cause"] == "payload" and p["diagnosed_mass_kg"] is not None
-                     and abs(p["diagnosed_mass_kg"] - p["mass_kg"]) <= 0.15 * p["mass_kg"] for p in heavy]
+                     and abs(p["diagnosed_mass_kg"] - p["mass_kg"]) <= 0.15 * p["mass_kg"] for p in alarmed]
             side = [p for p in pushes if p["last_link"] and p["force_n"] >= PUSH_DIAGNOSIS_FORCE_N
                     and p["angle_to_gravity_deg"] > PUSH_DIAGNOSIS_ANGLE_DEG and p["detected"]]
             entry["diagnosis"] = {
-                "picks_0.3kg_and_more": len(heavy), "picks_diagnosed_payload": _rate(right),
-                "picks_diagnosed_payload_by_mass": {f"{m:g}": _rate(r for p, r in zip(heavy, right) if p["mass_kg"] == m)
+                "picks_0.3kg_and_more": len(heavy), "picks_0.3kg_and_more_alarmed": len(alarmed),
+                # of the picks of 0.3 kg and more that raised an alarm while the load was held
+                "picks_diagnosed_payload": _rate(right),
+                "picks_diagnosed_payload_by_mass": {f"{m:g}": _rate(r for p, r in zip(alarmed, right)
+                                                                    if p["mass_kg"] == m)
                                                     for m in sorted({p["mass_kg"] for p in heavy})},
                 "picks_alarmed": _rate(p["alarm"] for p in picks),
                 "side_pushes_last_link_10n": len(side),
