@@ -146,7 +146,8 @@ def load_metrics(results: list[dict], kind: str) -> dict:
         for label, _, _ in SIGNATURE_BINS:
             loaded = [p["detected"] for p in pushes if p["loaded"] and signature_bin(p["signature"]) == label]
             free = [p["detected"] for p in pushes if not p["loaded"] and signature_bin(p["signature"]) == label]
-            by_signature[label] = {"loaded": _rate(loaded), "unloaded": _rate(free), "loaded_pushes": len(loaded)}
+            by_signature[label] = {"loaded": _rate(loaded), "unloaded": _rate(free), "loaded_pushes": len(loaded),
+                                   "unloaded_pushes": len(free)}
         entry = {"picks": len(picks), "false_alarms_per_pick": sum(run["false_alarm_onsets"] for run in runs) / max(len(picks), 1),
                  "false_alarms_per_pick_by_mass": false_by_mass, "detection_by_signature": by_signature}
         estimates = [p for p in picks if p["estimate"] is not None]

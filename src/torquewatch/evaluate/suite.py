@@ -736,13 +736,17 @@ def _loads_report(metrics: dict, fmt) -> list[str]:
             if mode in entry:
                 by = entry[mode]["false_alarms_per_pick_by_mass"]
                 lines.append(f"| {kind} | {mode} | " + " | ".join(fmt(by.get(m), digits=2) for m in masses) + " |")
-    lines += ["", "Pushes detected while the hand is loaded / not loaded, by torque signature (announced):", "",
+    lines += ["", "Pushes detected while the hand is loaded / not loaded, by torque signature (announced; %, and in "
+              "brackets how many pushes each share is of):", "",
               "| detector | " + " | ".join(f"s {label}" for label in labels) + " |", "|---|" + "---|" * len(labels)]
     for kind, entry in loaded.items():
         by = entry.get("announced", {}).get("detection_by_signature", {})
-        lines.append(f"| {kind} | " + " | ".join(
-            f"{fmt(by.get(label, {}).get('loaded'), '', 100, 0)} / {fmt(by.get(label, {}).get('unloaded'), '', 100, 0)}"
-            for label in labels) + " |")
+
+        def cell(b: dict) -> str:
+            return (f"{fmt(b.get('loaded'), '', 100, 0)} ({b.get('loaded_pushes', 0)}) / "
+                    f"{fmt(b.get('unloaded'), '', 100, 0)} ({b.get('unloaded_pushes', 0)})")
+
+        lines.append(f"| {kind} | " + " | ".join(cell(by.get(label, {})) for label in labels) + " |")
     lines += ["", "The estimate of a load announced as unknown, 1 s after the pick: largest mass error (%) and "
               "centre-of-mass error (cm; all components / those the poses fixed), by mass:", "",
               "| detector | " + " | ".join(f"{m} kg" for m in masses) + " |", "|---|" + "---|" * len(masses)]
