@@ -88,7 +88,7 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         if spec.mass_kg <= 0:
             continue
         start = int(np.searchsorted(t, spec.t))
-        place = next((other.t for other in loads if other.t > spec.t and other.mass_kg == 0.0), math.inf)
+        place = min((other.t for other in loads if other.t > spec.t and other.mass_kg == 0.0), default=math.inf)
         stop = int(np.searchsorted(t, place))
         # the diagnosis of the first alarm that starts while the load is held, DIAGNOSIS_AFTER_S after its onset
         alarm = next(((a, b) for a, b in _alarm_episodes(collision) if start <= a < stop and not in_push[a]), None)
