@@ -28,24 +28,43 @@ def _run(out: Path, name: str, args: list[str]) -> dict:
     if not path.exists():
         done = subprocess.run([sys.executable, "-m", "torquewatch", "demo", "--json", "--out", str(out / name), *args],
                               capture_output=True, text=True)
-        if done.returncode not in (0, 2):  # 2: the outcome was not the expected one, still a result to show
-            raise SystemExit(f"demo {' '.join(args)} failed:\n{done.stderr[-2000:]}")
-        path.write_text(done.stdout)
+        # exit 2 with a summary: the outcome was not the expected one, still a result to show (a usage error also
+        # exits 2, without one)
+        try:
+            summary = json.loads(done.stdout) if done.returncode in (0, 2) else None
+        except json.JSONDecodeError:
+            summary = None
+        if summary is None:
+            raise RuntimeError(f"torquewatch demo {' '.join(args)} failed (exit {done.returncode}):\n"
+                               f"{done.stderr[-2000:]}")
+        path.write_text(done.stdout)  # written once parsed: a failed run is not kept as a result
     return json.loads(path.read_text())
 
 
 def _hold(summary: dict) -> dict:
-    return next(r for r in summary["runs"] if r["name"] == "hold_after_move_3")
+    runs = [r for r in summary["runs"] if r["name"] == "hold_after_move_3"]
+    if not runs:
+        raise RuntimeError(f"a demo summary without its hold_after_move_3 run: {[r['name'] for r in summary['runs']]}")
+    return runs[0]
 
 
-def _forces(run: dict) -> tuple[float, float, float]:
+def _forces(run: dict) -> tuple[float | None, float | None, float | None]:
+    """The true force at the alarm, +0.5 s and +2 s (N; None where the hold was not caught)."""
     f = run["force_after_alarm_n"]
     return f["alarm"], f["0.5"], f["2.0"]
 
 
-def _span(values: list[float]) -> str:
-    lo, hi = min(values), max(values)
-    return f"{lo:.1f}" if f"{lo:.1f}" == f"{hi:.1f}" else f"{lo:.1f}–{hi:.1f}"
+def _number(value: float | None) -> str:
+    return "—" if value is None else f"{value:.1f}"
+
+
+def _span(values: list[float | None]) -> str:
+    known = [v for v in values if v is not None]
+    if not known:
+        return "—"
+    lo, hi = min(known), max(known)
+    span = _number(lo) if _number(lo) == _number(hi) else f"{lo:.1f}–{hi:.1f}"
+    return span + (" (a miss)" if len(known) < len(values) else "")
 
 
 def _short(link: str | None) -> str:
@@ -66,9 +85,14 @@ def main() -> None:
     with Progress() as progress, ThreadPoolExecutor(options.jobs) as pool:
         task = progress.add_task("torquewatch demo runs", total=len(jobs))
         futures = {name: pool.submit(_run, out, name, args) for name, args in jobs}
-        for name, future in futures.items():
-            results[name] = future.result()
-            progress.advance(task)
+        try:
+            for name, future in futures.items():
+                results[name] = future.result()
+                progress.advance(task)
+        except RuntimeError as err:  # one run failed: the others not started are dropped, and it is said why
+            for future in futures.values():
+                future.cancel()
+            raise SystemExit(str(err)) from None
 
     caught = sum(_hold(results[name])["detected_during_move"] == 4 for name, _ in jobs[:len(jobs) - len(OUTCOME_RUNS)])
     print(f"\nhold caught during move 4 in {caught} of {len(jobs) - len(OUTCOME_RUNS)} runs; "
@@ -78,7 +102,7 @@ def main() -> None:
         rows = [(str(s), [_forces(_hold(results[f"{d}-{s}-{r}"])) for r in REACTIONS]) for s in SEEDS]
         if d == "momentum_observer":
             for seed, cells in rows:
-                print(f"| {d} | {seed} | " + " | ".join(" / ".join(f"{v:.1f}" for v in c) for c in cells) + " |")
+                print(f"| {d} | {seed} | " + " | ".join(" / ".join(_number(v) for v in c) for c in cells) + " |")
         else:
             cells = [" / ".join(_span([rows[i][1][k][j] for i in range(len(SEEDS))]) for j in range(3))
                      for k in range(len(REACTIONS))]
@@ -99,7 +123,7 @@ def main() -> None:
         def pair(true_link, true_n, est_link, est_n) -> str:
             if true_n is None:
                 return "—"
-            return f"{_short(true_link)} {true_n:.1f} / {_short(est_link)} {est_n:.1f} N"
+            return f"{_short(true_link)} {true_n:.1f} / {_short(est_link)} {_number(est_n)} N"
 
         print(f"| {d} | {'0' if p == 0 else f'{p:.1f} kg'} | {free_text} | {hold['detected_during_move']} | {delay} | "
               f"{pair(hold['true_link'], hold['true_force_n'], hold['estimated_link'], hold['estimated_force_n'])} | "

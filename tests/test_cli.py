@@ -1,4 +1,5 @@
 import json
+import re
 import os
 import subprocess
 import sys
@@ -268,6 +269,12 @@ def _no_cut_names(text: str, names) -> None:
         assert name in text, (name, text)
 
 
+def test_scores_print_at_one_precision():
+    from torquewatch.cli import _score_text
+
+    assert [_score_text(v) for v in (1.5, 2.8, 12.345, 0.004, None)] == ["1.50", "2.80", "12.35", "0.00", "—"]
+
+
 def test_tables_keep_whole_names_at_80_columns(tmp_path):
     """At COLUMNS=80 no table cuts a joint or link name: the prefix all rows share is said in the title and dropped,
     what is left is never cut (info, replay, calibrate, bench, sensitivity; demo and evaluate print their names
@@ -294,6 +301,11 @@ def test_tables_keep_whole_names_at_80_columns(tmp_path):
     replayed = _run80("replay", str(push))
     assert replayed.returncode == 0 and "without 'left_'" in replayed.stdout
     assert "…" not in replayed.stdout
+    # scores at one precision (two decimals), and the contact episodes' line never ends in an empty list
+    rows = [line.split("│") for line in replayed.stdout.splitlines() if line.startswith("│")]
+    assert rows and all(re.fullmatch(r"\d+\.\d\d|—", row[4].strip()) for row in rows), rows
+    episodes = [line for line in replayed.stdout.splitlines() if "contact-level episode" in line]
+    assert episodes and not episodes[0].rstrip().endswith(":"), episodes
     bench = _run80("bench", "--quick", "--kernel", "momentum_observer_update", "--kernel", "dynamics_pf_update")
     assert bench.returncode == 0, bench.stderr
     _no_cut_names(bench.stdout, ["momentum_observer_update", "dynamics_pf_update"])

@@ -245,12 +245,53 @@ def test_a_pick_is_diagnosed_by_the_first_alarm_while_the_load_is_held(robot, pi
     after = score_pick(log, run.loads, decisions_with_alarm_at(place.t + 1.0), robot=robot,
                        signatures=[1.0] * 99)["picks"][0]
     assert not after["alarm"] and after["cause"] is None, after
+    # an alarm that starts inside a push is the push's, not the load's
+    pushed = next(start for start, _ in episodes(log) if pick.t < t[start] < place.t)
+    inside = [SimpleNamespace(collision=False, cause=None, payload=None, force=None, link=None)] * len(log)
+    for i in range(pushed, pushed + 5):
+        inside[i] = SimpleNamespace(collision=True, cause="payload", payload=Payload(0.5, robot.tool_point,
+                                                                                      "diagnosed"), force=None, link=None)
+    assert not score_pick(log, run.loads, inside, robot=robot, signatures=[1.0] * 99)["picks"][0]["alarm"]
+    # held until the next change of load: another load taken in its stead ends the first one's window
+    swapped = (pick, dataclasses.replace(pick, t=held - 1.0, mass_kg=2.0), place)
+    first = score_pick(log, swapped, decisions_with_alarm_at(held), robot=robot, signatures=[1.0] * 99)["picks"]
+    assert not first[0]["alarm"] and first[1]["alarm"], first
     # a pick without an alarm is not counted as a missed diagnosis: there was no alarm to diagnose
+    heavier = dict(late, mass_kg=2.0, diagnosed_mass_kg=1.0)  # alarmed, its mass off by half: not diagnosed
     results = [{"detectors": {"residual": {"unannounced": {"false_alarm_onsets": 0, "picks": [p], "pushes": []}}}}
-               for p in (late, after)]
+               for p in (late, after, heavier)]
     diagnosis = load_metrics(results, "residual")["unannounced"]["diagnosis"]
-    assert diagnosis["picks_0.3kg_and_more"] == 2 and diagnosis["picks_0.3kg_and_more_alarmed"] == 1
-    assert diagnosis["picks_diagnosed_payload"] == 1.0 and diagnosis["picks_alarmed"] == 0.5
+    assert diagnosis["picks_0.3kg_and_more"] == 3 and diagnosis["picks_0.3kg_and_more_alarmed"] == 2
+    assert diagnosis["picks_diagnosed_payload"] == 0.5 and diagnosis["picks_alarmed"] == pytest.approx(2 / 3)
+    assert diagnosis["picks_diagnosed_payload_by_mass"] == {"0.5": 1.0, "2": 0.0}
+
+
+def test_the_loads_report_gives_each_share_with_its_count():
+    """report.md's loads section: a pushes-by-signature cell is "loaded (count) / unloaded (count)", and the
+    diagnosis row says of how many alarmed picks (of how many) its share is."""
+    from torquewatch.evaluate.loads import load_metrics
+    from torquewatch.evaluate.suite import _loads_report
+
+    def push(loaded, detected, signature):
+        return {"loaded": loaded, "detected": detected, "signature": signature, "force_n": 5.0, "last_link": False,
+                "angle_to_gravity_deg": 90.0, "cause": None}
+
+    pick = {"t": 10.0, "mass_kg": 0.5, "alarm": True, "alarm_after_s": 0.2, "cause": "payload",
+            "diagnosed_mass_kg": 0.5, "estimate": None}
+    quiet = dict(pick, alarm=False, alarm_after_s=None, cause=None, diagnosed_mass_kg=None)
+    pushes = [push(True, True, 2.0), push(True, False, 2.0), push(False, True, 2.0), push(False, True, 4.0)]
+    results = [{"detectors": {"residual": {mode: {"false_alarm_onsets": 0, "picks": [pick, quiet], "pushes": pushes}
+                                           for mode in ("announced", "unannounced")}}}]
+    metrics = {"detectors": {"residual": {"loads": load_metrics(results, "residual")}}}
+    by = metrics["detectors"]["residual"]["loads"]["announced"]["detection_by_signature"]["<3"]
+    assert (by["loaded_pushes"], by["unloaded_pushes"]) == (2, 1)
+
+    def fmt(value, unit="", scale=1.0, digits=2):
+        return "—" if value is None else f"{value * scale:.{digits}f}{unit}"
+
+    text = "\n".join(_loads_report(metrics, fmt))
+    assert "| residual | 50 (2) / 100 (1) |" in text, text
+    assert "100 % of 1 alarmed (2 picks)" in text, text
 
 
 @pytest.mark.xdist_group("payload_sim")

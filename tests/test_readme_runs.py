@@ -13,7 +13,8 @@ import pytest
 
 from test_readme import ROOT, _commands, _shell_lines
 
-pytestmark = pytest.mark.slow
+# in README order, one worker: `calibrate` writes the arm.json that `replay` and `payload` read
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("readme_runs")]
 
 LIVE = {"ros", "ros-sim", "ros2", "ros2-sim"}
 

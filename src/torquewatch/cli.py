@@ -49,6 +49,11 @@ def _number_column(table: "Table", header: str, values) -> None:
     table.add_column(header, justify="right", min_width=max(len(v) for v in values), overflow="fold")
 
 
+def _score_text(score: float | None) -> str:
+    """A detector's score (its ratio to the collision level) in a table: two decimals, "—" when there is none."""
+    return "—" if score is None else f"{score:.2f}"
+
+
 def _name_column(table: "Table", header: str, names) -> None:
     """A column of names that is never cut nor wrapped: as wide as its longest name (the others give way)."""
     width = max([len(header), *(len(n) for n in names)])
@@ -186,9 +191,15 @@ def _info_recording(path: Path, as_json: bool) -> None:
         ros1 = summary["kind"].startswith("ROS 1")
         # a ROS 1 bag's types as ROS 1 writes them (pkg/Name); a type is a name: never folded
         types = [t["type"].replace("/msg/", "/") if ros1 else t["type"] for t in summary["topics"]]
-        table.add_column("topic", overflow="fold")
-        _name_column(table, "type", types)
-        table.add_column("messages", justify="right")
+        # a topic folds where the terminal is narrow, but keeps a width (it is the name a user looks for); a type
+        # stays whole where the terminal leaves room for it and both others
+        topic_width = min(12, max(len(t["topic"]) for t in summary["topics"]))
+        table.add_column("topic", overflow="fold", min_width=topic_width)
+        if topic_width + max(len(t) for t in types) + len("messages") + 10 <= out_console.width:
+            _name_column(table, "type", types)
+        else:
+            table.add_column("type", overflow="fold")
+        table.add_column("messages", justify="right", no_wrap=True, min_width=len("messages"))
         for topic, msgtype in zip(summary["topics"], types):
             table.add_row(topic["topic"], msgtype, str(topic["messages"]))
         out_console.print(table)
@@ -639,7 +650,7 @@ def replay(
         if d["cause"] == "payload" and d["payload_kg"] is not None:
             cause = f"payload {d['payload_kg']:.2f} kg"
         table.add_row(f"{d['t']:.2f}", _drop_prefix(d["link"] or (d.get("fault") or "—"), link_prefix), force,
-                      "—" if d["score"] is None else f"{d['score']:.2f}", cause)
+                      _score_text(d["score"]), cause)
     out_console.print(table if detections else f"no detection in {log_file}")
     for d in detections:
         if d["cause"] in ("payload", "model_mismatch"):

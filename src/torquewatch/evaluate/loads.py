@@ -26,7 +26,8 @@ __all__ = ["LOAD_MODES", "announcements_for", "score_pick", "load_metrics", "PIC
 LOAD_MODES = ("announced", "unknown", "unannounced")
 #: The masses of the pick scenarios of the full suite (kg).
 PICK_MASSES_KG = (0.2, 0.3, 0.5, 1.0, 2.0)
-#: A pick is diagnosed by the first alarm that starts while the load is in the hand (from the pick to the place),
+#: A pick is diagnosed by the first alarm that starts while the load is in the hand (from the pick to the next change
+#: of load: its place),
 #: outside the pushes: the alarm the load raised, wherever the arm's poses first bring its torque over the collision
 #: level (a pick that raises none was never taken for a collision: there is nothing to diagnose) ...
 #: ... by the cause of the last decision of alarm up to this long (s) after its onset (what a latched alarm shows).
@@ -88,7 +89,8 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         if spec.mass_kg <= 0:
             continue
         start = int(np.searchsorted(t, spec.t))
-        place = min((other.t for other in loads if other.t > spec.t and other.mass_kg == 0.0), default=math.inf)
+        # held until the next change of load (a place, or another load taken in its stead)
+        place = min((other.t for other in loads if other.t > spec.t), default=math.inf)
         stop = int(np.searchsorted(t, place))
         # the diagnosis of the first alarm that starts while the load is held, DIAGNOSIS_AFTER_S after its onset
         alarm = next(((a, b) for a, b in _alarm_episodes(collision) if start <= a < stop and not in_push[a]), None)
@@ -102,7 +104,7 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
             if final.cause == "payload" and final.payload is not None:
                 mass = final.payload.mass_kg
         # the estimate adopted after the pick (an announcement of unknown mass)
-        estimate = next((d.payload for d in decisions[start:] if d.payload is not None
+        estimate = next((d.payload for d in decisions[start:stop] if d.payload is not None
                          and d.payload.source == "estimated"), None)
         entry = {"t": spec.t, "mass_kg": spec.mass_kg, "alarm": alarm is not None,
                  "alarm_after_s": None if alarm is None else float(t[alarm[0]] - spec.t), "cause": cause,
