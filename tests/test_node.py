@@ -6,37 +6,10 @@ import numpy as np
 import pytest
 
 import torquewatch as tw
-from torquewatch.detect.base import Parameter
 from torquewatch.reaction import Reaction
 from torquewatch.ros.node import OVERRIDE_AFTER_S, OVERRIDE_RAD, MonitorNode, StampGaps
 
-
-class _Scripted(tw.Detector):
-    """Collision from ``on`` s (sample time) until ``off`` s."""
-
-    kind = "scripted"
-    summary = "test"
-    PARAMETERS = {"on": Parameter(1.0, "s", "collision from"), "off": Parameter(1e9, "s", "collision until")}
-
-    def _default_thresholds(self):
-        return {"threshold": 1.0}
-
-    def _restart(self, sample):
-        pass
-
-    def _step(self, sample, dt):
-        from torquewatch.detect.base import level_of
-
-        collision = self._params["on"] <= sample.t < self._params["off"]
-        self.last_q_cmd = sample.q_cmd
-        return tw.Decision(t=sample.t, collision=collision, score=float(collision), threshold=1.0, evaluated=True,
-                           level=level_of(collision, collision))
-
-    def _calibration_scores(self, log):
-        raise NotImplementedError
-
-    def _thresholds_from_scores(self, values, samples_per_hour, false_alarms_per_hour, contact_alarms_per_hour):
-        raise NotImplementedError
+from scripted_detector import ScriptedDetector
 
 
 class _Fake:
@@ -89,7 +62,7 @@ def baxter():
 
 
 def _node(robot, *, on=1.0, off=1e9, **options):
-    detector = _Scripted(robot, on=on, off=off)
+    detector = ScriptedDetector(robot, on=on, off=off, contact=on)  # contact level only with the collision
     transport = _Fake()
     node = MonitorNode(robot, detector, transport=transport, **options)
     return node, transport

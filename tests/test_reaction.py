@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 import torquewatch as tw
-from torquewatch.detect import Parameter
 from torquewatch.monitor import Monitor
 from torquewatch.reaction import PathHistory, Reaction
 from torquewatch.sim import ArmSimulator, SimConfig
+
+from scripted_detector import ScriptedDetector
 
 
 def _path(nq=7, rate=100.0, seconds=1.0, speed=0.5):
@@ -61,37 +62,9 @@ def test_the_path_history_is_bounded():
     assert len(history) <= 302
 
 
-class _Scripted(tw.Detector):
-    """A detector whose decisions are scripted by time (collision from ``on`` s; contact level from ``contact``)."""
-
-    kind = "scripted"
-    summary = "test"
-    PARAMETERS = {"on": Parameter(1.0, "s", "collision from"), "contact": Parameter(0.5, "s", "contact from")}
-
-    def _default_thresholds(self):
-        return {"threshold": 1.0}
-
-    def _restart(self, sample):
-        pass
-
-    def _step(self, sample, dt):
-        from torquewatch.detect.base import level_of
-
-        collision = sample.t >= self._params["on"]
-        contact = sample.t >= self._params["contact"]
-        return tw.Decision(t=sample.t, collision=collision, score=float(collision), threshold=1.0, evaluated=True,
-                           level=level_of(collision, contact))
-
-    def _calibration_scores(self, log):
-        raise NotImplementedError
-
-    def _thresholds_from_scores(self, values, samples_per_hour, false_alarms_per_hour, contact_alarms_per_hour):
-        raise NotImplementedError
-
-
 @pytest.mark.parametrize("kind", ["halt", "retract", "comply"])
 def test_the_monitor_sends_the_reaction_at_every_sample_until_reset(baxter, kind):
-    monitor = Monitor(_Scripted(baxter), reaction=Reaction(kind))
+    monitor = Monitor(ScriptedDetector(baxter), reaction=Reaction(kind))
     steps = []
     for k in range(200):
         t = 0.01 * k
@@ -110,7 +83,7 @@ def test_the_monitor_sends_the_reaction_at_every_sample_until_reset(baxter, kind
     monitor.reset()
     later = monitor.step(tw.Sample(t=0.0, q=np.zeros(7), qd=np.zeros(7), tau=np.zeros(7)))
     assert later.command is None and monitor.alarm is None
-    assert Monitor(_Scripted(baxter), halt=False).step(
+    assert Monitor(ScriptedDetector(baxter), halt=False).step(
         tw.Sample(t=2.0, q=np.zeros(7), qd=np.zeros(7), tau=np.zeros(7))).command is None
 
 
