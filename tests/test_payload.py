@@ -10,7 +10,7 @@ import pytest
 import torquewatch as tw
 from torquewatch.detect.payload import LoadFit, Payload, load_regressor
 from torquewatch.evaluate.loads import announcements_for, score_pick
-from torquewatch.evaluate.metrics import episodes
+from torquewatch.evaluate.metrics import episodes, score_stream
 from torquewatch.samples import PayloadAnnouncement
 from torquewatch.sim import SimConfig, pick_scenario, simulate_scenario
 
@@ -140,26 +140,51 @@ def pick_runs(robot, shared_fixtures):
         mass: pick_scenario(robot, SimConfig(seed=21 + int(10 * mass), **ARM), mass_kg=mass) for mass in (0.5, 2.0)})
 
 
-def _scored(robot, detector, run, mode):
+@pytest.fixture(scope="module")
+def pick_twins(robot, shared_fixtures):
+    """Each pick run's twin: the same moves, pushes and noise with the hand left empty."""
+    return shared_fixtures.get("payload_pick_twins", lambda: {
+        mass: pick_scenario(robot, SimConfig(seed=21 + int(10 * mass), **ARM), mass_kg=mass, carry=False)
+        for mass in (0.5, 2.0)})
+
+
+def _scored(robot, detector, run, mode, twin=None):
     log = dataclasses.replace(run.log, announcements=announcements_for(mode, run.loads))
     decisions = detector.run(log)
     from torquewatch.evaluate.suite import _contact_physics
 
     signatures = [p["signature"] for p in _contact_physics(robot, run.log, episodes(run.log), np.full(7, 0.5), {})]
-    return score_pick(run.log, run.loads, decisions, robot=robot, signatures=signatures), decisions
+    without_load = None
+    if twin is not None:
+        outcomes = score_stream(twin.log, detector.run(twin.log), robot=robot).outcomes
+        without_load = [(float(twin.log.t[a]), o.detected) for (a, _), o in zip(episodes(twin.log), outcomes)]
+    return score_pick(run.log, run.loads, decisions, robot=robot, signatures=signatures,
+                      without_load=without_load), decisions
 
 
 @pytest.mark.xdist_group("payload_sim")
 @pytest.mark.parametrize("kind", KINDS)
-def test_an_announced_load_raises_no_alarm_and_pushes_are_still_felt(robot, calibrated, pick_runs, kind):
+def test_an_announced_load_raises_no_alarm_and_pushes_are_still_felt(robot, calibrated, pick_runs, pick_twins,
+                                                                    kind):
     for mass, run in pick_runs.items():
-        announced, _ = _scored(robot, calibrated[kind], run, "announced")
+        announced, _ = _scored(robot, calibrated[kind], run, "announced", pick_twins[mass])
         unannounced, _ = _scored(robot, calibrated[kind], run, "unannounced")
         assert announced["false_alarm_onsets"] == 0, (mass, announced["false_alarm_onsets"])
         assert unannounced["false_alarm_onsets"] >= 1  # the same pick unannounced is an alarm
         loaded = [p["detected"] for p in announced["pushes"] if p["loaded"] and p["signature"] >= 5.0]
         free = [p["detected"] for p in announced["pushes"] if not p["loaded"] and p["signature"] >= 5.0]
         assert len(loaded) >= 3 and np.mean(loaded) >= np.mean(free) - 0.05
+        # each loaded push against itself with the hand empty: every one has its twin, and the load costs none
+        paired = [(p["detected"], p["detected_without_load"]) for p in announced["pushes"] if p["loaded"]]
+        assert len(paired) >= 4 and all(twin is not None for _, twin in paired), paired
+        assert sum(a for a, _ in paired) >= sum(b for _, b in paired), (mass, kind, paired)
+        assert sum(b for _, b in paired) >= 3  # the twins are felt: the comparison is not of misses alone
+        # the twin is the same run up to the pick (same moves, pushes and noise), and without the load after it
+        twin, pick = pick_twins[mass], run.loads[0].t
+        before, held = run.log.t < pick, (run.log.t > pick + 0.5) & (run.log.t < run.loads[1].t)
+        assert twin.loads == () and np.array_equal(twin.log.tau[before], run.log.tau[before])
+        s1 = robot.joint_names.index("left_s1")
+        assert np.median(np.abs(twin.log.tau[held, s1] - run.log.tau[held, s1])) > 0.5 * 9.81 * mass * 0.3
 
 
 @pytest.mark.xdist_group("payload_sim")
@@ -272,25 +297,28 @@ def test_the_loads_report_gives_each_share_with_its_count():
     from torquewatch.evaluate.loads import load_metrics
     from torquewatch.evaluate.suite import _loads_report
 
-    def push(loaded, detected, signature):
+    def push(loaded, detected, signature, without_load=None):
         return {"loaded": loaded, "detected": detected, "signature": signature, "force_n": 5.0, "last_link": False,
-                "angle_to_gravity_deg": 90.0, "cause": None}
+                "angle_to_gravity_deg": 90.0, "cause": None, "detected_without_load": without_load}
 
     pick = {"t": 10.0, "mass_kg": 0.5, "alarm": True, "alarm_after_s": 0.2, "cause": "payload",
             "diagnosed_mass_kg": 0.5, "estimate": None}
     quiet = dict(pick, alarm=False, alarm_after_s=None, cause=None, diagnosed_mass_kg=None)
-    pushes = [push(True, True, 2.0), push(True, False, 2.0), push(False, True, 2.0), push(False, True, 4.0)]
+    # the two loaded pushes were both felt in the twin run without the load; a third loaded push has no twin
+    pushes = [push(True, True, 2.0, True), push(True, False, 2.0, True), push(True, True, 2.5),
+              push(False, True, 2.0), push(False, True, 4.0)]
     results = [{"detectors": {"residual": {mode: {"false_alarm_onsets": 0, "picks": [pick, quiet], "pushes": pushes}
                                            for mode in ("announced", "unannounced")}}}]
     metrics = {"detectors": {"residual": {"loads": load_metrics(results, "residual")}}}
     by = metrics["detectors"]["residual"]["loads"]["announced"]["detection_by_signature"]["<3"]
-    assert (by["loaded_pushes"], by["unloaded_pushes"]) == (2, 1)
+    assert (by["loaded_pushes"], by["unloaded_pushes"], by["paired_pushes"]) == (3, 1, 2)
+    assert (by["loaded"], by["paired_loaded"], by["paired_without_load"]) == (pytest.approx(2 / 3), 0.5, 1.0)
 
     def fmt(value, unit="", scale=1.0, digits=2):
         return "—" if value is None else f"{value * scale:.{digits}f}{unit}"
 
     text = "\n".join(_loads_report(metrics, fmt))
-    assert "| residual | 50 (2) / 100 (1) |" in text, text
+    assert "| residual | 50 / 100 (2) / 100 (1) |" in text, text
     assert "100 % of 1 alarmed (2 picks)" in text, text
 
 

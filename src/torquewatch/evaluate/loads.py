@@ -8,7 +8,8 @@ after (:func:`torquewatch.sim.pick_scenario`). Its log is replayed by every dete
 * ``unannounced``: nothing is said (the alarms it raises should be diagnosed ``"payload"``).
 
 Per detector and mode: false collision alarms per pick (onsets outside every push), pushes detected while loaded
-and while not by torque-signature bin, the estimate's errors 1 s after the pick (``unknown``), and the diagnosis
+and while not by torque-signature bin (and each loaded push against itself in the run's twin with the hand left
+empty: the same moves, pushes and noise, so that the load alone makes the difference), the estimate's errors 1 s after the pick (``unknown``), and the diagnosis
 (picks diagnosed ``"payload"`` with the mass found; pushes diagnosed ``"payload"``: a misdiagnosis).
 """
 
@@ -36,6 +37,8 @@ DIAGNOSIS_AFTER_S = 0.5
 #: ``"payload"`` diagnosis must not take.
 PUSH_DIAGNOSIS_FORCE_N = 10.0
 PUSH_DIAGNOSIS_ANGLE_DEG = 30.0
+#: A push of the run without the load is the twin of one with it when their onsets are this close (s).
+TWIN_MATCH_S = 0.05
 
 
 def announcements_for(mode: str, loads) -> tuple[PayloadAnnouncement, ...]:
@@ -59,9 +62,13 @@ def _alarm_episodes(collision: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
 
 
-def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[float]) -> dict:
+def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[float],
+               without_load: list[tuple[float, bool]] | None = None) -> dict:
     """One replay of a pick run: ``decisions`` for every sample of ``log``; ``loads`` the run's picks and places;
-    ``signatures`` the torque signature of each push episode (:func:`torquewatch.evaluate.metrics.episodes` order)."""
+    ``signatures`` the torque signature of each push episode (:func:`torquewatch.evaluate.metrics.episodes` order);
+    ``without_load``: (onset s, detected) of each push in the same run with the hand left empty (its twin,
+    ``pick_scenario(carry=False)``), each push's ``detected_without_load`` (None: no twin push starts within
+    :data:`TWIN_MATCH_S` of it)."""
     from .metrics import episodes, score_stream
 
     metrics = score_stream(log, decisions, robot=robot)
@@ -81,9 +88,13 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         angle = math.degrees(math.acos(np.clip(force @ g / max(magnitude, 1e-9), -1.0, 1.0)))
         alarmed = [i for i in range(start, stop) if collision[i]]
         cause = decisions[alarmed[-1]].cause if alarmed else None
+        twin = None
+        if without_load:
+            onset, detected = min(without_load, key=lambda pair: abs(pair[0] - t[start]))
+            twin = bool(detected) if abs(onset - t[start]) <= TWIN_MATCH_S else None
         push_rows.append({"loaded": bool(loaded[start] > 0), "detected": outcome.detected, "signature": signature,
                           "force_n": magnitude, "last_link": int(log.link[start]) == robot.nq - 1,
-                          "angle_to_gravity_deg": angle, "cause": cause})
+                          "angle_to_gravity_deg": angle, "cause": cause, "detected_without_load": twin})
     picks = []
     for spec in loads:
         if spec.mass_kg <= 0:
@@ -148,8 +159,13 @@ def load_metrics(results: list[dict], kind: str) -> dict:
         for label, _, _ in SIGNATURE_BINS:
             loaded = [p["detected"] for p in pushes if p["loaded"] and signature_bin(p["signature"]) == label]
             free = [p["detected"] for p in pushes if not p["loaded"] and signature_bin(p["signature"]) == label]
+            # the same loaded pushes, in the twin run with the hand empty: the comparison the load alone decides
+            paired = [(p["detected"], p["detected_without_load"]) for p in pushes if p["loaded"]
+                      and signature_bin(p["signature"]) == label and p.get("detected_without_load") is not None]
             by_signature[label] = {"loaded": _rate(loaded), "unloaded": _rate(free), "loaded_pushes": len(loaded),
-                                   "unloaded_pushes": len(free)}
+                                   "unloaded_pushes": len(free),
+                                   "paired_loaded": _rate(a for a, _ in paired),
+                                   "paired_without_load": _rate(b for _, b in paired), "paired_pushes": len(paired)}
         entry = {"picks": len(picks), "false_alarms_per_pick": sum(run["false_alarm_onsets"] for run in runs) / max(len(picks), 1),
                  "false_alarms_per_pick_by_mass": false_by_mass, "detection_by_signature": by_signature}
         estimates = [p for p in picks if p["estimate"] is not None]

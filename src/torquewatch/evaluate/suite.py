@@ -232,10 +232,13 @@ def _run_pick(robot, config, scenario: Scenario, configs: dict[str, dict]) -> di
     """A pick run replayed by every detector in every mode of :mod:`torquewatch.evaluate.loads`."""
     from ..sim import pick_scenario
     from .loads import LOAD_MODES, announcements_for, score_pick
-    from .metrics import episodes
+    from .metrics import episodes, score_stream
 
     run = pick_scenario(robot, config, mass_kg=scenario.load_kg, duration=scenario.duration)
     log = run.log
+    # its twin with the hand left empty: each loaded push is compared with itself there
+    twin = pick_scenario(robot, config, mass_kg=scenario.load_kg, duration=scenario.duration, carry=False).log
+    twin_onsets = [float(twin.t[start]) for start, _ in episodes(twin)]
     model_error_nm = np.median([saved["calibration"]["rms_after_nm"] for saved in configs.values()], axis=0)
     configured = {kind: _configured(robot, saved) for kind, saved in configs.items()}
     physics = _contact_physics(robot, log, episodes(log), model_error_nm, {})
@@ -244,13 +247,15 @@ def _run_pick(robot, config, scenario: Scenario, configs: dict[str, dict]) -> di
               "pick": {"mass_kg": scenario.load_kg, "com_m": run.loads[0].com.tolist()}}
     for kind, detector in configured.items():
         result["detectors"][kind] = {}
+        outcomes = score_stream(twin, detector.run(twin), robot=robot).outcomes
+        without_load = [(onset, outcome.detected) for onset, outcome in zip(twin_onsets, outcomes)]
         for mode in LOAD_MODES:
             if mode == "unknown" and not detector.can_estimate_payload:
                 continue
             announced = dataclasses.replace(log, announcements=announcements_for(mode, run.loads))
             decisions = detector.run(announced)
             result["detectors"][kind][mode] = score_pick(log, run.loads, decisions, robot=robot,
-                                                         signatures=signatures)
+                                                         signatures=signatures, without_load=without_load)
     return result
 
 
@@ -736,15 +741,17 @@ def _loads_report(metrics: dict, fmt) -> list[str]:
             if mode in entry:
                 by = entry[mode]["false_alarms_per_pick_by_mass"]
                 lines.append(f"| {kind} | {mode} | " + " | ".join(fmt(by.get(m), digits=2) for m in masses) + " |")
-    lines += ["", "Pushes detected while the hand is loaded / not loaded, by torque signature (announced; %, and in "
-              "brackets how many pushes each share is of):", "",
+    lines += ["", "Pushes detected while the hand is loaded, by torque signature (announced; %): loaded / the same "
+              "pushes in the run's twin with the hand empty (how many pushes) / the runs' other pushes, made while "
+              "the hand was empty (how many):", "",
               "| detector | " + " | ".join(f"s {label}" for label in labels) + " |", "|---|" + "---|" * len(labels)]
     for kind, entry in loaded.items():
         by = entry.get("announced", {}).get("detection_by_signature", {})
 
         def cell(b: dict) -> str:
-            return (f"{fmt(b.get('loaded'), '', 100, 0)} ({b.get('loaded_pushes', 0)}) / "
-                    f"{fmt(b.get('unloaded'), '', 100, 0)} ({b.get('unloaded_pushes', 0)})")
+            return (f"{fmt(b.get('paired_loaded'), '', 100, 0)} / {fmt(b.get('paired_without_load'), '', 100, 0)} "
+                    f"({b.get('paired_pushes', 0)}) / {fmt(b.get('unloaded'), '', 100, 0)} "
+                    f"({b.get('unloaded_pushes', 0)})")
 
         lines.append(f"| {kind} | " + " | ".join(cell(by.get(label, {})) for label in labels) + " |")
     lines += ["", "The estimate of a load announced as unknown, 1 s after the pick: largest mass error (%) and "

@@ -239,13 +239,16 @@ def pushes_during_fast_moves(robot: Robot, rng: np.random.Generator, config: Sim
 
 def pick_scenario(robot: Robot, config: SimConfig, *, mass_kg: float, duration: float = 40.0,
                   move_time: float = 4.0, amplitude: float = 0.3, com_spread_m: float = 0.03,
-                  push_every_s: float = 3.0, push_forces_n: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0)) -> MoveRun:
+                  push_every_s: float = 3.0, push_forces_n: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0),
+                  carry: bool = True) -> MoveRun:
     """Free motion (random moves of ±``amplitude`` rad every ``move_time`` s) in which the hand picks up a load of
     ``mass_kg`` kg, its centre of mass up to ``com_spread_m`` m off the tool point per axis, at rest before the
     move after a quarter of the run, and puts it down at rest before the move after three quarters of it; pushes
     of ``push_forces_n`` N (0.3 s, every ``push_every_s`` s, on a random link, a third of them on the last one)
     before, during and after, none within 1.5 s of the pick or the place. The run's ``loads`` and the log's
-    ``payload_kg`` record the load; no announcement is made (``SampleLog.announcements``: the evaluation's modes)."""
+    ``payload_kg`` record the load; no announcement is made (``SampleLog.announcements``: the evaluation's modes).
+    ``carry=False``: the same run (moves, pushes, noise) with the hand left empty, the twin the same pushes are
+    compared with (its ``loads`` is empty)."""
     if not (mass_kg > 0 and np.isfinite(mass_kg)):
         raise InputError(f"mass_kg: expected a positive load (kg), got {mass_kg!r}")
     rng = np.random.default_rng([config.seed, 7])
@@ -268,7 +271,7 @@ def pick_scenario(robot: Robot, config: SimConfig, *, mass_kg: float, duration: 
         pushes.append(_random_push(robot, rng, t, magnitude=(force, force), link=link))
     sim = ArmSimulator(robot, config, start=start)
     return run_moves(sim, targets, move_time=move_time, rest_before=rest_before, pushes=tuple(pushes),
-                     duration=duration, loads=loads)
+                     duration=duration, loads=loads if carry else ())
 
 
 def _obstacle_in_path(robot: Robot, start: np.ndarray, targets: np.ndarray, *, half_size: float = 0.03,
