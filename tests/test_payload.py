@@ -277,6 +277,19 @@ def test_a_pick_is_diagnosed_by_the_first_alarm_while_the_load_is_held(robot, pi
         inside[i] = SimpleNamespace(collision=True, cause="payload", payload=Payload(0.5, robot.tool_point,
                                                                                       "diagnosed"), force=None, link=None)
     assert not score_pick(log, run.loads, inside, robot=robot, signatures=[1.0] * 99)["picks"][0]["alarm"]
+    # an alarm that a push reaches before its diagnosis is due is diagnosed with the push acting: passed over for the
+    # next alarm, and a pick whose every alarm is so is counted apart
+    before_push = [SimpleNamespace(collision=False, cause=None, payload=None, force=None, link=None)] * len(log)
+    onset = int(np.searchsorted(t, t[pushed] - 0.2))
+    for i in range(onset, pushed + 5):
+        before_push[i] = SimpleNamespace(collision=True, cause="contact", payload=None, force=None, link=None)
+    reached = score_pick(log, run.loads, before_push, robot=robot, signatures=[1.0] * 99)["picks"][0]
+    assert not reached["alarm"] and reached["alarm_overlapped"] and reached["cause"] is None, reached
+    later = decisions_with_alarm_at(held)
+    both = [b if b.collision else a for a, b in zip(later, before_push)]
+    assert t[pushed] < held  # the reached alarm comes first; the later one is the pick's
+    scored = score_pick(log, run.loads, both, robot=robot, signatures=[1.0] * 99)["picks"][0]
+    assert scored["alarm"] and not scored["alarm_overlapped"] and scored["cause"] == "payload", scored
     # held until the next change of load: another load taken in its stead ends the first one's window
     swapped = (pick, dataclasses.replace(pick, t=held - 1.0, mass_kg=2.0), place)
     first = score_pick(log, swapped, decisions_with_alarm_at(held), robot=robot, signatures=[1.0] * 99)["picks"]
@@ -284,10 +297,11 @@ def test_a_pick_is_diagnosed_by_the_first_alarm_while_the_load_is_held(robot, pi
     # a pick without an alarm is not counted as a missed diagnosis: there was no alarm to diagnose
     heavier = dict(late, mass_kg=2.0, diagnosed_mass_kg=1.0)  # alarmed, its mass off by half: not diagnosed
     results = [{"detectors": {"residual": {"unannounced": {"false_alarm_onsets": 0, "picks": [p], "pushes": []}}}}
-               for p in (late, after, heavier)]
+               for p in (late, after, heavier, reached)]
     diagnosis = load_metrics(results, "residual")["unannounced"]["diagnosis"]
-    assert diagnosis["picks_0.3kg_and_more"] == 3 and diagnosis["picks_0.3kg_and_more_alarmed"] == 2
-    assert diagnosis["picks_diagnosed_payload"] == 0.5 and diagnosis["picks_alarmed"] == pytest.approx(2 / 3)
+    assert diagnosis["picks_0.3kg_and_more"] == 4 and diagnosis["picks_0.3kg_and_more_alarmed"] == 2
+    assert diagnosis["picks_0.3kg_and_more_overlapped"] == 1
+    assert diagnosis["picks_diagnosed_payload"] == 0.5 and diagnosis["picks_alarmed"] == pytest.approx(2 / 4)
     assert diagnosis["picks_diagnosed_payload_by_mass"] == {"0.5": 1.0, "2": 0.0}
 
 
@@ -304,10 +318,11 @@ def test_the_loads_report_gives_each_share_with_its_count():
     pick = {"t": 10.0, "mass_kg": 0.5, "alarm": True, "alarm_after_s": 0.2, "cause": "payload",
             "diagnosed_mass_kg": 0.5, "estimate": None}
     quiet = dict(pick, alarm=False, alarm_after_s=None, cause=None, diagnosed_mass_kg=None)
+    reached = dict(quiet, alarm_overlapped=True)
     # the two loaded pushes were both felt in the twin run without the load; a third loaded push has no twin
     pushes = [push(True, True, 2.0, True), push(True, False, 2.0, True), push(True, True, 2.5),
               push(False, True, 2.0), push(False, True, 4.0)]
-    results = [{"detectors": {"residual": {mode: {"false_alarm_onsets": 0, "picks": [pick, quiet], "pushes": pushes}
+    results = [{"detectors": {"residual": {mode: {"false_alarm_onsets": 0, "picks": [pick, quiet, reached], "pushes": pushes}
                                            for mode in ("announced", "unannounced")}}}]
     metrics = {"detectors": {"residual": {"loads": load_metrics(results, "residual")}}}
     by = metrics["detectors"]["residual"]["loads"]["announced"]["detection_by_signature"]["<3"]
@@ -319,7 +334,7 @@ def test_the_loads_report_gives_each_share_with_its_count():
 
     text = "\n".join(_loads_report(metrics, fmt))
     assert "| residual | 50 / 100 (2) / 100 (1) |" in text, text
-    assert "100 % of 1 alarmed (2 picks)" in text, text
+    assert "100 % of 1 alarmed (3 picks; 1 reached by a push)" in text, text
 
 
 @pytest.mark.xdist_group("payload_sim")

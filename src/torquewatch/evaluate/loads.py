@@ -32,6 +32,8 @@ PICK_MASSES_KG = (0.2, 0.3, 0.5, 1.0, 2.0)
 #: outside the pushes: the alarm the load raised, wherever the arm's poses first bring its torque over the collision
 #: level (a pick that raises none was never taken for a collision: there is nothing to diagnose) ...
 #: ... by the cause of the last decision of alarm up to this long (s) after its onset (what a latched alarm shows).
+#: An alarm a push reaches before then is diagnosed with the push acting (its "contact" is right): it is passed over
+#: for the next, and a pick whose alarms all are is counted apart (``alarm_overlapped``), as one without an alarm.
 DIAGNOSIS_AFTER_S = 0.5
 #: Pushes of at least this force (N) on the last link, more than this angle (deg) from gravity, are the ones a
 #: ``"payload"`` diagnosis must not take.
@@ -104,7 +106,14 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         place = min((other.t for other in loads if other.t > spec.t), default=math.inf)
         stop = int(np.searchsorted(t, place))
         # the diagnosis of the first alarm that starts while the load is held, DIAGNOSIS_AFTER_S after its onset
-        alarm = next(((a, b) for a, b in _alarm_episodes(collision) if start <= a < stop and not in_push[a]), None)
+        held = [(a, b) for a, b in _alarm_episodes(collision) if start <= a < stop and not in_push[a]]
+        push_starts = t[[first for first, _ in pushes]] if pushes else np.zeros(0)
+
+        def reached_by_push(a: int) -> bool:  # a push starts before the alarm's diagnosis is due
+            return bool(np.any((push_starts > t[a]) & (push_starts <= t[a] + DIAGNOSIS_AFTER_S)))
+
+        alarm = next(((a, b) for a, b in held if not reached_by_push(a)), None)
+        overlapped = alarm is None and bool(held)
         cause = mass = None
         if alarm is not None:
             # as a latched alarm shows it: the last decision of alarm up to then (an alarm that flickers is one)
@@ -117,7 +126,7 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         # the estimate adopted after the pick (an announcement of unknown mass)
         estimate = next((d.payload for d in decisions[start:stop] if d.payload is not None
                          and d.payload.source == "estimated"), None)
-        entry = {"t": spec.t, "mass_kg": spec.mass_kg, "alarm": alarm is not None,
+        entry = {"t": spec.t, "mass_kg": spec.mass_kg, "alarm": alarm is not None, "alarm_overlapped": overlapped,
                  "alarm_after_s": None if alarm is None else float(t[alarm[0]] - spec.t), "cause": cause,
                  "diagnosed_mass_kg": mass, "estimate": None}
         if estimate is not None:
@@ -190,6 +199,8 @@ def load_metrics(results: list[dict], kind: str) -> dict:
                     and p["angle_to_gravity_deg"] > PUSH_DIAGNOSIS_ANGLE_DEG and p["detected"]]
             entry["diagnosis"] = {
                 "picks_0.3kg_and_more": len(heavy), "picks_0.3kg_and_more_alarmed": len(alarmed),
+                # whose every alarm a push reached before its diagnosis was due (not among the alarmed)
+                "picks_0.3kg_and_more_overlapped": sum(bool(p.get("alarm_overlapped")) for p in heavy),
                 # of the picks of 0.3 kg and more that raised an alarm while the load was held
                 "picks_diagnosed_payload": _rate(right),
                 "picks_diagnosed_payload_by_mass": {f"{m:g}": _rate(r for p, r in zip(alarmed, right)

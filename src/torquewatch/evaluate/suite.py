@@ -766,7 +766,9 @@ def _loads_report(metrics: dict, fmt) -> list[str]:
             f"{fmt(est[m]['com_err_m_max'], '', 100, 1)} / {fmt(est[m]['com_err_fixed_m_max'], '', 100, 1)} cm"
             for m in masses) + " |")
     lines += ["", "Unannounced loads: picks of 0.3 kg and more that raised an alarm while the load was held, diagnosed "
-              "`payload` with the mass within 15 % (a pick that raised none was not taken for a collision); pushes of "
+              "`payload` with the mass within 15 % (a pick that raised none was not taken for a collision; one whose "
+              "every alarm a push reached before its diagnosis was due, 0.5 s after the onset, is counted apart); "
+              "pushes of "
               "10 N and more on the last link, more than 30° from gravity, diagnosed `payload` (a misdiagnosis):", "",
               "| detector | picks diagnosed | side pushes diagnosed `payload` | all pushes diagnosed `payload` |",
               "|---|---|---|---|"]
@@ -774,7 +776,9 @@ def _loads_report(metrics: dict, fmt) -> list[str]:
         d = entry.get("unannounced", {}).get("diagnosis")
         if d:
             lines.append(f"| {kind} | {fmt(d['picks_diagnosed_payload'], ' %', 100, 0)} of "
-                         f"{d['picks_0.3kg_and_more_alarmed']} alarmed ({d['picks_0.3kg_and_more']} picks) "
+                         f"{d['picks_0.3kg_and_more_alarmed']} alarmed ({d['picks_0.3kg_and_more']} picks"
+                         + (f"; {d['picks_0.3kg_and_more_overlapped']} reached by a push"
+                            if d.get('picks_0.3kg_and_more_overlapped') else "") + ") "
                          f"| {fmt(d['side_pushes_diagnosed_payload'], ' %', 100, 0)} of {d['side_pushes_last_link_10n']} "
                          f"| {fmt(d['pushes_diagnosed_payload'], ' %', 100, 0)} |")
     return lines

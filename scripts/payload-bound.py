@@ -1,0 +1,118 @@
+"""How well can 1 s of joint torques weigh a small load? The bound, and what the detectors reach.
+
+For the simulated pick (``pick_scenario``, the 0.2 kg load of issue 27's "within 10 % 1 s after the pick"):
+
+1. the Cramér–Rao bound of the load's mass from the raw joint torques of the window the estimate sees (from 0.15 s
+   after the pick, when the weight is on the hand, to 1 s after it), white sensor noise of the simulator's σ per
+   joint and sample: the smallest spread any unbiased estimate can have, with the centre of mass unknown (under the
+   estimate's own prior of COM_PRIOR_M per axis) and known;
+2. with ``--detectors``: the estimate each calibrated detector adopts after an announcement of unknown mass, over
+   the same picks, on the simulated arm as it is (Coulomb friction, stiction at rest) and with its Coulomb friction
+   taken out (``coulomb_fraction=0``), calibrated on the same arm's free moves as the suite's arms are.
+
+    python scripts/payload-bound.py [--mass 0.2] [--picks 8] [--detectors residual,momentum_observer,dynamics_pf]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import numpy as np
+
+from torquewatch.detect import make_detector
+from torquewatch.detect.payload import COM_PRIOR_M, load_regressor
+from torquewatch.evaluate.loads import announcements_for, score_pick
+from torquewatch.evaluate.suite import FAST_MOVE_SPEED
+from torquewatch.model import load_robot
+from torquewatch.sim import ArmSimulator, SimConfig, pick_scenario, random_targets, run_moves
+
+WINDOW_S = (0.15, 1.0)  # s after the pick: the weight is on the hand ... the estimate is due
+
+
+def mass_bound(robot, run, mass: float, sigma: float) -> tuple[float, float]:
+    """std(m)/m of any unbiased estimate from the window's raw torques: (centre of mass unknown, under the prior;
+    centre of mass known)."""
+    log, pick = run.log, run.loads[0].t
+    rows = np.where((log.t >= pick + WINDOW_S[0]) & (log.t <= pick + WINDOW_S[1]))[0]
+    fisher = np.zeros((4, 4))
+    for i in rows:
+        a = load_regressor(robot, log.q[i])
+        fisher += a.T @ a / sigma**2
+    to_phi = np.eye(4)
+    to_phi[1:, 0] = robot.tool_point  # φ = [m, m (c − tool point)]
+    fisher = to_phi.T @ fisher @ to_phi
+    prior = np.diag([0.0, 1.0, 1.0, 1.0]) / (mass * COM_PRIOR_M) ** 2
+    unknown = float(np.sqrt(np.linalg.inv(fisher + prior)[0, 0]))
+    known = float(1.0 / np.sqrt(fisher[0, 0]))
+    return unknown / mass, known / mass
+
+
+def calibrated(robot, config: SimConfig, kinds: list[str]) -> dict:
+    """The detectors calibrated as the suite calibrates its arms: 15 moves and 12 fast ones of the same arm."""
+    start = robot.named_poses["neutral"]
+    slow = run_moves(ArmSimulator(robot, config, start=start),
+                     random_targets(robot, np.random.default_rng([config.seed, 11]), 15, start=start)).log
+    fast_config = dataclasses.replace(config, move_speed=FAST_MOVE_SPEED)
+    fast = run_moves(ArmSimulator(robot, fast_config, start=start),
+                     random_targets(robot, np.random.default_rng([config.seed, 12]), 12, start=start, amplitude=0.5),
+                     move_time=2.5).log
+    detectors = {}
+    for kind in kinds:
+        detectors[kind] = make_detector(kind, robot)
+        detectors[kind].calibrate([slow, fast], false_alarms_per_hour=0.1)
+    return detectors
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mass", type=float, default=0.2, help="the load (kg)")
+    parser.add_argument("--picks", type=int, default=8, help="how many picks (seeds)")
+    parser.add_argument("--model-error", type=float, default=0.03, help="the simulated arm's model error")
+    parser.add_argument("--arm-seed", type=int, default=1, help="the simulated arm's seed")
+    parser.add_argument("--detectors", default="", help="comma-separated detectors whose estimates to show")
+    args = parser.parse_args()
+    robot = load_robot("baxter_left")
+    arm = SimConfig(model_error=args.model_error, seed=args.arm_seed)
+    seeds = [700_000 + 17 * k for k in range(1, args.picks + 1)]
+    runs = [pick_scenario(robot, dataclasses.replace(arm, seed=s, arm_seed=args.arm_seed), mass_kg=args.mass,
+                          duration=12.0) for s in seeds]
+    bounds = np.array([mass_bound(robot, run, args.mass, arm.torque_noise) for run in runs])
+    print(f"{args.mass:g} kg, {args.picks} picks, σ = {arm.torque_noise} N·m per joint at {arm.rate_hz:g} Hz, "
+          f"samples {WINDOW_S[0]}–{WINDOW_S[1]} s after the pick")
+    print(f"Cramér–Rao bound of std(m)/m: {100 * bounds[:, 0].mean():.1f} % with the centre of mass unknown "
+          f"({100 * bounds[:, 0].min():.1f}–{100 * bounds[:, 0].max():.1f}), {100 * bounds[:, 1].mean():.1f} % "
+          f"with it known; P(|error| > 10 %) of an efficient unbiased estimate: "
+          f"{100 * np.mean([_outside(0.10 / b) for b in bounds[:, 0]]):.1f} % per pick")
+    kinds = [k for k in args.detectors.split(",") if k]
+    if not kinds:
+        return
+    for coulomb in (arm.coulomb_fraction, 0.0):
+        config = dataclasses.replace(arm, coulomb_fraction=coulomb)
+        detectors = calibrated(robot, config, kinds)
+        for kind, detector in detectors.items():
+            errors, spreads = [], []
+            for s in seeds:
+                run = pick_scenario(robot, dataclasses.replace(config, seed=s, arm_seed=args.arm_seed),
+                                    mass_kg=args.mass, duration=40.0)
+                log = dataclasses.replace(run.log, announcements=announcements_for("unknown", run.loads))
+                picks = score_pick(run.log, run.loads, detector.run(log), robot=robot, signatures=[0.0] * 99)["picks"]
+                estimate = picks[0]["estimate"]
+                if estimate is not None:
+                    errors.append((estimate["mass_kg"] - args.mass) / args.mass)
+                    spreads.append(estimate["mass_std_kg"] / args.mass)
+            errors = np.array(errors)
+            print(f"{kind:18s} Coulomb {coulomb:g}: errors " + " ".join(f"{100 * e:+.0f}" for e in errors)
+                  + f" %: mean {100 * errors.mean():+.1f}, std {100 * errors.std(ddof=1):.1f}, largest "
+                  f"{100 * np.abs(errors).max():.1f} %; its own std {100 * np.mean(spreads):.1f} %")
+
+
+def _outside(z: float) -> float:
+    """P(|N(0, 1)| > z)."""
+    from math import erfc, sqrt
+
+    return erfc(z / sqrt(2.0))
+
+
+if __name__ == "__main__":
+    main()
