@@ -11,6 +11,7 @@ For the simulated pick (``pick_scenario``, the 0.2 kg load of issue 27's "within
    taken out (``coulomb_fraction=0``), calibrated on the same arm's free moves as the suite's arms are.
 
     python scripts/payload-bound.py [--mass 0.2] [--picks 8] [--detectors residual,momentum_observer,dynamics_pf]
+        [--model-error 0.03 --arm-seed 1 --arm-payload 0]   (the full suite's arms: 0.03 1 0, and 0.08 3 0.5)
 """
 
 from __future__ import annotations
@@ -30,14 +31,21 @@ from torquewatch.sim import ArmSimulator, SimConfig, pick_scenario, random_targe
 WINDOW_S = (0.15, 1.0)  # s after the pick: the weight is on the hand ... the estimate is due
 
 
-def mass_bound(robot, run, mass: float, sigma: float) -> tuple[float, float]:
+#: A joint counts as moving above this measured speed (rad/s; the simulator's velocity noise is 0.005 rad/s).
+MOVING_RAD_S = 0.02
+
+
+def mass_bound(robot, run, mass: float, sigma: float, *, moving_only: bool = False) -> tuple[float, float]:
     """std(m)/m of any unbiased estimate from the window's raw torques: (centre of mass unknown, under the prior;
-    centre of mass known)."""
+    centre of mass known). ``moving_only``: from the joints in motion alone (a stopped joint's static friction holds
+    an unknown share of the load: its torque while it stays stopped says nothing of the load's weight)."""
     log, pick = run.log, run.loads[0].t
     rows = np.where((log.t >= pick + WINDOW_S[0]) & (log.t <= pick + WINDOW_S[1]))[0]
     fisher = np.zeros((4, 4))
     for i in rows:
         a = load_regressor(robot, log.q[i])
+        if moving_only:
+            a = a * (np.abs(log.qd[i]) > MOVING_RAD_S)[:, None]
         fisher += a.T @ a / sigma**2
     to_phi = np.eye(4)
     to_phi[1:, 0] = robot.tool_point  # φ = [m, m (c − tool point)]
@@ -70,10 +78,12 @@ def main() -> None:
     parser.add_argument("--picks", type=int, default=8, help="how many picks (seeds)")
     parser.add_argument("--model-error", type=float, default=0.03, help="the simulated arm's model error")
     parser.add_argument("--arm-seed", type=int, default=1, help="the simulated arm's seed")
+    parser.add_argument("--arm-payload", type=float, default=0.0, help="what the arm carries unmodelled (kg), "
+                        "calibrated with it (the full suite's arm of 8 %% model error: 0.5)")
     parser.add_argument("--detectors", default="", help="comma-separated detectors whose estimates to show")
     args = parser.parse_args()
     robot = load_robot("baxter_left")
-    arm = SimConfig(model_error=args.model_error, seed=args.arm_seed)
+    arm = SimConfig(model_error=args.model_error, payload_kg=args.arm_payload, seed=args.arm_seed)
     seeds = [700_000 + 17 * k for k in range(1, args.picks + 1)]
     runs = [pick_scenario(robot, dataclasses.replace(arm, seed=s, arm_seed=args.arm_seed), mass_kg=args.mass,
                           duration=12.0) for s in seeds]
@@ -84,6 +94,10 @@ def main() -> None:
           f"({100 * bounds[:, 0].min():.1f}–{100 * bounds[:, 0].max():.1f}), {100 * bounds[:, 1].mean():.1f} % "
           f"with it known; P(|error| > 10 %) of an efficient unbiased estimate: "
           f"{100 * np.mean([_outside(0.10 / b) for b in bounds[:, 0]]):.1f} % per pick")
+    moving = np.array([mass_bound(robot, run, args.mass, arm.torque_noise, moving_only=True)[0] for run in runs])
+    print(f"... from the joints in motion alone (faster than {MOVING_RAD_S} rad/s; stopped ones held by static "
+          f"friction): {100 * moving.mean():.1f} % ({100 * moving.min():.1f}–{100 * moving.max():.1f}); "
+          f"P(|error| > 10 %): {100 * np.mean([_outside(0.10 / b) for b in moving]):.1f} % per pick")
     kinds = [k for k in args.detectors.split(",") if k]
     if not kinds:
         return

@@ -599,3 +599,35 @@ def test_an_estimated_load_goes_on_learning_what_its_window_could_not_see(robot)
     final = detector.payload
     assert final.source == "estimated" and all(final.com_fixed)
     assert np.linalg.norm(final.com - com) < 0.3 * np.linalg.norm(first.com - com), (first.com, final.com, com)
+
+
+def test_the_mass_bound_of_scripts_payload_bound_is_what_the_fit_reaches_on_noise_alone(robot):
+    """scripts/payload-bound.py's Cramér–Rao bound of a 0.2 kg load's mass over a pick's 1 s window is the spread
+    of LoadFit's estimate over draws of white sensor noise on the torques of those poses (an efficient fit)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "payload-bound.py"
+    spec = importlib.util.spec_from_file_location("payload_bound", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    mass, sigma = 0.2, 0.5
+    run = pick_scenario(robot, SimConfig(seed=700_017, arm_seed=1, model_error=0.03), mass_kg=mass, duration=12.0)
+    unknown, known = script.mass_bound(robot, run, mass, sigma)
+    assert 0.02 < known < unknown < 0.10, (known, unknown)
+    # from the joints in motion alone (the stopped ones held by static friction) the bound is wider
+    assert script.mass_bound(robot, run, mass, sigma, moving_only=True)[0] > 1.3 * unknown
+    log, pick = run.log, run.loads[0].t
+    rows = np.where((log.t >= pick + script.WINDOW_S[0]) & (log.t <= pick + script.WINDOW_S[1]))[0]
+    regressors = [load_regressor(robot, log.q[i]) for i in rows]
+    theta = np.r_[mass, mass * run.loads[0].com]
+    rng = np.random.default_rng(5)
+    masses = []
+    for _ in range(300):
+        fit = LoadFit(robot.tool_point, np.full(robot.nq, 1.0 / sigma**2))
+        for a in regressors:
+            fit.add(a, a @ theta + rng.normal(0.0, sigma, robot.nq))
+        masses.append(fit.solve()[0][0])
+    spread = np.std(masses) / mass
+    assert spread == pytest.approx(unknown, rel=0.15), (spread, unknown, known)
+    assert abs(np.mean(masses) - mass) / mass < 0.03  # unbiased on noise alone
