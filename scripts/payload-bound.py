@@ -35,12 +35,15 @@ WINDOW_S = (0.15, 1.0)  # s after the pick: the weight is on the hand ... the es
 MOVING_RAD_S = 0.02
 
 
-def mass_bound(robot, run, mass: float, sigma: float, *, moving_only: bool = False) -> tuple[float, float]:
-    """std(m)/m of any unbiased estimate from the window's raw torques: (centre of mass unknown, under the prior;
-    centre of mass known). ``moving_only``: from the joints in motion alone (a stopped joint's static friction holds
-    an unknown share of the load: its torque while it stays stopped says nothing of the load's weight)."""
+def mass_bound(robot, run, mass: float, sigma: float, *, moving_only: bool = False, prior: bool = True,
+               window_s: tuple[float, float] = WINDOW_S) -> tuple[float, float]:
+    """std(m)/m of an estimate from the raw torques of ``window_s`` (s after the pick): (centre of mass unknown,
+    under the estimate's prior of COM_PRIOR_M per axis (``prior=False``: none, the bound of any unbiased
+    estimate); centre of mass known, at the tool point). ``moving_only``: from the joints in motion alone (a
+    stopped joint's static friction holds an unknown share of the load: its torque while it stays stopped says
+    nothing of the load's weight)."""
     log, pick = run.log, run.loads[0].t
-    rows = np.where((log.t >= pick + WINDOW_S[0]) & (log.t <= pick + WINDOW_S[1]))[0]
+    rows = np.where((log.t >= pick + window_s[0]) & (log.t <= pick + window_s[1]))[0]
     fisher = np.zeros((4, 4))
     for i in rows:
         a = load_regressor(robot, log.q[i])
@@ -50,8 +53,8 @@ def mass_bound(robot, run, mass: float, sigma: float, *, moving_only: bool = Fal
     to_phi = np.eye(4)
     to_phi[1:, 0] = robot.tool_point  # φ = [m, m (c − tool point)]
     fisher = to_phi.T @ fisher @ to_phi
-    prior = np.diag([0.0, 1.0, 1.0, 1.0]) / (mass * COM_PRIOR_M) ** 2
-    unknown = float(np.sqrt(np.linalg.inv(fisher + prior)[0, 0]))
+    spread = np.diag([0.0, 1.0, 1.0, 1.0]) / (mass * COM_PRIOR_M) ** 2 if prior else np.zeros((4, 4))
+    unknown = float(np.sqrt(np.linalg.inv(fisher + spread)[0, 0]))
     known = float(1.0 / np.sqrt(fisher[0, 0]))
     return unknown / mass, known / mass
 
@@ -81,20 +84,30 @@ def main() -> None:
     parser.add_argument("--arm-payload", type=float, default=0.0, help="what the arm carries unmodelled (kg), "
                         "calibrated with it (the full suite's arm of 8 %% model error: 0.5)")
     parser.add_argument("--detectors", default="", help="comma-separated detectors whose estimates to show")
+    parser.add_argument("--window", type=float, nargs=2, default=WINDOW_S, metavar=("FROM", "TO"),
+                        help="the samples the bound is of, s after the pick (the estimator's own: about 0.3 1.05)")
     args = parser.parse_args()
     robot = load_robot("baxter_left")
     arm = SimConfig(model_error=args.model_error, payload_kg=args.arm_payload, seed=args.arm_seed)
     seeds = [700_000 + 17 * k for k in range(1, args.picks + 1)]
     runs = [pick_scenario(robot, dataclasses.replace(arm, seed=s, arm_seed=args.arm_seed), mass_kg=args.mass,
                           duration=12.0) for s in seeds]
-    bounds = np.array([mass_bound(robot, run, args.mass, arm.torque_noise) for run in runs])
+    window = tuple(args.window)
+    bounds = np.array([mass_bound(robot, run, args.mass, arm.torque_noise, window_s=window) for run in runs])
+    strict = np.array([mass_bound(robot, run, args.mass, arm.torque_noise, window_s=window, prior=False)[0]
+                       for run in runs])
+    log, pick = runs[0].log, runs[0].loads[0].t
+    samples = int(np.count_nonzero((log.t >= pick + window[0]) & (log.t <= pick + window[1])))
     print(f"{args.mass:g} kg, {args.picks} picks, σ = {arm.torque_noise} N·m per joint at {arm.rate_hz:g} Hz, "
-          f"samples {WINDOW_S[0]}–{WINDOW_S[1]} s after the pick")
-    print(f"Cramér–Rao bound of std(m)/m: {100 * bounds[:, 0].mean():.1f} % with the centre of mass unknown "
-          f"({100 * bounds[:, 0].min():.1f}–{100 * bounds[:, 0].max():.1f}), {100 * bounds[:, 1].mean():.1f} % "
-          f"with it known; P(|error| > 10 %) of an efficient unbiased estimate: "
-          f"{100 * np.mean([_outside(0.10 / b) for b in bounds[:, 0]]):.1f} % per pick")
-    moving = np.array([mass_bound(robot, run, args.mass, arm.torque_noise, moving_only=True)[0] for run in runs])
+          f"{samples} samples {window[0]}–{window[1]} s after the pick")
+    print(f"Cramér–Rao bound of std(m)/m, the centre of mass unknown: {100 * strict.mean():.1f} % "
+          f"({100 * strict.min():.1f}–{100 * strict.max():.1f}) for any unbiased estimate, "
+          f"{100 * bounds[:, 0].mean():.1f} % ({100 * bounds[:, 0].min():.1f}–{100 * bounds[:, 0].max():.1f}) "
+          f"under the estimate's prior on it; {100 * bounds[:, 1].mean():.1f} % with it known. "
+          f"P(|error| > 10 %) at the prior's bound: {100 * np.mean([_outside(0.10 / b) for b in bounds[:, 0]]):.1f} "
+          f"% per pick")
+    moving = np.array([mass_bound(robot, run, args.mass, arm.torque_noise, moving_only=True, window_s=window)[0]
+                       for run in runs])
     print(f"... from the joints in motion alone (faster than {MOVING_RAD_S} rad/s; stopped ones held by static "
           f"friction): {100 * moving.mean():.1f} % ({100 * moving.min():.1f}–{100 * moving.max():.1f}); "
           f"P(|error| > 10 %): {100 * np.mean([_outside(0.10 / b) for b in moving]):.1f} % per pick")

@@ -277,19 +277,41 @@ def test_a_pick_is_diagnosed_by_the_first_alarm_while_the_load_is_held(robot, pi
         inside[i] = SimpleNamespace(collision=True, cause="payload", payload=Payload(0.5, robot.tool_point,
                                                                                       "diagnosed"), force=None, link=None)
     assert not score_pick(log, run.loads, inside, robot=robot, signatures=[1.0] * 99)["picks"][0]["alarm"]
-    # an alarm that a push reaches before its diagnosis is due is diagnosed with the push acting: passed over for the
-    # next alarm, and a pick whose every alarm is so is counted apart
+    # an alarm that a push reaches before its diagnosis has begun to fit (the detector's diagnosis_settle_s) was
+    # diagnosed with the push acting: passed over for the next alarm, and a pick whose every alarm is so is counted
+    # apart; one the push reaches later is read at the last sample before the push
     before_push = [SimpleNamespace(collision=False, cause=None, payload=None, force=None, link=None)] * len(log)
     onset = int(np.searchsorted(t, t[pushed] - 0.2))
     for i in range(onset, pushed + 5):
-        before_push[i] = SimpleNamespace(collision=True, cause="contact", payload=None, force=None, link=None)
-    reached = score_pick(log, run.loads, before_push, robot=robot, signatures=[1.0] * 99)["picks"][0]
+        cause = "payload" if i < pushed else "contact"  # what the detector said before the push, and with it
+        before_push[i] = SimpleNamespace(collision=True, cause=cause, payload=Payload(0.5, robot.tool_point,
+                                                                                      "diagnosed"), force=None,
+                                         link=None)
+    reached = score_pick(log, run.loads, before_push, robot=robot, signatures=[1.0] * 99,
+                         diagnosis_settle_s=0.25)["picks"][0]
     assert not reached["alarm"] and reached["alarm_overlapped"] and reached["cause"] is None, reached
+    read_before = score_pick(log, run.loads, before_push, robot=robot, signatures=[1.0] * 99,
+                             diagnosis_settle_s=0.15)["picks"][0]
+    assert read_before["alarm"] and not read_before["alarm_overlapped"] and read_before["cause"] == "payload"
     later = decisions_with_alarm_at(held)
     both = [b if b.collision else a for a, b in zip(later, before_push)]
     assert t[pushed] < held  # the reached alarm comes first; the later one is the pick's
-    scored = score_pick(log, run.loads, both, robot=robot, signatures=[1.0] * 99)["picks"][0]
+    scored = score_pick(log, run.loads, both, robot=robot, signatures=[1.0] * 99, diagnosis_settle_s=0.25)
+    scored = scored["picks"][0]
     assert scored["alarm"] and not scored["alarm_overlapped"] and scored["cause"] == "payload", scored
+    assert scored["alarm_after_s"] > t[pushed] - pick.t, scored
+    # a misdiagnosis the detector made before the push is still one
+    wrong = [SimpleNamespace(collision=d.collision, cause="contact" if d.collision else None, payload=None,
+                             force=None, link=None) for d in before_push]
+    misread = score_pick(log, run.loads, wrong, robot=robot, signatures=[1.0] * 99)["picks"][0]
+    assert misread["alarm"] and misread["cause"] == "contact", misread
+    # an alarm 0.6 s before a push is read as any other, 0.5 s after its onset
+    early = [SimpleNamespace(collision=False, cause=None, payload=None, force=None, link=None)] * len(log)
+    for i in range(int(np.searchsorted(t, t[pushed] - 0.6)), int(np.searchsorted(t, t[pushed] - 0.05))):
+        early[i] = SimpleNamespace(collision=True, cause="payload", payload=Payload(0.5, robot.tool_point,
+                                                                                  "diagnosed"), force=None, link=None)
+    assert score_pick(log, run.loads, early, robot=robot, signatures=[1.0] * 99,
+                      diagnosis_settle_s=0.25)["picks"][0]["alarm"]
     # held until the next change of load: another load taken in its stead ends the first one's window
     swapped = (pick, dataclasses.replace(pick, t=held - 1.0, mass_kg=2.0), place)
     first = score_pick(log, swapped, decisions_with_alarm_at(held), robot=robot, signatures=[1.0] * 99)["picks"]
@@ -303,6 +325,65 @@ def test_a_pick_is_diagnosed_by_the_first_alarm_while_the_load_is_held(robot, pi
     assert diagnosis["picks_0.3kg_and_more_overlapped"] == 1
     assert diagnosis["picks_diagnosed_payload"] == 0.5 and diagnosis["picks_alarmed"] == pytest.approx(2 / 4)
     assert diagnosis["picks_diagnosed_payload_by_mass"] == {"0.5": 1.0, "2": 0.0}
+
+
+@pytest.mark.xdist_group("payload_sim")
+def test_the_suites_pick_task_replays_each_push_in_the_twin_without_the_load(robot, calibrated, pick_runs,
+                                                                             pick_twins):
+    """evaluate's pick task: every push's detected_without_load is the detector's outcome on that push in the
+    run's twin with the hand empty (replayed here directly), and the diagnosis is read with the detector's own
+    diagnosis_settle_s."""
+    from torquewatch.evaluate.suite import Scenario, _run_pick
+
+    detector = calibrated["momentum_observer"]
+    assert detector.diagnosis_settle_s == pytest.approx(max(3 * detector._estimate_time_constant(), 0.15))
+    result = _run_pick(robot, SimConfig(seed=26, **ARM), Scenario("arm", "pick", 26, 40.0, 0.5),
+                       {"momentum_observer": detector.config()})
+    twin = pick_twins[0.5]
+    outcomes = score_stream(twin.log, detector.run(twin.log), robot=robot).outcomes
+    for mode in ("announced", "unknown", "unannounced"):
+        rows = result["detectors"]["momentum_observer"][mode]["pushes"]
+        assert [p["detected_without_load"] for p in rows] == [o.detected for o in outcomes], mode
+    assert sum(p["loaded"] for p in rows) >= 4
+
+
+def test_each_push_takes_its_own_twins_detection(robot, pick_runs):
+    """score_pick pairs each push with the twin push that starts with it (within TWIN_MATCH_S), none otherwise."""
+    from types import SimpleNamespace
+
+    run = pick_runs[0.5]
+    log = run.log
+    quiet = [SimpleNamespace(collision=False, cause=None, payload=None, force=None, link=None)] * len(log)
+    onsets = [float(log.t[a]) for a, _ in episodes(log)]
+    without = [(onset, k % 2 == 0) for k, onset in enumerate(onsets)]
+    without[-1] = (onsets[-1] + 0.1, True)  # no twin within TWIN_MATCH_S
+    rows = score_pick(log, run.loads, quiet, robot=robot, signatures=[1.0] * 99, without_load=without)["pushes"]
+    assert [p["detected_without_load"] for p in rows] == [k % 2 == 0 for k in range(len(onsets) - 1)] + [None]
+    for empty in (None, []):
+        rows = score_pick(log, run.loads, quiet, robot=robot, signatures=[1.0] * 99, without_load=empty)["pushes"]
+        assert all(p["detected_without_load"] is None for p in rows)
+
+
+def test_paired_and_overlapped_counts_take_only_their_own():
+    """Only loaded pushes with a twin are paired; only picks of 0.3 kg and more count as overlapped."""
+    from torquewatch.evaluate.loads import load_metrics
+
+    def push(loaded, without):
+        return {"loaded": loaded, "detected": True, "signature": 2.0, "force_n": 5.0, "last_link": False,
+                "angle_to_gravity_deg": 90.0, "cause": None, "detected_without_load": without}
+
+    base = {"t": 10.0, "alarm": False, "alarm_after_s": None, "cause": None, "diagnosed_mass_kg": None,
+            "estimate": None}
+    picks = [dict(base, mass_kg=0.5, alarm_overlapped=True), dict(base, mass_kg=0.2, alarm_overlapped=True)]
+    results = [{"detectors": {"residual": {mode: {"false_alarm_onsets": 0, "picks": picks,
+                                                  "pushes": [push(True, False), push(True, True),
+                                                             push(True, True), push(False, True)]}
+                                           for mode in ("announced", "unannounced")}}}]
+    metrics = load_metrics(results, "residual")
+    by = metrics["announced"]["detection_by_signature"]["<3"]
+    assert (by["paired_pushes"], by["paired_loaded"], by["paired_without_load"]) == (3, 1.0, pytest.approx(2 / 3))
+    assert by["paired_discordant"] == 1
+    assert metrics["unannounced"]["diagnosis"]["picks_0.3kg_and_more_overlapped"] == 1
 
 
 def test_the_loads_report_gives_each_share_with_its_count():
@@ -615,10 +696,17 @@ def test_the_mass_bound_of_scripts_payload_bound_is_what_the_fit_reaches_on_nois
     run = pick_scenario(robot, SimConfig(seed=700_017, arm_seed=1, model_error=0.03), mass_kg=mass, duration=12.0)
     unknown, known = script.mass_bound(robot, run, mass, sigma)
     assert 0.02 < known < unknown < 0.10, (known, unknown)
-    # from the joints in motion alone (the stopped ones held by static friction) the bound is wider
-    assert script.mass_bound(robot, run, mass, sigma, moving_only=True)[0] > 1.3 * unknown
+    assert script.WINDOW_S == (run.loads[0].ramp_s, 1.0)  # from when the weight is all on the hand
+    # the bound is the covariance LoadFit itself gives on those poses (its prior on the centre of mass included)
     log, pick = run.log, run.loads[0].t
     rows = np.where((log.t >= pick + script.WINDOW_S[0]) & (log.t <= pick + script.WINDOW_S[1]))[0]
+    exact = LoadFit(robot.tool_point, np.full(robot.nq, 1.0 / sigma**2))
+    for i in rows:
+        a = load_regressor(robot, log.q[i])
+        exact.add(a, a @ np.r_[mass, mass * run.loads[0].com])
+    assert unknown == pytest.approx(np.sqrt(exact.solve()[1][0, 0]) / mass, rel=0.01)
+    # from the joints in motion alone (the stopped ones held by static friction) the bound is wider
+    assert script.mass_bound(robot, run, mass, sigma, moving_only=True)[0] > 1.3 * unknown
     regressors = [load_regressor(robot, log.q[i]) for i in rows]
     theta = np.r_[mass, mass * run.loads[0].com]
     rng = np.random.default_rng(5)

@@ -419,6 +419,12 @@ class Detector(ABC):
         return self._payload
 
     @property
+    def diagnosis_settle_s(self) -> float:
+        """How long (s) after an alarm's onset its diagnosis starts fitting the residual: until then its cause is
+        the default (``"contact"``; ``"model_mismatch"`` for an alarm from the first samples)."""
+        return max(3.0 * self._estimate_time_constant(), DIAGNOSIS_SETTLE_S)
+
+    @property
     def estimating_payload(self) -> bool:
         """True from an announcement of unknown mass until its estimate is adopted."""
         return isinstance(self._estimator, PayloadEstimator) or self._payload_request == _ESTIMATE
@@ -552,10 +558,9 @@ class Detector(ABC):
         diagnosis = self._diagnosis
         if diagnosis is None and decision.collision and usable:
             since = math.inf if self._restart_t is None else sample.t - self._restart_t
-            time_constant = self._estimate_time_constant()
             diagnosis = self._diagnosis = AlarmDiagnosis(
                 self._robot, sample.t, 1.0 / np.square(self._estimate_noise()), since_start_s=since,
-                settle_s=max(3.0 * time_constant, DIAGNOSIS_SETTLE_S), time_constant=time_constant,
+                settle_s=self.diagnosis_settle_s, time_constant=self._estimate_time_constant(),
                 start_estimate=self._last_external)
         if diagnosis is not None and usable:
             # the alarm's residual, while it lasts at either level (an alarm that flickers is one residual); forgotten

@@ -9,8 +9,9 @@ after (:func:`torquewatch.sim.pick_scenario`). Its log is replayed by every dete
 
 Per detector and mode: false collision alarms per pick (onsets outside every push), pushes detected while loaded
 and while not by torque-signature bin (and each loaded push against itself in the run's twin with the hand left
-empty: the same moves, pushes and noise, so that the load alone makes the difference), the estimate's errors 1 s after the pick (``unknown``), and the diagnosis
-(picks diagnosed ``"payload"`` with the mass found; pushes diagnosed ``"payload"``: a misdiagnosis).
+empty: the same moves, pushes and noise, so that the load alone makes the difference), the estimate's errors 1 s
+after the pick (``unknown``), and the diagnosis (picks diagnosed ``"payload"`` with the mass found; pushes
+diagnosed ``"payload"``: a misdiagnosis).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import math
 
 import numpy as np
 
+from ..detect.payload import DIAGNOSIS_SETTLE_S
 from ..samples import PayloadAnnouncement, SampleLog
 
 __all__ = ["LOAD_MODES", "announcements_for", "score_pick", "load_metrics", "PICK_MASSES_KG"]
@@ -32,8 +34,10 @@ PICK_MASSES_KG = (0.2, 0.3, 0.5, 1.0, 2.0)
 #: outside the pushes: the alarm the load raised, wherever the arm's poses first bring its torque over the collision
 #: level (a pick that raises none was never taken for a collision: there is nothing to diagnose) ...
 #: ... by the cause of the last decision of alarm up to this long (s) after its onset (what a latched alarm shows).
-#: An alarm a push reaches before then is diagnosed with the push acting (its "contact" is right): it is passed over
-#: for the next, and a pick whose alarms all are is counted apart (``alarm_overlapped``), as one without an alarm.
+#: A push that starts before then ends the alarm's diagnosis: it is read at the last sample before the push, or, when
+#: the push comes before the detector's diagnosis has begun to fit (``Detector.diagnosis_settle_s``), the alarm is
+#: passed over for the next (what it said was said with the push acting), and a pick whose alarms all are is counted
+#: apart (``alarm_overlapped``), as one without an alarm.
 DIAGNOSIS_AFTER_S = 0.5
 #: Pushes of at least this force (N) on the last link, more than this angle (deg) from gravity, are the ones a
 #: ``"payload"`` diagnosis must not take.
@@ -65,12 +69,13 @@ def _alarm_episodes(collision: np.ndarray) -> list[tuple[int, int]]:
 
 
 def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[float],
-               without_load: list[tuple[float, bool]] | None = None) -> dict:
+               without_load: list[tuple[float, bool]] | None = None,
+               diagnosis_settle_s: float = DIAGNOSIS_SETTLE_S) -> dict:
     """One replay of a pick run: ``decisions`` for every sample of ``log``; ``loads`` the run's picks and places;
     ``signatures`` the torque signature of each push episode (:func:`torquewatch.evaluate.metrics.episodes` order);
     ``without_load``: (onset s, detected) of each push in the same run with the hand left empty (its twin,
     ``pick_scenario(carry=False)``), each push's ``detected_without_load`` (None: no twin push starts within
-    :data:`TWIN_MATCH_S` of it)."""
+    :data:`TWIN_MATCH_S` of it); ``diagnosis_settle_s``: the detector's (see :data:`DIAGNOSIS_AFTER_S`)."""
     from .metrics import episodes, score_stream
 
     metrics = score_stream(log, decisions, robot=robot)
@@ -98,6 +103,7 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
                           "force_n": magnitude, "last_link": int(log.link[start]) == robot.nq - 1,
                           "angle_to_gravity_deg": angle, "cause": cause, "detected_without_load": twin})
     picks = []
+    push_firsts = np.array([first for first, _ in pushes], dtype=int)
     for spec in loads:
         if spec.mass_kg <= 0:
             continue
@@ -106,19 +112,12 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         place = min((other.t for other in loads if other.t > spec.t), default=math.inf)
         stop = int(np.searchsorted(t, place))
         # the diagnosis of the first alarm that starts while the load is held, DIAGNOSIS_AFTER_S after its onset
-        held = [(a, b) for a, b in _alarm_episodes(collision) if start <= a < stop and not in_push[a]]
-        push_starts = t[[first for first, _ in pushes]] if pushes else np.zeros(0)
-
-        def reached_by_push(a: int) -> bool:  # a push starts before the alarm's diagnosis is due
-            return bool(np.any((push_starts > t[a]) & (push_starts <= t[a] + DIAGNOSIS_AFTER_S)))
-
-        alarm = next(((a, b) for a, b in held if not reached_by_push(a)), None)
+        held = [a for a, _ in _alarm_episodes(collision) if start <= a < stop and not in_push[a]]
+        read = [(a, _diagnosis_read_at(a, t, collision, push_firsts, diagnosis_settle_s)) for a in held]
+        alarm, at = next(((a, at) for a, at in read if at is not None), (None, None))
         overlapped = alarm is None and bool(held)
         cause = mass = None
         if alarm is not None:
-            # as a latched alarm shows it: the last decision of alarm up to then (an alarm that flickers is one)
-            at = min(int(np.searchsorted(t, t[alarm[0]] + DIAGNOSIS_AFTER_S)), len(t) - 1)
-            at = max(i for i in range(alarm[0], at + 1) if collision[i])
             final = decisions[at]
             cause = final.cause
             if final.cause == "payload" and final.payload is not None:
@@ -127,7 +126,7 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         estimate = next((d.payload for d in decisions[start:stop] if d.payload is not None
                          and d.payload.source == "estimated"), None)
         entry = {"t": spec.t, "mass_kg": spec.mass_kg, "alarm": alarm is not None, "alarm_overlapped": overlapped,
-                 "alarm_after_s": None if alarm is None else float(t[alarm[0]] - spec.t), "cause": cause,
+                 "alarm_after_s": None if alarm is None else float(t[alarm] - spec.t), "cause": cause,
                  "diagnosed_mass_kg": mass, "estimate": None}
         if estimate is not None:
             com_error = estimate.com - np.asarray(spec.com if spec.com is not None else robot.tool_point)
@@ -141,6 +140,21 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         picks.append(entry)
     false_onsets = [int(a) for a, _ in _alarm_episodes(collision) if not in_push[a]]
     return {"false_alarm_onsets": len(false_onsets), "picks": picks, "pushes": push_rows}
+
+
+def _diagnosis_read_at(onset: int, t: np.ndarray, collision: np.ndarray, push_firsts: np.ndarray,
+                       settle_s: float) -> int | None:
+    """The sample whose decision is the diagnosis of the alarm from ``onset``: its last decision of alarm up to
+    :data:`DIAGNOSIS_AFTER_S` after the onset (what a latched alarm shows; an alarm that flickers is one), or up to
+    the sample before a push that starts sooner; None when that push starts within ``settle_s`` of the onset."""
+    due = int(np.searchsorted(t, t[onset] + DIAGNOSIS_AFTER_S))
+    reached = push_firsts[(push_firsts > onset) & (push_firsts <= due)]
+    if reached.size:
+        if t[reached.min()] - t[onset] < settle_s:
+            return None
+        due = int(reached.min()) - 1
+    due = min(due, len(t) - 1)
+    return max(i for i in range(onset, due + 1) if collision[i])
 
 
 def _rate(flags) -> float | None:
@@ -174,7 +188,9 @@ def load_metrics(results: list[dict], kind: str) -> dict:
             by_signature[label] = {"loaded": _rate(loaded), "unloaded": _rate(free), "loaded_pushes": len(loaded),
                                    "unloaded_pushes": len(free),
                                    "paired_loaded": _rate(a for a, _ in paired),
-                                   "paired_without_load": _rate(b for _, b in paired), "paired_pushes": len(paired)}
+                                   "paired_without_load": _rate(b for _, b in paired), "paired_pushes": len(paired),
+                                   # pushes felt in one run and not in the other
+                                   "paired_discordant": sum(a != b for a, b in paired)}
         entry = {"picks": len(picks), "false_alarms_per_pick": sum(run["false_alarm_onsets"] for run in runs) / max(len(picks), 1),
                  "false_alarms_per_pick_by_mass": false_by_mass, "detection_by_signature": by_signature}
         estimates = [p for p in picks if p["estimate"] is not None]

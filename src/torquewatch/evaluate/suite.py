@@ -255,7 +255,8 @@ def _run_pick(robot, config, scenario: Scenario, configs: dict[str, dict]) -> di
             announced = dataclasses.replace(log, announcements=announcements_for(mode, run.loads))
             decisions = detector.run(announced)
             result["detectors"][kind][mode] = score_pick(log, run.loads, decisions, robot=robot,
-                                                         signatures=signatures, without_load=without_load)
+                                                         signatures=signatures, without_load=without_load,
+                                                         diagnosis_settle_s=detector.diagnosis_settle_s)
     return result
 
 
