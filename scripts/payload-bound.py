@@ -24,11 +24,17 @@ import numpy as np
 from torquewatch.detect import make_detector
 from torquewatch.detect.payload import COM_PRIOR_M, load_regressor
 from torquewatch.evaluate.loads import announcements_for, score_pick
-from torquewatch.evaluate.suite import FAST_MOVE_SPEED
+from torquewatch.evaluate.suite import calibration_logs
 from torquewatch.model import load_robot
-from torquewatch.sim import ArmSimulator, SimConfig, pick_scenario, random_targets, run_moves
+from torquewatch.sim import SimConfig, pick_scenario
 
 WINDOW_S = (0.15, 1.0)  # s after the pick: the weight is on the hand ... the estimate is due
+
+
+def window_rows(run, window_s: tuple[float, float] = WINDOW_S) -> np.ndarray:
+    """The samples of ``run``'s log from ``window_s[0]`` to ``window_s[1]`` s after its pick."""
+    t, pick = run.log.t, run.loads[0].t
+    return np.where((t >= pick + window_s[0]) & (t <= pick + window_s[1]))[0]
 
 
 #: A joint counts as moving above this measured speed (rad/s; the simulator's velocity noise is 0.005 rad/s).
@@ -42,8 +48,8 @@ def mass_bound(robot, run, mass: float, sigma: float, *, moving_only: bool = Fal
     estimate); centre of mass known, at the tool point). ``moving_only``: from the joints in motion alone (a
     stopped joint's static friction holds an unknown share of the load: its torque while it stays stopped says
     nothing of the load's weight)."""
-    log, pick = run.log, run.loads[0].t
-    rows = np.where((log.t >= pick + window_s[0]) & (log.t <= pick + window_s[1]))[0]
+    log = run.log
+    rows = window_rows(run, window_s)
     fisher = np.zeros((4, 4))
     for i in rows:
         a = load_regressor(robot, log.q[i])
@@ -60,18 +66,12 @@ def mass_bound(robot, run, mass: float, sigma: float, *, moving_only: bool = Fal
 
 
 def calibrated(robot, config: SimConfig, kinds: list[str]) -> dict:
-    """The detectors calibrated as the suite calibrates its arms: 15 moves and 12 fast ones of the same arm."""
-    start = robot.named_poses["neutral"]
-    slow = run_moves(ArmSimulator(robot, config, start=start),
-                     random_targets(robot, np.random.default_rng([config.seed, 11]), 15, start=start)).log
-    fast_config = dataclasses.replace(config, move_speed=FAST_MOVE_SPEED)
-    fast = run_moves(ArmSimulator(robot, fast_config, start=start),
-                     random_targets(robot, np.random.default_rng([config.seed, 12]), 12, start=start, amplitude=0.5),
-                     move_time=2.5).log
+    """The detectors calibrated as the suite calibrates its arms (its ``calibration_logs`` of the same arm)."""
+    logs = calibration_logs(robot, config)
     detectors = {}
     for kind in kinds:
         detectors[kind] = make_detector(kind, robot)
-        detectors[kind].calibrate([slow, fast], false_alarms_per_hour=0.1)
+        detectors[kind].calibrate(logs, false_alarms_per_hour=0.1)
     return detectors
 
 
@@ -96,8 +96,7 @@ def main() -> None:
     bounds = np.array([mass_bound(robot, run, args.mass, arm.torque_noise, window_s=window) for run in runs])
     strict = np.array([mass_bound(robot, run, args.mass, arm.torque_noise, window_s=window, prior=False)[0]
                        for run in runs])
-    log, pick = runs[0].log, runs[0].loads[0].t
-    samples = int(np.count_nonzero((log.t >= pick + window[0]) & (log.t <= pick + window[1])))
+    samples = len(window_rows(runs[0], window))
     print(f"{args.mass:g} kg, {args.picks} picks, σ = {arm.torque_noise} N·m per joint at {arm.rate_hz:g} Hz, "
           f"{samples} samples {window[0]}–{window[1]} s after the pick")
     print(f"Cramér–Rao bound of std(m)/m, the centre of mass unknown: {100 * strict.mean():.1f} % "

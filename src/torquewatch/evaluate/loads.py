@@ -111,7 +111,7 @@ def score_pick(log: SampleLog, loads, decisions, *, robot, signatures: list[floa
         # held until the next change of load (a place, or another load taken in its stead)
         place = min((other.t for other in loads if other.t > spec.t), default=math.inf)
         stop = int(np.searchsorted(t, place))
-        # the diagnosis of the first alarm that starts while the load is held, DIAGNOSIS_AFTER_S after its onset
+        # the diagnosis of the first alarm that starts while the load is held (see DIAGNOSIS_AFTER_S)
         held = [a for a, _ in _alarm_episodes(collision) if start <= a < stop and not in_push[a]]
         read = [(a, _diagnosis_read_at(a, t, collision, push_firsts, diagnosis_settle_s)) for a in held]
         alarm, at = next(((a, at) for a, at in read if at is not None), (None, None))
@@ -215,7 +215,7 @@ def load_metrics(results: list[dict], kind: str) -> dict:
                     and p["angle_to_gravity_deg"] > PUSH_DIAGNOSIS_ANGLE_DEG and p["detected"]]
             entry["diagnosis"] = {
                 "picks_0.3kg_and_more": len(heavy), "picks_0.3kg_and_more_alarmed": len(alarmed),
-                # whose every alarm a push reached before its diagnosis was due (not among the alarmed)
+                # whose every alarm a push reached before the diagnosis began to fit (not among the alarmed)
                 "picks_0.3kg_and_more_overlapped": sum(bool(p.get("alarm_overlapped")) for p in heavy),
                 # of the picks of 0.3 kg and more that raised an alarm while the load was held
                 "picks_diagnosed_payload": _rate(right),

@@ -129,26 +129,35 @@ def suite_tasks(suite: str, *, hours: float | None = None) -> tuple[list[Arm], l
 
 
 # -- tasks (module-level functions: they run in worker processes) ----------------------------------------
+def calibration_logs(robot, config) -> list:
+    """The collision-free runs an arm of the suite is calibrated on: 15 random moves of ±0.3 rad about the neutral
+    pose, and 12 fast ones (up to ~1.3 rad/s: calibrate on the motion the arm will make), drawn from ``config.seed``."""
+    from ..sim import ArmSimulator, random_targets, run_moves
+
+    start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
+    targets = random_targets(robot, np.random.default_rng([config.seed, 11]), 15, start=start)
+    log = run_moves(ArmSimulator(robot, config, start=start), targets).log
+    fast_config = dataclasses.replace(config, move_speed=FAST_MOVE_SPEED)
+    fast_targets = random_targets(robot, np.random.default_rng([config.seed, 12]), 12, start=start, amplitude=0.5)
+    fast = run_moves(ArmSimulator(robot, fast_config, start=start), fast_targets, move_time=2.5).log
+    return [log, fast]
+
+
 def _calibrate_arm(robot_name: str, arm: Arm, detectors: tuple[str, ...]) -> dict[str, dict]:
     from ..detect import make_detector
     from ..model import load_robot
-    from ..sim import ArmSimulator, SimConfig, random_targets, run_moves
+    from ..sim import SimConfig
 
     robot = load_robot(robot_name)
     config = SimConfig(model_error=arm.model_error, payload_kg=arm.payload_kg, seed=arm.seed)
     start = robot.named_poses.get("neutral", robot.named_poses["mid_range"])
-    targets = random_targets(robot, np.random.default_rng([arm.seed, 11]), 15, start=start)
-    log = run_moves(ArmSimulator(robot, config, start=start), targets).log
-    # and fast moves (up to ~1.3 rad/s), as the suite runs them: calibrate on the motion the arm will make
-    fast_config = dataclasses.replace(config, move_speed=FAST_MOVE_SPEED)
-    fast_targets = random_targets(robot, np.random.default_rng([arm.seed, 12]), 12, start=start, amplitude=0.5)
-    fast = run_moves(ArmSimulator(robot, fast_config, start=start), fast_targets, move_time=2.5).log
+    logs = calibration_logs(robot, config)
     from ..sensitivity import simulated_level_factor
 
     configs = {}
     for kind in detectors:
         detector = make_detector(kind, robot)
-        detector.calibrate([log, fast], false_alarms_per_hour=0.1)
+        detector.calibrate(logs, false_alarms_per_hour=0.1)
         configs[kind] = detector.config()
         # the sensitivity map's check of its rule against the running detector (dynamics_pf), as `sensitivity` does
         configs[kind]["map_level_factor"] = simulated_level_factor(detector, start) if kind == "dynamics_pf" else 1.0
@@ -767,8 +776,9 @@ def _loads_report(metrics: dict, fmt) -> list[str]:
             f"{fmt(est[m]['com_err_m_max'], '', 100, 1)} / {fmt(est[m]['com_err_fixed_m_max'], '', 100, 1)} cm"
             for m in masses) + " |")
     lines += ["", "Unannounced loads: picks of 0.3 kg and more that raised an alarm while the load was held, diagnosed "
-              "`payload` with the mass within 15 % (a pick that raised none was not taken for a collision; one whose "
-              "every alarm a push reached before its diagnosis was due, 0.5 s after the onset, is counted apart); "
+              "`payload` with the mass within 15 % (a pick that raised none was not taken for a collision; an alarm "
+              "a push reaches within 0.5 s is read before the push, or passed over when the push comes before the "
+              "detector's diagnosis has begun to fit, and a pick whose every alarm is so is counted apart); "
               "pushes of "
               "10 N and more on the last link, more than 30° from gravity, diagnosed `payload` (a misdiagnosis):", "",
               "| detector | picks diagnosed | side pushes diagnosed `payload` | all pushes diagnosed `payload` |",
