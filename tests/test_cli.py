@@ -269,6 +269,37 @@ def _no_cut_names(text: str, names) -> None:
         assert name in text, (name, text)
 
 
+def _whole_table(text: str, width: int = 80) -> None:
+    """Every line of the table in ``text`` fits ``width`` with both its borders."""
+    lines = [line.rstrip() for line in text.splitlines() if line[:1] in "┏┃┡│└"]
+    assert lines, text
+    assert all(len(line) <= width and line[-1] in "┓┃┩│┘" for line in lines), text
+
+
+def test_a_table_keeps_its_border_and_its_headers_words_at_80_columns():
+    """rich would shrink the headers' columns below their words and grow them back, one character past the
+    terminal: the right border lost and "Pinocchio" broken in two (bench's table with its real-time column)."""
+    from rich.console import Console
+
+    from torquewatch.cli import Table, _name_column, _number_column
+
+    rows = [["momentum_observer_update", "1", "8.7", "53", "6.1×", ""],
+            ["simulate", "10000", "70675.3", "126468", "1.8×", "141×"]]
+    columns = ["kernel", "n", "ours (µs)", "Pinocchio loop (µs)", "speed-up", "real time"]
+    table = Table(title="torquewatch bench (AMD EPYC (AVX2), 2 cores; avx2 kernels; baxter_left)")
+    _name_column(table, columns[0], [row[0] for row in rows])
+    for k, column in enumerate(columns[1:], 1):
+        _number_column(table, column, [row[k] for row in rows])
+    for row in rows:
+        table.add_row(*row)
+    console = Console(width=80)
+    with console.capture() as captured:
+        console.print(table)
+    text = captured.get()
+    _whole_table(text)
+    _no_cut_names(text, ["momentum_observer_update", "Pinocchio", "speed-up", "70675.3", "126468"])
+
+
 def test_scores_print_at_one_precision():
     from torquewatch.cli import _score_text
 
@@ -306,9 +337,11 @@ def test_tables_keep_whole_names_at_80_columns(tmp_path):
     assert rows and all(re.fullmatch(r"\d+\.\d\d|—", row[4].strip()) for row in rows), rows
     episodes = [line for line in replayed.stdout.splitlines() if "contact-level episode" in line]
     assert episodes and not episodes[0].rstrip().endswith(":"), episodes
-    bench = _run80("bench", "--quick", "--kernel", "momentum_observer_update", "--kernel", "dynamics_pf_update")
+    bench = _run80("bench", "--quick", "--kernel", "momentum_observer_update", "--kernel", "dynamics_pf_update",
+                   "--kernel", "simulate")
     assert bench.returncode == 0, bench.stderr
-    _no_cut_names(bench.stdout, ["momentum_observer_update", "dynamics_pf_update"])
+    _no_cut_names(bench.stdout, ["momentum_observer_update", "dynamics_pf_update", "Pinocchio", "speed-up"])
+    _whole_table(bench.stdout)
     mapped = _run80("sensitivity", "--detector", "momentum_observer", "--no-calibrate", "--pose", "neutral", "--out",
                     str(tmp_path / "map"))
     assert mapped.returncode == 0, mapped.stderr

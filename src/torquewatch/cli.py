@@ -28,6 +28,21 @@ class Table(_RichTable):
         kwargs.setdefault("overflow", "fold")
         super().add_column(*args, **kwargs)
 
+    def _calculate_column_widths(self, console, options) -> list[int]:
+        # rich shrinks the widest wrapping columns below their min_width and then grows them back to it, one
+        # character past the terminal (its right border lost): take the excess from columns above their minimum
+        widths = super()._calculate_column_widths(console, options)
+        floors = [(column.min_width or 1) + self._get_padding_width(column._index) for column in self.columns]
+        excess = sum(widths) - options.max_width
+        while excess > 0:
+            above = [k for k, (w, f) in enumerate(zip(widths, floors)) if w > f]
+            if not above:
+                break
+            widest = max(above, key=lambda k: widths[k] - floors[k])
+            widths[widest] -= 1
+            excess -= 1
+        return widths
+
 
 def _common_prefix(names) -> str:
     """The prefix all ``names`` share, up to and including its last ``_`` (``left_`` for Baxter's left arm's joints
@@ -45,8 +60,10 @@ def _drop_prefix(name: str, prefix: str) -> str:
 
 
 def _number_column(table: "Table", header: str, values) -> None:
-    """A right-aligned column whose numbers are never cut nor wrapped (its header may wrap)."""
-    table.add_column(header, justify="right", min_width=max(len(v) for v in values), overflow="fold")
+    """A right-aligned column whose numbers are never cut nor wrapped (its header may wrap between words, never
+    inside one)."""
+    width = max([*(len(v) for v in values), *(len(word) for word in header.split())])
+    table.add_column(header, justify="right", min_width=width, overflow="fold")
 
 
 def _score_text(score: float | None) -> str:
