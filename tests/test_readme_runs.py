@@ -1,6 +1,7 @@
 """The README's commands run as written (`make test-slow`): in an empty directory, with the recordings its
-"Your own arm" section names (`free.bag`, `run.bag`) simulated first, every `torquewatch` line of the README
-that needs no live ROS is run as the README shows it and must exit 0. The live ROS lines are run by
+"Your own arm" section names (`free.bag`, `run.bag`) simulated first and the real recordings of "On a real
+Baxter" beside it (as beside the project), every `torquewatch` line of the README that needs no live ROS is run
+as the README shows it and must exit 0. The live ROS lines are run by
 tests/test_ros.py and tests/test_ros2.py against the simulated arms."""
 
 import os
@@ -34,10 +35,19 @@ def test_the_readme_has_runnable_lines():
     assert {"demo", "simulate", "replay", "evaluate", "sensitivity", "info", "calibrate", "payload"} <= shown
 
 
+#: the real recordings the README's "On a real Baxter" section reads, beside the project as the README has them
+REAL = ROOT.parent / "shared" / "real" / "baxter_pnp"
+
+
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory) -> Path:
-    """An empty directory with the two recordings the README's "Your own arm" section names."""
-    path = tmp_path_factory.mktemp("readme")
+    """An empty directory with the two recordings the README's "Your own arm" section names, and beside it
+    ``shared`` (the real recordings, where they are) as beside the project."""
+    base = tmp_path_factory.mktemp("readme")
+    path = base / "work"
+    path.mkdir()
+    if REAL.is_dir():
+        (base / "shared").symlink_to(REAL.parents[1], target_is_directory=True)
     cli = [sys.executable, "-m", "torquewatch"]
     subprocess.run([*cli, "simulate", "--scenario", "free", "--duration", "60", "--bag", "free.bag"], cwd=path,
                    check=True, capture_output=True)
@@ -50,6 +60,8 @@ def workdir(tmp_path_factory) -> Path:
 def test_each_readme_line_runs_as_written(workdir, number, line):
     """Run in README order (pytest keeps the parametrization's order): `calibrate` writes the `arm.json` that
     `replay` and `payload` read."""
+    if "../shared/real/" in line and not REAL.is_dir():
+        pytest.skip(f"real Baxter recordings not found at {REAL}")
     bindir = str(Path(sys.executable).parent)
     env = {**os.environ, "PATH": bindir + os.pathsep + os.environ.get("PATH", ""), "COLUMNS": "80"}
     done = subprocess.run(["bash", "-c", line], cwd=workdir, env=env, capture_output=True, text=True, timeout=900)
