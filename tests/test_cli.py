@@ -271,7 +271,7 @@ def _no_cut_names(text: str, names) -> None:
 
 def _whole_table(text: str, width: int = 80) -> None:
     """Every line of the table in ``text`` fits ``width`` with both its borders."""
-    lines = [line.rstrip() for line in text.splitlines() if line[:1] in "┏┃┡│└"]
+    lines = [line.rstrip() for line in text.splitlines() if line[:1] and line[:1] in "┏┃┡│└"]
     assert lines, text
     assert all(len(line) <= width and line[-1] in "┓┃┩│┘" for line in lines), text
 
@@ -298,6 +298,20 @@ def test_a_table_keeps_its_border_and_its_headers_words_at_80_columns():
     text = captured.get()
     _whole_table(text)
     _no_cut_names(text, ["momentum_observer_update", "Pinocchio", "speed-up", "70675.3", "126468"])
+    # a column that does not wrap (and has no min_width) keeps its cells: only wrapping columns give way
+    table = Table()
+    table.add_column("t (s)", justify="right", no_wrap=True)
+    _name_column(table, columns[0], [row[0] for row in rows])
+    for k, column in enumerate(columns[1:], 1):
+        _number_column(table, column, [row[k] for row in rows])
+    for row in rows:
+        table.add_row("12345.67", *row)
+    console = Console(width=88)
+    with console.capture() as captured:
+        console.print(table)
+    text = captured.get()
+    _whole_table(text, 88)
+    _no_cut_names(text, ["12345.67", "momentum_observer_update", "Pinocchio", "70675.3"])
 
 
 def test_scores_print_at_one_precision():

@@ -31,10 +31,10 @@ class Table(_RichTable):
     def _calculate_column_widths(self, console, options) -> list[int]:
         # rich shrinks the widest wrapping columns below their min_width and then grows them back to it, one
         # character past the terminal (its right border lost): take the excess from wrapping columns above their
-        # minimum (columns that do not wrap stay as rich sets them)
+        # minimum (columns that do not wrap, or have a fixed width, stay as rich sets them)
         widths = super()._calculate_column_widths(console, options)
         floors = [(column.min_width or 1) + self._get_padding_width(column._index) for column in self.columns]
-        wrapping = [not column.no_wrap for column in self.columns]
+        wrapping = [not column.no_wrap and column.width is None for column in self.columns]
         excess = sum(widths) - options.max_width
         while excess > 0:
             above = [k for k, (w, f) in enumerate(zip(widths, floors)) if w > f and wrapping[k]]
