@@ -156,8 +156,8 @@ def _scored(robot, detector, run, mode, twin=None):
     signatures = [p["signature"] for p in _contact_physics(robot, run.log, episodes(run.log), np.full(7, 0.5), {})]
     without_load = None
     if twin is not None:
-        outcomes = score_stream(twin.log, detector.run(twin.log), robot=robot).outcomes
-        without_load = [(float(twin.log.t[a]), o.detected) for (a, _), o in zip(episodes(twin.log), outcomes)]
+        twin_outcomes = score_stream(twin.log, detector.run(twin.log), robot=robot).outcomes
+        without_load = [(outcome.onset_t, outcome.detected) for outcome in twin_outcomes]
     return score_pick(run.log, run.loads, decisions, robot=robot, signatures=signatures,
                       without_load=without_load), decisions
 
@@ -698,8 +698,8 @@ def test_the_mass_bound_of_scripts_payload_bound_is_what_the_fit_reaches_on_nois
     assert 0.02 < known < unknown < 0.10, (known, unknown)
     assert script.WINDOW_S == (run.loads[0].ramp_s, 1.0)  # from when the weight is all on the hand
     # the bound is the covariance LoadFit itself gives on those poses (its prior on the centre of mass included)
-    log, pick = run.log, run.loads[0].t
-    rows = np.where((log.t >= pick + script.WINDOW_S[0]) & (log.t <= pick + script.WINDOW_S[1]))[0]
+    log = run.log
+    rows = script.window_rows(run)
     exact = LoadFit(robot.tool_point, np.full(robot.nq, 1.0 / sigma**2))
     for i in rows:
         a = load_regressor(robot, log.q[i])

@@ -247,7 +247,6 @@ def _run_pick(robot, config, scenario: Scenario, configs: dict[str, dict]) -> di
     log = run.log
     # its twin with the hand left empty: each loaded push is compared with itself there
     twin = pick_scenario(robot, config, mass_kg=scenario.load_kg, duration=scenario.duration, carry=False).log
-    twin_onsets = [float(twin.t[start]) for start, _ in episodes(twin)]
     model_error_nm = np.median([saved["calibration"]["rms_after_nm"] for saved in configs.values()], axis=0)
     configured = {kind: _configured(robot, saved) for kind, saved in configs.items()}
     physics = _contact_physics(robot, log, episodes(log), model_error_nm, {})
@@ -256,8 +255,8 @@ def _run_pick(robot, config, scenario: Scenario, configs: dict[str, dict]) -> di
               "pick": {"mass_kg": scenario.load_kg, "com_m": run.loads[0].com.tolist()}}
     for kind, detector in configured.items():
         result["detectors"][kind] = {}
-        outcomes = score_stream(twin, detector.run(twin), robot=robot).outcomes
-        without_load = [(onset, outcome.detected) for onset, outcome in zip(twin_onsets, outcomes)]
+        twin_outcomes = score_stream(twin, detector.run(twin), robot=robot).outcomes
+        without_load = [(outcome.onset_t, outcome.detected) for outcome in twin_outcomes]
         for mode in LOAD_MODES:
             if mode == "unknown" and not detector.can_estimate_payload:
                 continue
@@ -778,9 +777,9 @@ def _loads_report(metrics: dict, fmt) -> list[str]:
     lines += ["", "Unannounced loads: picks of 0.3 kg and more that raised an alarm while the load was held, diagnosed "
               "`payload` with the mass within 15 % (a pick that raised none was not taken for a collision; an alarm "
               "a push reaches within 0.5 s is read before the push, or passed over when the push comes before the "
-              "detector's diagnosis has begun to fit, and a pick whose every alarm is so is counted apart); "
-              "pushes of "
-              "10 N and more on the last link, more than 30° from gravity, diagnosed `payload` (a misdiagnosis):", "",
+              "detector's diagnosis has begun to fit, and a pick whose every alarm is so is counted apart); pushes "
+              "of 10 N and more on the last link, more than 30° from gravity, diagnosed `payload` (a misdiagnosis):",
+              "",
               "| detector | picks diagnosed | side pushes diagnosed `payload` | all pushes diagnosed `payload` |",
               "|---|---|---|---|"]
     for kind, entry in loaded.items():
