@@ -116,11 +116,11 @@ def main() -> None:
     for coulomb in (arm.coulomb_fraction, 0.0):
         config = dataclasses.replace(arm, coulomb_fraction=coulomb)
         detectors = calibrated(robot, config, kinds)
+        picked = [pick_scenario(robot, dataclasses.replace(config, seed=s, arm_seed=args.arm_seed), mass_kg=args.mass,
+                                duration=40.0) for s in seeds]  # the same picks for every detector
         for kind, detector in detectors.items():
             errors, spreads = [], []
-            for s in seeds:
-                run = pick_scenario(robot, dataclasses.replace(config, seed=s, arm_seed=args.arm_seed),
-                                    mass_kg=args.mass, duration=40.0)
+            for run in picked:
                 log = dataclasses.replace(run.log, announcements=announcements_for("unknown", run.loads))
                 picks = score_pick(run.log, run.loads, detector.run(log), robot=robot, signatures=[0.0] * 99)["picks"]
                 estimate = picks[0]["estimate"]
